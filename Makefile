@@ -1,0 +1,59 @@
+# pmrs — the two commands:
+#   make demo   run the main job on the built-in default scene
+#   make test   run every check (fmt, clippy, cargo test, pytest)
+# Both create or reuse a virtual environment ($(VENV), default .venv), install the pinned
+# Python requirements (requirements.lock: torch 2.11.0 from the package index), build the Rust
+# extension in release mode, then run. Re-running with nothing changed takes seconds.
+
+VENV ?= .venv
+PYTHON ?= python3
+PY := $(VENV)/bin/python
+DEPS_STAMP := $(VENV)/.pmrs-deps
+EXT_STAMP := $(VENV)/.pmrs-ext
+CARGO ?= cargo
+PYTEST_ARGS ?=
+
+# torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
+# Expanded lazily, once the venv exists.
+export LIBTORCH = $(firstword $(wildcard $(abspath $(VENV))/lib/python3*/site-packages/torch))
+export LIBTORCH_CXX11_ABI = 1
+export PYO3_PYTHON = $(abspath $(PY))
+export PATH := $(abspath $(VENV))/bin:$(PATH)
+
+RUST_SOURCES := Cargo.toml $(wildcard Cargo.lock) $(shell find crates build-support -name '*.rs' -o -name 'Cargo.toml' 2>/dev/null)
+
+.PHONY: demo test env build fmt lint rust-test py-test bench clean
+
+demo: build
+	$(PY) -m pmrs.demo
+
+test: build
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
+	$(CARGO) test --release --workspace --locked
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+env: $(DEPS_STAMP)
+
+$(DEPS_STAMP): requirements.lock
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	@touch $@
+
+build: $(EXT_STAMP)
+
+# maturin builds the extension in place (python/pmrs/_core.*.so); a .pth file puts python/ on
+# the venv's path (an editable install without re-resolving the dependencies each time).
+$(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
+	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
+	@touch $@
+
+fmt:
+	$(CARGO) fmt --all
+
+lint: build
+	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
+
+clean:
+	rm -rf target $(EXT_STAMP)

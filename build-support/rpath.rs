@@ -1,0 +1,9 @@
+// Shared by the crates' build.rs files through `include!`. Embeds an rpath to the libtorch
+// that torch-sys linked against, so that tests, benches and binaries run without
+// LD_LIBRARY_PATH.
+fn main() {
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
+    if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
+    }
+}

@@ -1,0 +1,30 @@
+//! # pm-apr
+//!
+//! Networks of pmrs, written with tch: NeRF-H/NeRF-P fields and the APRNet regressor.
+//! This first module holds NeRF's positional encoding, the input layer of every field.
+
+pub mod encoding;
+
+pub use encoding::positional_encoding;
+
+/// Errors of the network crate.
+#[derive(Debug, thiserror::Error)]
+pub enum AprError {
+    /// Bad input, from the rendering core's checks.
+    #[error(transparent)]
+    Render(#[from] pm_render::RenderError),
+    /// A bad configuration value.
+    #[error("{arg}: {message}")]
+    Config {
+        /// Name of the setting.
+        arg: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// An error reported by libtorch itself.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = AprError> = std::result::Result<T, E>;
