@@ -12,6 +12,7 @@ DEPS_STAMP := $(VENV)/.pmrs-deps
 EXT_STAMP := $(VENV)/.pmrs-ext
 CARGO ?= cargo
 PYTEST_ARGS ?=
+CARGO_ARGS ?=
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
 # Expanded lazily, once the venv exists.
@@ -48,6 +49,13 @@ $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
 	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
 	@touch $@
+
+# Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"
+rust-test: build
+	$(CARGO) test --release --workspace --locked $(CARGO_ARGS)
+
+py-test: build
+	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 fmt:
 	$(CARGO) fmt --all

@@ -2,8 +2,10 @@
 //! Argument conversion, the GIL released around heavy work, errors mapped onto `pmrs.errors`;
 //! no logic of its own. The public API (with docs) is the `pmrs` package in `python/pmrs`.
 
-mod convert;
-mod errors;
+pub(crate) mod convert;
+pub(crate) mod errors;
+mod py_metrics;
+mod py_se3;
 
 use convert::{opt_tensor_arg, tensor_arg, to_py};
 use errors::run_released;
@@ -82,5 +84,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(positional_encoding, m)?)?;
     m.add_function(wrap_pyfunction!(_bridge_identity, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
+    py_se3::register(m)?;
+    py_metrics::register(m)?;
     Ok(())
 }
