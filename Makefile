@@ -12,7 +12,7 @@ DEPS_STAMP := $(VENV)/.pmrs-deps
 EXT_STAMP := $(VENV)/.pmrs-ext
 CARGO ?= cargo
 PYTEST_ARGS ?=
-CARGO_ARGS ?=
+CARGO_ARGS ?= --workspace
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
 # Expanded lazily, once the venv exists.
@@ -52,7 +52,7 @@ $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
 
 # Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"
 rust-test: build
-	$(CARGO) test --release --workspace --locked $(CARGO_ARGS)
+	$(CARGO) test --release --locked $(CARGO_ARGS)
 
 py-test: build
 	$(PY) -m pytest -q $(PYTEST_ARGS)
