@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, Union
+from typing import Literal, NamedTuple, Sequence, Union
 
 import torch
+from torch.autograd.function import once_differentiable
 
-from ._core import composite as _composite
+from . import _core
 
-__all__ = ["Composited", "composite"]
+__all__ = ["Composited", "composite", "Backend"]
+
+Backend = Literal["auto", "torch", "fused"]
 
 
 class Composited(NamedTuple):
@@ -36,6 +39,7 @@ def composite(
     *,
     t: torch.Tensor | None = None,
     background: Background = None,
+    backend: Backend = "auto",
 ) -> Composited:
     """Composite per-sample ``values`` along rays (the volume rendering quadrature).
 
@@ -49,6 +53,11 @@ def composite(
             from the first sample (``t_i = sum_{j<i} delta_j``).
         background: value blended in with the leftover transmittance: a tensor ``[C]`` or
             ``[R, C]``, or a number / sequence of ``C`` numbers.
+        backend: ``"torch"``: libtorch ops, any device, autograd through libtorch.
+            ``"fused"``: the fused Rust CPU kernel (rayon across rays) for float32/float64, with
+            a hand-written backward wired in as a ``torch.autograd.Function`` (first-order
+            gradients only). ``"auto"`` (default): ``"fused"`` for CPU float32 inputs,
+            ``"torch"`` otherwise. Both agree to float rounding.
 
     All tensors share one floating dtype and one device. Differentiable with respect to every
     tensor input. The GIL is released while it runs.
@@ -63,4 +72,47 @@ def composite(
             if bg.dim() == 0 and values.dim() == 3:
                 bg = bg.expand(values.shape[2]).contiguous()
             background = bg
-    return Composited(*_composite(sigma, deltas, values, t=t, background=background))
+    if backend == "auto":
+        backend = "fused" if _fused_eligible(sigma) else "torch"
+    if backend == "fused":
+        return Composited(*_FusedComposite.apply(sigma, deltas, values, t, background))
+    return Composited(*_core.composite(sigma, deltas, values, t=t, background=background,
+                                       backend=backend))
+
+
+def _fused_eligible(sigma: object) -> bool:
+    return (
+        isinstance(sigma, torch.Tensor)
+        and sigma.device.type == "cpu"
+        and sigma.dtype == torch.float32
+    )
+
+
+class _FusedComposite(torch.autograd.Function):
+    """The fused Rust kernel as an autograd function (forward and backward in Rust)."""
+
+    @staticmethod
+    def forward(ctx, sigma, deltas, values, t, background):  # type: ignore[override]
+        out = _core.composite(sigma, deltas, values, t=t, background=background,
+                              backend="fused")
+        ctx.save_for_backward(sigma, deltas, values, t, background, out[1], out[2])
+        ctx.set_materialize_grads(False)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth):  # type: ignore[override]
+        sigma, deltas, values, t, background, weights, trans = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        g_sigma, g_deltas, g_vals, g_t, g_bg = _core.composite_fused_backward(
+            sigma, deltas, values, weights, trans, t=t, background=background,
+            grad_values=g_values, grad_weights=g_weights, grad_transmittance=g_trans,
+            grad_opacity=g_opacity, grad_depth=g_depth, need_values=need[2],
+        )
+        return (
+            g_sigma if need[0] else None,
+            g_deltas if need[1] else None,
+            g_vals if need[2] else None,
+            g_t if need[3] else None,
+            g_bg if need[4] else None,
+        )

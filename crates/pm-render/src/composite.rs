@@ -62,6 +62,25 @@ pub fn validate(
     values: &Tensor,
     opts: &CompositeOptions<'_>,
 ) -> Result<CompositeShape> {
+    let shape = validate_layout(sigma, deltas, values, opts)?;
+    if let Some(t) = opts.t {
+        check::finite("t", t, None)?;
+    }
+    if let Some(bg) = opts.background {
+        check::finite("background", bg, None)?;
+    }
+    check::finite("sigma", sigma, Some(0.0))?;
+    check::finite("deltas", deltas, Some(0.0))?;
+    Ok(shape)
+}
+
+/// The metadata-only part of [`validate`]: shapes, dtypes and devices (no pass over the data).
+pub fn validate_layout(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+) -> Result<CompositeShape> {
     let s = check::ndim("sigma", sigma, 2, "[R, N]")?;
     check::non_empty("sigma", &s, "[R, N]")?;
     let kind = check::floating("sigma", sigma)?;
@@ -104,7 +123,6 @@ pub fn validate(
         }
         check::same_kind("t", t, "sigma", kind)?;
         check::same_device("t", t, "sigma", device)?;
-        check::finite("t", t, None)?;
     }
     if let Some(bg) = opts.background {
         let bs = bg.size();
@@ -118,10 +136,7 @@ pub fn validate(
         }
         check::same_kind("background", bg, "sigma", kind)?;
         check::same_device("background", bg, "sigma", device)?;
-        check::finite("background", bg, None)?;
     }
-    check::finite("sigma", sigma, Some(0.0))?;
-    check::finite("deltas", deltas, Some(0.0))?;
     Ok(CompositeShape {
         rays: s[0],
         samples: s[1],
@@ -139,6 +154,82 @@ pub fn exclusive_cumsum(x: &Tensor) -> Result<Tensor> {
         &[zeros, inclusive.f_narrow(1, 0, samples - 1)?],
         1,
     )?)
+}
+
+/// Which implementation computes a compositing call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Backend {
+    /// [`Backend::Fused`] for CPU float32 inputs that need no gradient, else [`Backend::Torch`].
+    /// (The Python binding also picks the fused kernel for CPU float32 inputs that need
+    /// gradients: it wires the hand-written backward in as a `torch.autograd.Function`.)
+    #[default]
+    Auto,
+    /// tch ops: any device and dtype, differentiable through libtorch's autograd.
+    Torch,
+    /// The fused Rust CPU kernel ([`crate::fused`]): float32/float64 on CPU. Its outputs carry
+    /// no autograd graph in Rust; gradients come from [`crate::fused::composite_backward`].
+    Fused,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = RenderError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "torch" => Ok(Self::Torch),
+            "fused" => Ok(Self::Fused),
+            other => Err(RenderError::value(
+                "backend",
+                format!("expected \"auto\", \"torch\" or \"fused\", got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// Resolve [`Backend::Auto`] for these inputs.
+pub fn resolve_backend(
+    backend: Backend,
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+) -> Backend {
+    match backend {
+        Backend::Auto => {
+            let cpu_f32 = sigma.device() == tch::Device::Cpu
+                && matches!(sigma.f_kind(), Ok(tch::Kind::Float));
+            let grad = [
+                Some(sigma),
+                Some(deltas),
+                Some(values),
+                opts.t,
+                opts.background,
+            ]
+            .into_iter()
+            .flatten()
+            .any(Tensor::requires_grad);
+            if cpu_f32 && !grad {
+                Backend::Fused
+            } else {
+                Backend::Torch
+            }
+        }
+        other => other,
+    }
+}
+
+/// [`composite`] with an explicit [`Backend`]. Both backends agree to float rounding.
+pub fn composite_with(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+    backend: Backend,
+) -> Result<Composited> {
+    match resolve_backend(backend, sigma, deltas, values, opts) {
+        Backend::Fused => crate::fused::composite(sigma, deltas, values, opts),
+        _ => composite(sigma, deltas, values, opts),
+    }
 }
 
 /// Composite `values` `[R, N, C]` along each ray with densities `sigma` `[R, N]` and interval

@@ -1,1 +1,810 @@
-//! (module under construction)
+//! Fused CPU compositing kernel: one pass per ray over densities and values, rayon across
+//! rays, with a hand-written backward.
+//!
+//! Same formulas as [`crate::composite`] (see there), computed as a running product
+//! `T_{i+1} = T_i * exp(-sigma_i delta_i)` with one `exp` per sample. Values are read once in
+//! the forward pass (the inner loop over channels is contiguous and vectorises), and once more
+//! in the backward pass. When the transmittance underflows to exactly zero the remaining
+//! samples of the ray have weight zero and their values are not read (exact).
+//!
+//! The backward pass, for upstream gradients `g_v` (values), `g_w` (weights), `g_T`
+//! (transmittance), `g_o` (opacity) and `g_d` (depth), uses per sample
+//! `G_i = <g_v, v_i> + g_w,i + g_o - <g_v, bg> + g_d t_i` and, with `tau_i = sigma_i delta_i`,
+//!
+//! ```text
+//! dL/dtau_k = G_k T_k exp(-tau_k) - sum_{i>k} (G_i w_i + g_T,i T_i)
+//! dL/dsigma_k = dL/dtau_k delta_k          dL/ddelta_k = dL/dtau_k sigma_k (+ g_d sum_{i>k} w_i
+//!                                                          when depth is measured from deltas)
+//! dL/dv_{k,c} = w_k g_v,c                   dL/dt_k = g_d w_k     dL/dbg_c = (1 - opacity) g_v,c
+//! ```
+//!
+//! computed in one reverse sweep per ray. Inputs are validated in the kernel itself (NaN,
+//! inf, negative density or interval) so that no extra pass over the data is needed.
+
+use crate::check;
+use crate::composite::{validate_layout, CompositeOptions, Composited};
+use crate::error::{RenderError, Result};
+use rayon::prelude::*;
+use tch::{Device, Kind, Tensor};
+
+/// Floating-point element types the kernel runs on (`f32`, `f64`).
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + PartialEq
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Neg<Output = Self>
+    + std::ops::AddAssign
+    + tch::kind::Element
+    + 'static
+{
+    /// 1 (0 is `Element::ZERO`).
+    const ONE: Self;
+    /// `e^self`.
+    fn exp(self) -> Self;
+    /// Neither NaN nor infinite.
+    fn is_finite(self) -> bool;
+}
+
+impl Real for f32 {
+    const ONE: Self = 1.0;
+    #[inline(always)]
+    fn exp(self) -> Self {
+        f32::exp(self)
+    }
+    #[inline(always)]
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+}
+
+impl Real for f64 {
+    const ONE: Self = 1.0;
+    #[inline(always)]
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+    #[inline(always)]
+    fn is_finite(self) -> bool {
+        f64::is_finite(self)
+    }
+}
+
+/// Rays handed to one rayon task at least (amortises scheduling for small C).
+const MIN_RAYS_PER_TASK: usize = 16;
+
+/// What the in-kernel validation found wrong with one ray (the first problem wins).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Bad {
+    SigmaNotFinite,
+    SigmaNegative,
+    DeltasNotFinite,
+    DeltasNegative,
+    TNotFinite,
+    BackgroundNotFinite,
+}
+
+impl Bad {
+    fn error(self) -> RenderError {
+        let (arg, msg) = match self {
+            Bad::SigmaNotFinite => ("sigma", "contains NaN or inf"),
+            Bad::SigmaNegative => ("sigma", "expected all entries >= 0, found a negative one"),
+            Bad::DeltasNotFinite => ("deltas", "contains NaN or inf"),
+            Bad::DeltasNegative => ("deltas", "expected all entries >= 0, found a negative one"),
+            Bad::TNotFinite => ("t", "contains NaN or inf"),
+            Bad::BackgroundNotFinite => ("background", "contains NaN or inf"),
+        };
+        RenderError::value(arg, msg)
+    }
+}
+
+#[inline(always)]
+fn check_sample<T: Real>(s: T, d: T) -> Option<Bad> {
+    if !s.is_finite() {
+        Some(Bad::SigmaNotFinite)
+    } else if s < T::ZERO {
+        Some(Bad::SigmaNegative)
+    } else if !d.is_finite() {
+        Some(Bad::DeltasNotFinite)
+    } else if d < T::ZERO {
+        Some(Bad::DeltasNegative)
+    } else {
+        None
+    }
+}
+
+/// A contiguous CPU copy (or the tensor itself when already contiguous) of dtype `kind`.
+fn host(t: &Tensor) -> Result<Tensor> {
+    Ok(t.f_detach()?.f_contiguous()?)
+}
+
+/// View a contiguous CPU tensor of element type `T` as a slice.
+///
+/// # Safety
+/// `t` must be contiguous, on the CPU, of element type `T`, and outlive the slice.
+unsafe fn as_slice<T: Real>(t: &Tensor) -> &[T] {
+    let n = t.numel();
+    // SAFETY: guaranteed by the caller; numel elements of T start at data_ptr.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
+}
+
+/// View a freshly allocated (unaliased) contiguous CPU tensor as a mutable slice.
+///
+/// # Safety
+/// As [`as_slice`], and no other slice or tensor may alias `t`'s storage while it lives.
+#[allow(clippy::mut_from_ref)]
+unsafe fn as_slice_mut<T: Real>(t: &Tensor) -> &mut [T] {
+    let n = t.numel();
+    // SAFETY: guaranteed by the caller.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
+}
+
+fn fused_kind(sigma: &Tensor) -> Result<Kind> {
+    if sigma.device() != Device::Cpu {
+        return Err(RenderError::Device {
+            arg: "sigma".into(),
+            expected: "cpu (the fused backend runs on the CPU; use backend \"torch\")".into(),
+            got: check::device_name(sigma.device()),
+        });
+    }
+    match check::kind_of("sigma", sigma)? {
+        k @ (Kind::Float | Kind::Double) => Ok(k),
+        other => Err(RenderError::DType {
+            arg: "sigma".into(),
+            expected: "torch.float32 or torch.float64 for the fused backend".into(),
+            got: check::kind_name(other).into(),
+        }),
+    }
+}
+
+/// Forward pass of the fused kernel (CPU, float32 or float64). Validates like
+/// [`crate::composite::composite`]; the outputs carry no autograd graph.
+pub fn composite(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+) -> Result<Composited> {
+    validate_layout(sigma, deltas, values, opts)?;
+    match fused_kind(sigma)? {
+        Kind::Float => forward_typed::<f32>(sigma, deltas, values, opts),
+        _ => forward_typed::<f64>(sigma, deltas, values, opts),
+    }
+}
+
+fn forward_typed<T: Real>(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+) -> Result<Composited> {
+    let size = values.size();
+    let (r, n, c) = (size[0] as usize, size[1] as usize, size[2] as usize);
+    let kind = T::KIND;
+    let (sigma, deltas, values) = (host(sigma)?, host(deltas)?, host(values)?);
+    let t = opts.t.map(host).transpose()?;
+    let bg = opts.background.map(host).transpose()?;
+    let out_v = Tensor::f_empty([r as i64, c as i64], (kind, Device::Cpu))?;
+    let out_w = Tensor::f_empty([r as i64, n as i64], (kind, Device::Cpu))?;
+    let out_tr = Tensor::f_empty([r as i64, n as i64], (kind, Device::Cpu))?;
+    let out_op = Tensor::f_empty([r as i64], (kind, Device::Cpu))?;
+    let out_d = Tensor::f_empty([r as i64], (kind, Device::Cpu))?;
+    // SAFETY: all tensors are contiguous CPU tensors of element type T (checked by
+    // validate_layout + fused_kind, made contiguous above) and live until the end of this
+    // function; the outputs were just allocated and are not aliased.
+    let bad = unsafe {
+        let s = as_slice::<T>(&sigma);
+        let d = as_slice::<T>(&deltas);
+        let v = as_slice::<T>(&values);
+        let t = t.as_ref().map(|x| as_slice::<T>(x));
+        let bg = bg.as_ref().map(|x| as_slice::<T>(x));
+        let bg_per_ray = bg.is_some_and(|b| b.len() == r * c);
+        as_slice_mut::<T>(&out_v)
+            .par_chunks_mut(c)
+            .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
+            .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(n))
+            .zip(as_slice_mut::<T>(&out_op).par_iter_mut())
+            .zip(as_slice_mut::<T>(&out_d).par_iter_mut())
+            .enumerate()
+            .with_min_len(MIN_RAYS_PER_TASK)
+            .filter_map(|(ray, ((((ov, ow), otr), oop), od))| {
+                let rn = ray * n..(ray + 1) * n;
+                let bgr = bg.map(|b| {
+                    if bg_per_ray {
+                        &b[ray * c..(ray + 1) * c]
+                    } else {
+                        b
+                    }
+                });
+                forward_ray(
+                    &s[rn.clone()],
+                    &d[rn.clone()],
+                    &v[ray * n * c..(ray + 1) * n * c],
+                    t.map(|t| &t[rn]),
+                    bgr,
+                    ov,
+                    ow,
+                    otr,
+                    oop,
+                    od,
+                )
+            })
+            .min()
+    };
+    if let Some(bad) = bad {
+        return Err(bad.error());
+    }
+    check::finite_output("values", &out_v)?;
+    Ok(Composited {
+        values: out_v,
+        weights: out_w,
+        transmittance: out_tr,
+        opacity: out_op,
+        depth: out_d,
+    })
+}
+
+/// One ray of the forward pass. Returns the first invalid input found, if any.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn forward_ray<T: Real>(
+    s: &[T],
+    d: &[T],
+    v: &[T],
+    t: Option<&[T]>,
+    bg: Option<&[T]>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut T,
+    out_depth: &mut T,
+) -> Option<Bad> {
+    let c = out_v.len();
+    out_v.fill(T::ZERO);
+    let mut trans = T::ONE;
+    let mut opacity = T::ZERO;
+    let mut depth = T::ZERO;
+    let mut dist = T::ZERO;
+    let mut bad = None;
+    for i in 0..s.len() {
+        let (si, di) = (s[i], d[i]);
+        if let Some(b) = check_sample(si, di) {
+            bad = bad.or(Some(b));
+        }
+        let e = (-(si * di)).exp();
+        let w = trans * (T::ONE - e);
+        out_tr[i] = trans;
+        out_w[i] = w;
+        if w != T::ZERO {
+            let vi = &v[i * c..(i + 1) * c];
+            for (o, &x) in out_v.iter_mut().zip(vi) {
+                *o += w * x;
+            }
+        }
+        opacity += w;
+        let ti = match t {
+            Some(t) => {
+                if !t[i].is_finite() {
+                    bad = bad.or(Some(Bad::TNotFinite));
+                }
+                t[i]
+            }
+            None => dist,
+        };
+        depth += w * ti;
+        dist += di;
+        trans = trans * e;
+    }
+    if let Some(bg) = bg {
+        let left = T::ONE - opacity;
+        for (o, &b) in out_v.iter_mut().zip(bg) {
+            if !b.is_finite() {
+                bad = bad.or(Some(Bad::BackgroundNotFinite));
+            }
+            *o += left * b;
+        }
+    }
+    *out_op = opacity;
+    *out_depth = depth;
+    bad
+}
+
+/// Upstream gradients of the five outputs of a compositing call; `None` means zero.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct OutputGrads<'a> {
+    /// d loss / d values, `[R, C]`.
+    pub values: Option<&'a Tensor>,
+    /// d loss / d weights, `[R, N]`.
+    pub weights: Option<&'a Tensor>,
+    /// d loss / d transmittance, `[R, N]`.
+    pub transmittance: Option<&'a Tensor>,
+    /// d loss / d opacity, `[R]`.
+    pub opacity: Option<&'a Tensor>,
+    /// d loss / d depth, `[R]`.
+    pub depth: Option<&'a Tensor>,
+}
+
+/// Gradients with respect to the inputs of a compositing call.
+#[derive(Debug)]
+pub struct InputGrads {
+    /// `[R, N]`.
+    pub sigma: Tensor,
+    /// `[R, N]`.
+    pub deltas: Tensor,
+    /// `[R, N, C]`, or `None` when not requested.
+    pub values: Option<Tensor>,
+    /// `[R, N]` when `t` was given.
+    pub t: Option<Tensor>,
+    /// Shaped like the background that was given.
+    pub background: Option<Tensor>,
+}
+
+/// Backward pass of the fused kernel. `weights` and `transmittance` are the forward outputs.
+/// `need_values` false skips the (large) gradient of `values`.
+#[allow(clippy::too_many_arguments)]
+pub fn composite_backward(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+    weights: &Tensor,
+    transmittance: &Tensor,
+    grads: &OutputGrads<'_>,
+    need_values: bool,
+) -> Result<InputGrads> {
+    let shape = validate_layout(sigma, deltas, values, opts)?;
+    let kind = fused_kind(sigma)?;
+    let (r, n, c) = (shape.rays, shape.samples, shape.channels);
+    let expect = |arg: &str, t: &Tensor, want: &[i64]| -> Result<()> {
+        if t.size() != want {
+            return Err(RenderError::Shape {
+                arg: arg.into(),
+                expected: format!("shape {want:?}"),
+                got: t.size(),
+            });
+        }
+        check::same_kind(arg, t, "sigma", kind)?;
+        check::same_device(arg, t, "sigma", Device::Cpu)
+    };
+    expect("weights", weights, &[r, n])?;
+    expect("transmittance", transmittance, &[r, n])?;
+    let named = [
+        ("grad_values", grads.values, vec![r, c]),
+        ("grad_weights", grads.weights, vec![r, n]),
+        ("grad_transmittance", grads.transmittance, vec![r, n]),
+        ("grad_opacity", grads.opacity, vec![r]),
+        ("grad_depth", grads.depth, vec![r]),
+    ];
+    for (arg, g, want) in &named {
+        if let Some(g) = g {
+            expect(arg, g, want)?;
+        }
+    }
+    match kind {
+        Kind::Float => backward_typed::<f32>(
+            sigma,
+            deltas,
+            values,
+            opts,
+            weights,
+            transmittance,
+            grads,
+            need_values,
+        ),
+        _ => backward_typed::<f64>(
+            sigma,
+            deltas,
+            values,
+            opts,
+            weights,
+            transmittance,
+            grads,
+            need_values,
+        ),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn backward_typed<T: Real>(
+    sigma: &Tensor,
+    deltas: &Tensor,
+    values: &Tensor,
+    opts: &CompositeOptions<'_>,
+    weights: &Tensor,
+    transmittance: &Tensor,
+    grads: &OutputGrads<'_>,
+    need_values: bool,
+) -> Result<InputGrads> {
+    let size = values.size();
+    let (r, n, c) = (size[0] as usize, size[1] as usize, size[2] as usize);
+    let opt = (T::KIND, Device::Cpu);
+    let (sigma, deltas, values) = (host(sigma)?, host(deltas)?, host(values)?);
+    let (weights, transmittance) = (host(weights)?, host(transmittance)?);
+    let t = opts.t.map(host).transpose()?;
+    let bg = opts.background.map(host).transpose()?;
+    let gv = grads.values.map(host).transpose()?;
+    let gw = grads.weights.map(host).transpose()?;
+    let gtr = grads.transmittance.map(host).transpose()?;
+    let gop = grads.opacity.map(host).transpose()?;
+    let gd = grads.depth.map(host).transpose()?;
+
+    let out_s = Tensor::f_empty([r as i64, n as i64], opt)?;
+    let out_d = Tensor::f_empty([r as i64, n as i64], opt)?;
+    let need_v = need_values && gv.is_some();
+    let out_v = if need_v {
+        Tensor::f_empty([r as i64, n as i64, c as i64], opt)?
+    } else {
+        Tensor::f_empty([0], opt)?
+    };
+    let out_t = if t.is_some() {
+        Tensor::f_empty([r as i64, n as i64], opt)?
+    } else {
+        Tensor::f_empty([0], opt)?
+    };
+    // Per-ray background gradient; summed over rays below when the background is [C].
+    let out_bg = if bg.is_some() && gv.is_some() {
+        Tensor::f_empty([r as i64, c as i64], opt)?
+    } else {
+        Tensor::f_empty([0], opt)?
+    };
+    // SAFETY: as in forward_typed: contiguous CPU tensors of type T (validated by the caller),
+    // alive until the end of this function; outputs freshly allocated and unaliased. Empty
+    // placeholder outputs give empty slices whose chunks are never indexed.
+    unsafe {
+        let s = as_slice::<T>(&sigma);
+        let d = as_slice::<T>(&deltas);
+        let v = as_slice::<T>(&values);
+        let w = as_slice::<T>(&weights);
+        let tr = as_slice::<T>(&transmittance);
+        let t_s = t.as_ref().map(|x| as_slice::<T>(x));
+        let bg_s = bg.as_ref().map(|x| as_slice::<T>(x));
+        let bg_per_ray = bg_s.is_some_and(|b| b.len() == r * c);
+        let gv_s = gv.as_ref().map(|x| as_slice::<T>(x));
+        let gw_s = gw.as_ref().map(|x| as_slice::<T>(x));
+        let gtr_s = gtr.as_ref().map(|x| as_slice::<T>(x));
+        let gop_s = gop.as_ref().map(|x| as_slice::<T>(x));
+        let gd_s = gd.as_ref().map(|x| as_slice::<T>(x));
+        let ov = as_slice_mut::<T>(&out_v);
+        let ot = as_slice_mut::<T>(&out_t);
+        let obg = as_slice_mut::<T>(&out_bg);
+        // Chunk sizes for the optional outputs: a full-size chunk when present, else the
+        // chunks of an empty slice are never produced, so zip with a repeat of empty slices.
+        let ov_chunks: Vec<&mut [T]> = if need_v {
+            ov.chunks_mut(n * c).collect()
+        } else {
+            (0..r).map(|_| <&mut [T]>::default()).collect()
+        };
+        let ot_chunks: Vec<&mut [T]> = if t_s.is_some() {
+            ot.chunks_mut(n).collect()
+        } else {
+            (0..r).map(|_| <&mut [T]>::default()).collect()
+        };
+        let obg_chunks: Vec<&mut [T]> = if obg.is_empty() {
+            (0..r).map(|_| <&mut [T]>::default()).collect()
+        } else {
+            obg.chunks_mut(c).collect()
+        };
+        as_slice_mut::<T>(&out_s)
+            .par_chunks_mut(n)
+            .zip(as_slice_mut::<T>(&out_d).par_chunks_mut(n))
+            .zip(ov_chunks.into_par_iter())
+            .zip(ot_chunks.into_par_iter())
+            .zip(obg_chunks.into_par_iter())
+            .enumerate()
+            .with_min_len(MIN_RAYS_PER_TASK)
+            .for_each(|(ray, ((((gs, gdl), gvals), gt), gbg))| {
+                let rn = ray * n..(ray + 1) * n;
+                let bgr = bg_s.map(|b| {
+                    if bg_per_ray {
+                        &b[ray * c..(ray + 1) * c]
+                    } else {
+                        b
+                    }
+                });
+                let ray_in = RayBackward {
+                    s: &s[rn.clone()],
+                    d: &d[rn.clone()],
+                    v: &v[ray * n * c..(ray + 1) * n * c],
+                    w: &w[rn.clone()],
+                    tr: &tr[rn.clone()],
+                    t: t_s.map(|x| &x[rn.clone()]),
+                    bg: bgr,
+                    gv: gv_s.map(|x| &x[ray * c..(ray + 1) * c]),
+                    gw: gw_s.map(|x| &x[rn.clone()]),
+                    gtr: gtr_s.map(|x| &x[rn.clone()]),
+                    gop: gop_s.map_or(T::ZERO, |x| x[ray]),
+                    gd: gd_s.map_or(T::ZERO, |x| x[ray]),
+                };
+                backward_ray(&ray_in, gs, gdl, gvals, gt, gbg);
+            });
+    }
+    let background = match (opts.background, bg.is_some() && gv.is_some()) {
+        (Some(b), true) if b.dim() == 1 => Some(out_bg.f_sum_dim_intlist(0, false, None)?),
+        (Some(_), true) => Some(out_bg),
+        (Some(b), false) => Some(b.f_zeros_like()?),
+        (None, _) => None,
+    };
+    let values = if need_values {
+        Some(if need_v {
+            out_v
+        } else {
+            values.f_zeros_like()?
+        })
+    } else {
+        None
+    };
+    Ok(InputGrads {
+        sigma: out_s,
+        deltas: out_d,
+        values,
+        t: t.map(|_| out_t),
+        background,
+    })
+}
+
+/// Inputs of one ray's backward pass.
+struct RayBackward<'a, T> {
+    s: &'a [T],
+    d: &'a [T],
+    v: &'a [T],
+    w: &'a [T],
+    tr: &'a [T],
+    t: Option<&'a [T]>,
+    bg: Option<&'a [T]>,
+    gv: Option<&'a [T]>,
+    gw: Option<&'a [T]>,
+    gtr: Option<&'a [T]>,
+    gop: T,
+    gd: T,
+}
+
+#[inline]
+fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+    let mut acc = T::ZERO;
+    for (&x, &y) in a.iter().zip(b) {
+        acc += x * y;
+    }
+    acc
+}
+
+#[inline]
+fn backward_ray<T: Real>(
+    x: &RayBackward<'_, T>,
+    g_sigma: &mut [T],
+    g_deltas: &mut [T],
+    g_values: &mut [T],
+    g_t: &mut [T],
+    g_bg: &mut [T],
+) {
+    let n = x.s.len();
+    let c = if n == 0 { 0 } else { x.v.len() / n };
+    // Gradient reaching the opacity: directly, and through the background blend.
+    let mut g_op = x.gop;
+    if let (Some(gv), Some(bg)) = (x.gv, x.bg) {
+        g_op = g_op - dot(gv, bg);
+        let opacity = x.w.iter().fold(T::ZERO, |a, &b| a + b);
+        for (o, &g) in g_bg.iter_mut().zip(gv) {
+            *o = (T::ONE - opacity) * g;
+        }
+    }
+    // Distances from the first sample (depth convention without t), computed forwards.
+    let mut dist_total = T::ZERO;
+    if x.t.is_none() {
+        for &di in x.d.iter().take(n.saturating_sub(1)) {
+            dist_total += di;
+        }
+    }
+    let mut suffix = T::ZERO; // sum_{i>k} (G_i w_i + gT_i T_i)
+    let mut suffix_w = T::ZERO; // sum_{i>k} w_i
+    let mut dist = dist_total; // distance of sample k from the first sample (exclusive sum)
+    for k in (0..n).rev() {
+        if x.t.is_none() && k + 1 < n {
+            dist = dist - x.d[k];
+        }
+        let wk = x.w[k];
+        let tk = x.tr[k];
+        let ti = match x.t {
+            Some(t) => t[k],
+            None => dist,
+        };
+        let mut g = g_op + x.gd * ti;
+        if let Some(gw) = x.gw {
+            g += gw[k];
+        }
+        if let Some(gv) = x.gv {
+            let vk = &x.v[k * c..(k + 1) * c];
+            if wk != T::ZERO || tk != T::ZERO {
+                g += dot(gv, vk);
+            }
+            if !g_values.is_empty() {
+                for (o, &gc) in g_values[k * c..(k + 1) * c].iter_mut().zip(gv) {
+                    *o = wk * gc;
+                }
+            }
+        }
+        let tau = x.s[k] * x.d[k];
+        let t_after = tk * (-tau).exp();
+        let dtau = g * t_after - suffix;
+        g_sigma[k] = dtau * x.d[k];
+        g_deltas[k] = dtau * x.s[k]
+            + if x.t.is_none() {
+                x.gd * suffix_w
+            } else {
+                T::ZERO
+            };
+        if !g_t.is_empty() {
+            g_t[k] = x.gd * wk;
+        }
+        let gtr_k = x.gtr.map_or(T::ZERO, |gtr| gtr[k]);
+        suffix += g * wk + gtr_k * tk;
+        suffix_w += wk;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::composite::composite as composite_torch;
+
+    fn inputs(r: i64, n: i64, c: i64, kind: Kind) -> (Tensor, Tensor, Tensor, Tensor) {
+        let o = (kind, Device::Cpu);
+        let sigma = Tensor::rand([r, n], o) * 3.0;
+        let deltas = Tensor::rand([r, n], o) * 0.2 + 0.01;
+        let values = Tensor::randn([r, n, c], o);
+        let t = Tensor::rand([r, n], o) * 5.0;
+        (sigma, deltas, values, t)
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn forward_matches_torch_backend() {
+        for (kind, tol) in [(Kind::Float, 1e-5), (Kind::Double, 1e-12)] {
+            for c in [1, 3, 256] {
+                let (sigma, deltas, values, t) = inputs(37, 64, c, kind);
+                let bg = Tensor::rand([c], (kind, Device::Cpu));
+                let opts = CompositeOptions {
+                    t: Some(&t),
+                    background: Some(&bg),
+                };
+                let a = composite(&sigma, &deltas, &values, &opts).expect("fused");
+                let b = composite_torch(&sigma, &deltas, &values, &opts).expect("torch");
+                assert!(max_diff(&a.values, &b.values) < tol);
+                assert!(max_diff(&a.weights, &b.weights) < tol);
+                assert!(max_diff(&a.transmittance, &b.transmittance) < tol);
+                assert!(max_diff(&a.opacity, &b.opacity) < tol);
+                assert!(max_diff(&a.depth, &b.depth) < tol * 10.0);
+                let no_t = CompositeOptions::default();
+                let a = composite(&sigma, &deltas, &values, &no_t).expect("fused");
+                let b = composite_torch(&sigma, &deltas, &values, &no_t).expect("torch");
+                assert!(max_diff(&a.depth, &b.depth) < tol * 10.0);
+            }
+        }
+    }
+
+    /// Gradients of a random linear functional of all five outputs, against tch autograd.
+    #[test]
+    fn backward_matches_autograd() {
+        for bg_per_ray in [false, true] {
+            for with_t in [false, true] {
+                let (r, n, c) = (13i64, 24i64, 5i64);
+                let o = (Kind::Double, Device::Cpu);
+                let (sigma, deltas, values, t) = inputs(r, n, c, Kind::Double);
+                let bg = if bg_per_ray {
+                    Tensor::rand([r, c], o)
+                } else {
+                    Tensor::rand([c], o)
+                };
+                let leaves: Vec<Tensor> = [&sigma, &deltas, &values, &t, &bg]
+                    .iter()
+                    .map(|x| x.detach().set_requires_grad(true))
+                    .collect();
+                let opts = CompositeOptions {
+                    t: with_t.then_some(&leaves[3]),
+                    background: Some(&leaves[4]),
+                };
+                let out =
+                    composite_torch(&leaves[0], &leaves[1], &leaves[2], &opts).expect("torch");
+                let g = [
+                    Tensor::randn([r, c], o),
+                    Tensor::randn([r, n], o),
+                    Tensor::randn([r, n], o),
+                    Tensor::randn([r], o),
+                    Tensor::randn([r], o),
+                ];
+                let loss = (&out.values * &g[0]).sum(Kind::Double)
+                    + (&out.weights * &g[1]).sum(Kind::Double)
+                    + (&out.transmittance * &g[2]).sum(Kind::Double)
+                    + (&out.opacity * &g[3]).sum(Kind::Double)
+                    + (&out.depth * &g[4]).sum(Kind::Double);
+                let want = Tensor::run_backward(&[loss], &leaves, false, false);
+                let fopts = CompositeOptions {
+                    t: with_t.then_some(&t),
+                    background: Some(&bg),
+                };
+                let fw = composite(&sigma, &deltas, &values, &fopts).expect("fused");
+                let got = composite_backward(
+                    &sigma,
+                    &deltas,
+                    &values,
+                    &fopts,
+                    &fw.weights,
+                    &fw.transmittance,
+                    &OutputGrads {
+                        values: Some(&g[0]),
+                        weights: Some(&g[1]),
+                        transmittance: Some(&g[2]),
+                        opacity: Some(&g[3]),
+                        depth: Some(&g[4]),
+                    },
+                    true,
+                )
+                .expect("backward");
+                assert!(max_diff(&got.sigma, &want[0]) < 1e-10);
+                assert!(max_diff(&got.deltas, &want[1]) < 1e-10);
+                assert!(max_diff(got.values.as_ref().expect("values"), &want[2]) < 1e-10);
+                if with_t {
+                    assert!(max_diff(got.t.as_ref().expect("t"), &want[3]) < 1e-10);
+                }
+                assert!(max_diff(got.background.as_ref().expect("bg"), &want[4]) < 1e-10);
+            }
+        }
+    }
+
+    /// A copy of `t` with one entry set to `value`.
+    fn with_entry(t: &Tensor, value: f64) -> Tensor {
+        let out = t.copy();
+        let _ = out.narrow(0, 1, 1).narrow(1, 2, 1).fill_(value);
+        out
+    }
+
+    #[test]
+    fn in_kernel_validation_names_the_argument() {
+        let (sigma, deltas, values, t) = inputs(4, 8, 3, Kind::Float);
+        let cases = [
+            (
+                with_entry(&sigma, f64::NAN),
+                deltas.shallow_clone(),
+                "sigma",
+            ),
+            (with_entry(&sigma, -1.0), deltas.shallow_clone(), "sigma"),
+            (
+                sigma.shallow_clone(),
+                with_entry(&deltas, f64::INFINITY),
+                "deltas",
+            ),
+            (sigma.shallow_clone(), with_entry(&deltas, -0.5), "deltas"),
+        ];
+        for (s, d, arg) in cases {
+            let err = composite(&s, &d, &values, &CompositeOptions::default())
+                .expect_err("bad input must be rejected");
+            assert!(err.to_string().starts_with(&format!("{arg}:")), "{err}");
+        }
+        let bad_t = with_entry(&t, f64::NAN);
+        let err = composite(
+            &sigma,
+            &deltas,
+            &values,
+            &CompositeOptions {
+                t: Some(&bad_t),
+                background: None,
+            },
+        )
+        .expect_err("bad t");
+        assert!(err.to_string().starts_with("t:"), "{err}");
+        let half = sigma.to_kind(Kind::Half);
+        assert!(composite(
+            &half,
+            &deltas.to_kind(Kind::Half),
+            &values.to_kind(Kind::Half),
+            &CompositeOptions::default()
+        )
+        .is_err());
+    }
+}

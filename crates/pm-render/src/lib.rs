@@ -19,5 +19,7 @@ pub mod rvs;
 pub mod sampling;
 pub mod se3;
 
-pub use composite::{composite, CompositeOptions, CompositeShape, Composited};
+pub use composite::{
+    composite, composite_with, Backend, CompositeOptions, CompositeShape, Composited,
+};
 pub use error::{RenderError, Result};
