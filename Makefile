@@ -16,7 +16,9 @@ CARGO_ARGS ?= --workspace
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
 # Expanded lazily, once the venv exists.
-export LIBTORCH = $(firstword $(wildcard $(abspath $(VENV))/lib/python3*/site-packages/torch))
+# ($(shell) rather than $(wildcard): make caches directory listings, and the venv may be
+# created during this very run.)
+export LIBTORCH = $(shell ls -d $(abspath $(VENV))/lib/python3*/site-packages/torch 2>/dev/null | head -n 1)
 export LIBTORCH_CXX11_ABI = 1
 export PYO3_PYTHON = $(abspath $(PY))
 export PATH := $(abspath $(VENV))/bin:$(PATH)
@@ -46,6 +48,7 @@ build: $(EXT_STAMP)
 # maturin builds the extension in place (python/pmrs/_core.*.so); a .pth file puts python/ on
 # the venv's path (an editable install without re-resolving the dependencies each time).
 $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
+	@test -n "$$LIBTORCH" || { echo "error: no torch package found in $(VENV); remove $(DEPS_STAMP) and retry" >&2; exit 1; }
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
 	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
 	@touch $@
