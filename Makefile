@@ -54,7 +54,7 @@ $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
 	@touch $@
 
 # Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"
-rust-test: build
+rust-test: $(DEPS_STAMP)
 	$(CARGO) test --release --locked $(CARGO_ARGS)
 
 py-test: build
@@ -63,7 +63,7 @@ py-test: build
 fmt:
 	$(CARGO) fmt --all
 
-lint: build
+lint: $(DEPS_STAMP)
 	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
 
 clean:
