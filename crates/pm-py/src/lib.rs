@@ -5,6 +5,7 @@
 pub(crate) mod convert;
 pub(crate) mod errors;
 mod py_metrics;
+mod py_render;
 mod py_se3;
 
 use convert::{opt_tensor_arg, tensor_arg, to_py};
@@ -170,6 +171,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(positional_encoding, m)?)?;
     m.add_function(wrap_pyfunction!(_bridge_identity, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
+    py_render::register(m)?;
     py_se3::register(m)?;
     py_metrics::register(m)?;
     Ok(())

@@ -581,7 +581,7 @@ fn backward_ray<T: Real>(
     g_bg: &mut [T],
 ) {
     let n = x.s.len();
-    let c = if n == 0 { 0 } else { x.v.len() / n };
+    let c = x.v.len().checked_div(n).unwrap_or(0);
     // Gradient reaching the opacity: directly, and through the background blend.
     let mut g_op = x.gop;
     if let (Some(gv), Some(bg)) = (x.gv, x.bg) {

@@ -79,7 +79,7 @@ pub fn near_far_aabb(
             got: d,
         });
     }
-    if (0..3).any(|k| !(lo[k] < hi[k])) {
+    if (0..3).any(|k| lo[k].partial_cmp(&hi[k]) != Some(std::cmp::Ordering::Less)) {
         return Err(RenderError::value(
             "hi",
             format!("expected hi > lo per axis, got lo {lo:?}, hi {hi:?}"),
