@@ -27,11 +27,17 @@ from .errors import (
     ShapeError,
     TorchError,
 )
+from . import camera, metrics, rvs, sampling, se3
 from .render import Composited, composite
 
 __all__ = [
     "__version__",
     "errors",
+    "camera",
+    "sampling",
+    "se3",
+    "metrics",
+    "rvs",
     "composite",
     "Composited",
     "positional_encoding",

@@ -310,7 +310,10 @@ fn check_pose_list(arg: &str, poses: &[HostPose], like: Option<(&str, usize)>) -
         _ => {}
     }
     if let Some(i) = poses.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
-        return Err(RenderError::value(arg, format!("pose {i} contains NaN or inf")));
+        return Err(RenderError::value(
+            arg,
+            format!("pose {i} contains NaN or inf"),
+        ));
     }
     Ok(())
 }
@@ -358,7 +361,10 @@ pub fn poses_from_tensor(arg: &str, poses: &Tensor) -> Result<Vec<HostPose>> {
         poses.shallow_clone()
     };
     let flat = host_f64(&top)?;
-    let out: Vec<HostPose> = flat.chunks_exact(12).map(HostPose::from_row_slice).collect();
+    let out: Vec<HostPose> = flat
+        .chunks_exact(12)
+        .map(HostPose::from_row_slice)
+        .collect();
     check_pose_list(arg, &out, None)?;
     Ok(out)
 }
@@ -391,6 +397,18 @@ pub fn positions_from_tensor(arg: &str, t: &Tensor) -> Result<Vec<Vector3<f64>>>
         .iter()
         .map(|p| p.column(3).into_owned())
         .collect())
+}
+
+/// Positions as a `float64` CPU tensor `[N, 3]`.
+pub fn positions_to_tensor(points: &[Vector3<f64>]) -> Result<Tensor> {
+    let flat: Vec<f64> = points.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+    Ok(Tensor::f_from_slice(&flat)?.f_view([len_i64(points.len()), 3])?)
+}
+
+/// Indices as an `int64` CPU tensor `[N]`.
+pub fn indices_to_tensor(indices: &[usize]) -> Result<Tensor> {
+    let v: Vec<i64> = indices.iter().map(|&i| len_i64(i)).collect();
+    Ok(Tensor::f_from_slice(&v)?)
 }
 
 fn vector_from_tensor(arg: &str, t: &Tensor) -> Result<Vec<f64>> {
@@ -611,7 +629,10 @@ fn kmeans_named(arg: &str, points: &[Vector3<f64>], opts: &KMeansOptions) -> Res
         ));
     }
     if opts.k == 0 {
-        return Err(RenderError::value("k", "expected at least 1 cluster, got 0"));
+        return Err(RenderError::value(
+            "k",
+            "expected at least 1 cluster, got 0",
+        ));
     }
     if opts.max_iter == 0 {
         return Err(RenderError::value(
@@ -776,6 +797,7 @@ mod tests {
     use approx::{assert_abs_diff_eq, assert_relative_eq};
     use nalgebra::{Rotation3, Unit, UnitQuaternion};
     use proptest::prelude::*;
+    use rand::Rng;
 
     fn pose(r: &Matrix3<f64>, t: Vector3<f64>) -> HostPose {
         let mut p = HostPose::zeros();
@@ -900,7 +922,10 @@ mod tests {
         // A duplicate of a default threshold is not repeated.
         let s = summarize(&errors, &[Threshold::new(0.05, 5.0).expect("th")]).expect("summary");
         assert_eq!(s.recalls.len(), 3);
-        assert_eq!(Threshold::new(0.025, 0.5).expect("th").key(), "2.5cm_0.5deg");
+        assert_eq!(
+            Threshold::new(0.025, 0.5).expect("th").key(),
+            "2.5cm_0.5deg"
+        );
     }
 
     #[test]
@@ -909,7 +934,10 @@ mod tests {
         let p = pose(&i, Vector3::zeros());
         let mut nan = p;
         nan[(0, 3)] = f64::NAN;
-        let refl = pose(&Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)), Vector3::zeros());
+        let refl = pose(
+            &Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)),
+            Vector3::zeros(),
+        );
         let cases: Vec<(Vec<HostPose>, Vec<HostPose>, &str)> = vec![
             (vec![], vec![], "pred"),
             (vec![p], vec![p, p], "gt"),
@@ -931,7 +959,12 @@ mod tests {
             let err = PoseErrors::new(t, r).expect_err("bad errors");
             assert!(err.to_string().starts_with(&format!("{arg}:")), "{err}");
         }
-        for (t, r) in [(0.0, 1.0), (0.1, -1.0), (f64::NAN, 1.0), (0.1, f64::INFINITY)] {
+        for (t, r) in [
+            (0.0, 1.0),
+            (0.1, -1.0),
+            (f64::NAN, 1.0),
+            (0.1, f64::INFINITY),
+        ] {
             let err = Threshold::new(t, r).expect_err("bad threshold");
             assert!(err.to_string().starts_with("thresholds:"), "{err}");
         }
@@ -943,7 +976,14 @@ mod tests {
         let err = summarize(&errors, &[bad]).expect_err("bad threshold");
         assert!(err.to_string().starts_with("thresholds:"), "{err}");
         let pts = [Vector3::zeros()];
-        let err = kmeans(&pts, &KMeansOptions { k: 0, ..Default::default() }).expect_err("k=0");
+        let err = kmeans(
+            &pts,
+            &KMeansOptions {
+                k: 0,
+                ..Default::default()
+            },
+        )
+        .expect_err("k=0");
         assert!(err.to_string().starts_with("k:"), "{err}");
         let err = kmeans(&[], &KMeansOptions::default()).expect_err("empty");
         assert!(err.to_string().starts_with("points:"), "{err}");
@@ -953,8 +993,8 @@ mod tests {
         };
         let err = outlier_analysis(&pts, &pts, &errors, &opts).expect_err("top_k=0");
         assert!(err.to_string().starts_with("top_k:"), "{err}");
-        let err = outlier_analysis(&[], &pts, &errors, &OutlierOptions::default())
-            .expect_err("no train");
+        let err =
+            outlier_analysis(&[], &pts, &errors, &OutlierOptions::default()).expect_err("no train");
         assert!(err.to_string().starts_with("train_positions:"), "{err}");
         let err = outlier_analysis(&pts, &[pts[0], pts[0]], &errors, &OutlierOptions::default())
             .expect_err("length");
@@ -1018,7 +1058,11 @@ mod tests {
             assert_eq!(km, again);
         }
         // k larger than the number of (distinct) points.
-        let few = [Vector3::zeros(), Vector3::zeros(), Vector3::new(1.0, 0.0, 0.0)];
+        let few = [
+            Vector3::zeros(),
+            Vector3::zeros(),
+            Vector3::new(1.0, 0.0, 0.0),
+        ];
         let km = kmeans(&few, &KMeansOptions::default()).expect("kmeans");
         assert_eq!(km.centres.len(), 3);
         assert!(km.centres.iter().all(|c| c.iter().all(|x| x.is_finite())));
@@ -1097,7 +1141,10 @@ mod tests {
             (Tensor::ones([2, 3, 3], (Kind::Double, Device::Cpu)), "pred"),
             (Tensor::ones([0, 3, 4], (Kind::Double, Device::Cpu)), "pred"),
             (Tensor::ones([2, 12], (Kind::Int64, Device::Cpu)), "pred"),
-            (Tensor::full([1, 12], f64::NAN, (Kind::Double, Device::Cpu)), "pred"),
+            (
+                Tensor::full([1, 12], f64::NAN, (Kind::Double, Device::Cpu)),
+                "pred",
+            ),
         ] {
             let err = pose_errors_tensor(&t, &g34).expect_err("bad tensor");
             assert!(err.to_string().starts_with(&format!("{arg}:")), "{err}");
