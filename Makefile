@@ -13,6 +13,7 @@ EXT_STAMP := $(VENV)/.pmrs-ext
 CARGO ?= cargo
 PYTEST_ARGS ?=
 CARGO_ARGS ?= --workspace
+BENCH_ARGS ?=
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
 # Expanded lazily, once the venv exists.
@@ -25,7 +26,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 
 RUST_SOURCES := Cargo.toml $(wildcard Cargo.lock) $(shell find crates build-support -name '*.rs' -o -name 'Cargo.toml' 2>/dev/null)
 
-.PHONY: demo test env build fmt lint rust-test py-test bench clean
+.PHONY: demo test env build fmt lint rust-test py-test bench bench-render clean
 
 demo: build
 	$(PY) -m pmrs.demo
@@ -59,6 +60,13 @@ rust-test: $(DEPS_STAMP)
 
 py-test: build
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# Benchmarks (timings are measured here, never asserted in tests).
+bench-render: $(DEPS_STAMP)
+	$(CARGO) bench --locked -p pm-render $(BENCH_ARGS)
+
+bench: build
+	$(PY) benchmarks/bench_composite.py $(BENCH_ARGS)
 
 fmt:
 	$(CARGO) fmt --all

@@ -48,6 +48,9 @@ pub trait Real:
     fn exp(self) -> Self;
     /// Neither NaN nor infinite.
     fn is_finite(self) -> bool;
+    /// `x[i] = e^(-x[i])` for `x[i] >= 0` (densities times intervals), in a form the compiler
+    /// vectorises.
+    fn exp_neg_in_place(x: &mut [Self]);
 }
 
 impl Real for f32 {
@@ -60,6 +63,12 @@ impl Real for f32 {
     fn is_finite(self) -> bool {
         f32::is_finite(self)
     }
+    #[inline(always)]
+    fn exp_neg_in_place(x: &mut [Self]) {
+        for v in x.iter_mut() {
+            *v = exp_neg_f32(*v);
+        }
+    }
 }
 
 impl Real for f64 {
@@ -71,6 +80,44 @@ impl Real for f64 {
     #[inline(always)]
     fn is_finite(self) -> bool {
         f64::is_finite(self)
+    }
+    #[inline(always)]
+    fn exp_neg_in_place(x: &mut [Self]) {
+        for v in x.iter_mut() {
+            *v = (-*v).exp();
+        }
+    }
+}
+
+/// `e^(-x)` for `x >= 0` in float32, branch-free so that loops over it vectorise:
+/// `2^k e^r` with `k = round(-x log2 e)` and a degree-7 Taylor polynomial on
+/// `|r| <= ln 2 / 2` (relative error below 2e-7, about 1 ulp); 0 below `e^-87`; NaN stays NaN.
+#[inline(always)]
+fn exp_neg_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let y = -x;
+    let yc = y.max(-87.0);
+    let k = (yc * LOG2E).round();
+    let r = (yc - k * LN2_HI) - k * LN2_LO;
+    let mut p = 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    let scale = f32::from_bits((((k as i32) + 127) as u32) << 23);
+    let out = p * scale;
+    // Underflow to exactly 0 (as libm), and keep NaN.
+    if y < -87.0 {
+        0.0
+    } else if y.is_nan() {
+        f32::NAN
+    } else {
+        out
     }
 }
 
@@ -203,6 +250,7 @@ fn forward_typed<T: Real>(
         let t = t.as_ref().map(|x| as_slice::<T>(x));
         let bg = bg.as_ref().map(|x| as_slice::<T>(x));
         let bg_per_ray = bg.is_some_and(|b| b.len() == r * c);
+        let avx2 = has_avx2();
         as_slice_mut::<T>(&out_v)
             .par_chunks_mut(c)
             .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
@@ -220,18 +268,15 @@ fn forward_typed<T: Real>(
                         b
                     }
                 });
-                forward_ray(
-                    &s[rn.clone()],
-                    &d[rn.clone()],
-                    &v[ray * n * c..(ray + 1) * n * c],
-                    t.map(|t| &t[rn]),
-                    bgr,
-                    ov,
-                    ow,
-                    otr,
-                    oop,
-                    od,
-                )
+                let (sr, dr) = (&s[rn.clone()], &d[rn.clone()]);
+                let vr = &v[ray * n * c..(ray + 1) * n * c];
+                let tr = t.map(|t| &t[rn]);
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY (inside the enclosing unsafe block): has_avx2() checked the CPU.
+                    return forward_ray_avx2(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od);
+                }
+                forward_ray(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
             })
             .min()
     };
@@ -248,9 +293,50 @@ fn forward_typed<T: Real>(
     })
 }
 
+/// `out += w * x`, written so that it vectorises (the channel loop of PoseMap features).
+#[inline(always)]
+fn axpy<T: Real>(out: &mut [T], w: T, x: &[T]) {
+    const L: usize = 16;
+    let mut oc = out.chunks_exact_mut(L);
+    let mut xc = x.chunks_exact(L);
+    for (o, xx) in (&mut oc).zip(&mut xc) {
+        for k in 0..L {
+            o[k] += w * xx[k];
+        }
+    }
+    for (o, &xx) in oc.into_remainder().iter_mut().zip(xc.remainder()) {
+        *o += w * xx;
+    }
+}
+
+/// `<a, b>` with independent lane accumulators (vectorises; summation order is fixed).
+#[inline(always)]
+fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+    const L: usize = 16;
+    let mut acc = [T::ZERO; L];
+    let mut ac = a.chunks_exact(L);
+    let mut bc = b.chunks_exact(L);
+    for (x, y) in (&mut ac).zip(&mut bc) {
+        for k in 0..L {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut total = T::ZERO;
+    for (&x, &y) in ac.remainder().iter().zip(bc.remainder()) {
+        total += x * y;
+    }
+    for v in acc {
+        total += v;
+    }
+    total
+}
+
 /// One ray of the forward pass. Returns the first invalid input found, if any.
+///
+/// Pass 1 (vectorised) computes `exp(-sigma delta)` into the weights buffer and flags bad
+/// input; pass 2 is the transmittance scan; pass 3 accumulates the values.
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 fn forward_ray<T: Real>(
     s: &[T],
     d: &[T],
@@ -264,40 +350,60 @@ fn forward_ray<T: Real>(
     out_depth: &mut T,
 ) -> Option<Bad> {
     let c = out_v.len();
-    out_v.fill(T::ZERO);
+    let n = s.len();
+    let mut ok = true;
+    for i in 0..n {
+        let (si, di) = (s[i], d[i]);
+        let tau = si * di;
+        // Finite, non-negative sigma and deltas (NaN fails every comparison).
+        ok &= (si >= T::ZERO) & (di >= T::ZERO) & si.is_finite() & di.is_finite();
+        out_w[i] = tau;
+    }
+    let mut bad = None;
+    if !ok {
+        bad = s.iter().zip(d).find_map(|(&si, &di)| check_sample(si, di));
+    }
+    T::exp_neg_in_place(out_w);
     let mut trans = T::ONE;
     let mut opacity = T::ZERO;
     let mut depth = T::ZERO;
     let mut dist = T::ZERO;
-    let mut bad = None;
-    for i in 0..s.len() {
-        let (si, di) = (s[i], d[i]);
-        if let Some(b) = check_sample(si, di) {
-            bad = bad.or(Some(b));
-        }
-        let e = (-(si * di)).exp();
+    for i in 0..n {
+        let e = out_w[i];
         let w = trans * (T::ONE - e);
         out_tr[i] = trans;
         out_w[i] = w;
-        if w != T::ZERO {
-            let vi = &v[i * c..(i + 1) * c];
-            for (o, &x) in out_v.iter_mut().zip(vi) {
-                *o += w * x;
-            }
-        }
         opacity += w;
         let ti = match t {
-            Some(t) => {
-                if !t[i].is_finite() {
-                    bad = bad.or(Some(Bad::TNotFinite));
-                }
-                t[i]
-            }
+            Some(t) => t[i],
             None => dist,
         };
         depth += w * ti;
-        dist += di;
+        dist += d[i];
         trans = trans * e;
+    }
+    if let Some(t) = t {
+        if bad.is_none() && !t.iter().all(|x| x.is_finite()) {
+            bad = Some(Bad::TNotFinite);
+        }
+    }
+    out_v.fill(T::ZERO);
+    if c == 3 {
+        let (mut a, mut b, mut cc) = (T::ZERO, T::ZERO, T::ZERO);
+        for (i, &w) in out_w.iter().enumerate() {
+            a += w * v[3 * i];
+            b += w * v[3 * i + 1];
+            cc += w * v[3 * i + 2];
+        }
+        out_v[0] = a;
+        out_v[1] = b;
+        out_v[2] = cc;
+    } else {
+        for (i, &w) in out_w.iter().enumerate() {
+            if w != T::ZERO {
+                axpy(out_v, w, &v[i * c..(i + 1) * c]);
+            }
+        }
     }
     if let Some(bg) = bg {
         let left = T::ONE - opacity;
@@ -311,6 +417,40 @@ fn forward_ray<T: Real>(
     *out_op = opacity;
     *out_depth = depth;
     bad
+}
+
+/// [`forward_ray`] compiled for AVX2 + FMA.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn forward_ray_avx2<T: Real>(
+    s: &[T],
+    d: &[T],
+    v: &[T],
+    t: Option<&[T]>,
+    bg: Option<&[T]>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut T,
+    out_depth: &mut T,
+) -> Option<Bad> {
+    forward_ray(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+}
+
+/// Whether the AVX2 + FMA versions of the kernels can run here.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// Upstream gradients of the five outputs of a compositing call; `None` means zero.
@@ -463,6 +603,7 @@ fn backward_typed<T: Real>(
         let t_s = t.as_ref().map(|x| as_slice::<T>(x));
         let bg_s = bg.as_ref().map(|x| as_slice::<T>(x));
         let bg_per_ray = bg_s.is_some_and(|b| b.len() == r * c);
+        let avx2 = has_avx2();
         let gv_s = gv.as_ref().map(|x| as_slice::<T>(x));
         let gw_s = gw.as_ref().map(|x| as_slice::<T>(x));
         let gtr_s = gtr.as_ref().map(|x| as_slice::<T>(x));
@@ -519,6 +660,12 @@ fn backward_typed<T: Real>(
                     gop: gop_s.map_or(T::ZERO, |x| x[ray]),
                     gd: gd_s.map_or(T::ZERO, |x| x[ray]),
                 };
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY (inside the enclosing unsafe block): has_avx2() checked the CPU.
+                    backward_ray_avx2(&ray_in, gs, gdl, gvals, gt, gbg);
+                    return;
+                }
                 backward_ray(&ray_in, gs, gdl, gvals, gt, gbg);
             });
     }
@@ -562,16 +709,7 @@ struct RayBackward<'a, T> {
     gd: T,
 }
 
-#[inline]
-fn dot<T: Real>(a: &[T], b: &[T]) -> T {
-    let mut acc = T::ZERO;
-    for (&x, &y) in a.iter().zip(b) {
-        acc += x * y;
-    }
-    acc
-}
-
-#[inline]
+#[inline(always)]
 fn backward_ray<T: Real>(
     x: &RayBackward<'_, T>,
     g_sigma: &mut [T],
@@ -626,8 +764,12 @@ fn backward_ray<T: Real>(
                 }
             }
         }
-        let tau = x.s[k] * x.d[k];
-        let t_after = tk * (-tau).exp();
+        // Transmittance after sample k: the forward pass's T_{k+1} = T_k exp(-tau_k).
+        let t_after = if k + 1 < n {
+            x.tr[k + 1]
+        } else {
+            tk * (-(x.s[k] * x.d[k])).exp()
+        };
         let dtau = g * t_after - suffix;
         g_sigma[k] = dtau * x.d[k];
         g_deltas[k] = dtau * x.s[k]
@@ -643,6 +785,23 @@ fn backward_ray<T: Real>(
         suffix += g * wk + gtr_k * tk;
         suffix_w += wk;
     }
+}
+
+/// [`backward_ray`] compiled for AVX2 + FMA.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn backward_ray_avx2<T: Real>(
+    x: &RayBackward<'_, T>,
+    g_sigma: &mut [T],
+    g_deltas: &mut [T],
+    g_values: &mut [T],
+    g_t: &mut [T],
+    g_bg: &mut [T],
+) {
+    backward_ray(x, g_sigma, g_deltas, g_values, g_t, g_bg)
 }
 
 #[cfg(test)]
@@ -661,6 +820,25 @@ mod tests {
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = 0.0f32;
+        while x < 90.0 {
+            let got = f64::from(exp_neg_f32(x));
+            let want = (-f64::from(x)).exp();
+            if want > 1e-37 {
+                worst = worst.max(((got - want) / want).abs());
+            }
+            x += 0.001_7;
+        }
+        assert!(worst < 3e-7, "relative error {worst}");
+        assert_eq!(exp_neg_f32(1e10), 0.0);
+        assert_eq!(exp_neg_f32(f32::INFINITY), 0.0);
+        assert!(exp_neg_f32(f32::NAN).is_nan());
+        assert_eq!(exp_neg_f32(0.0), 1.0);
     }
 
     #[test]
