@@ -1,19 +1,119 @@
-"""Type stubs of the native module ``pmrs._core`` (crate ``pm-py``)."""
+"""Type stubs of the native module ``pmrs._core`` (crate ``pm-py``).
+
+These are the raw bindings; the documented public API is in ``pmrs``, ``pmrs.camera``,
+``pmrs.sampling``, ``pmrs.se3``, ``pmrs.metrics`` and ``pmrs.rvs``.
+"""
+
+from typing import Any, Sequence
 
 import torch
 
 __version__: str
+NERFW_LAST_DELTA: float
+FUSED_MAX_AUTO_CHANNELS: int
 
+Tensor = torch.Tensor
+Tensors5 = tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
+
+# --- compositing (pm_render::composite, pm_render::fused) -----------------------------------
 def composite(
-    sigma: torch.Tensor,
-    deltas: torch.Tensor,
-    values: torch.Tensor,
+    sigma: Tensor,
+    deltas: Tensor,
+    values: Tensor,
     *,
-    t: torch.Tensor | None = None,
-    background: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    t: Tensor | None = None,
+    background: Tensor | None = None,
+    backend: str = "torch",
+) -> Tensors5:
     """(values [R,C], weights [R,N], transmittance [R,N], opacity [R], depth [R])."""
 
-def positional_encoding(x: torch.Tensor, n_freqs: int, include_input: bool = True) -> torch.Tensor: ...
-def _bridge_identity(x: torch.Tensor) -> torch.Tensor: ...
+def composite_fused_backward(
+    sigma: Tensor,
+    deltas: Tensor,
+    values: Tensor,
+    weights: Tensor,
+    transmittance: Tensor,
+    *,
+    t: Tensor | None = None,
+    background: Tensor | None = None,
+    grad_values: Tensor | None = None,
+    grad_weights: Tensor | None = None,
+    grad_transmittance: Tensor | None = None,
+    grad_opacity: Tensor | None = None,
+    grad_depth: Tensor | None = None,
+    need_values: bool = True,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None, Tensor | None]:
+    """Gradients w.r.t. (sigma, deltas, values, t, background)."""
+
+def positional_encoding(x: Tensor, n_freqs: int, include_input: bool = True) -> Tensor: ...
+
+# --- cameras and rays (pm_render::camera) ---------------------------------------------------
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> None: ...
+    @staticmethod
+    def from_fov_x(width: int, height: int, fov_x_rad: float) -> "Intrinsics": ...
+    def scaled(self, factor: float) -> "Intrinsics": ...
+    def matrix(self) -> list[list[float]]: ...
+
+def rays_image(c2w: Tensor, intrinsics: Intrinsics) -> tuple[Tensor, Tensor, Tensor]: ...
+def rays_posemap(c2w: Tensor, intrinsics: Intrinsics, stride: int = 16) -> tuple[Tensor, Tensor, Tensor]: ...
+def rays_random(
+    c2w: Tensor, intrinsics: Intrinsics, n: int, seed: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor]: ...
+def opengl_to_opencv(c2w: Tensor) -> Tensor: ...
+
+# --- sampling (pm_render::sampling) ---------------------------------------------------------
+def sample_stratified(
+    near: Tensor, far: Tensor, n: int, *, lindisp: bool = False, seed: int | None = None
+) -> Tensor: ...
+def sample_deltas(t: Tensor, last: float = ...) -> Tensor: ...
+def sample_points(origins: Tensor, directions: Tensor, t: Tensor) -> Tensor: ...
+def sample_pdf(bins: Tensor, weights: Tensor, n: int, *, seed: int | None = None) -> Tensor: ...
+def sample_importance(
+    t_coarse: Tensor, weights: Tensor, n_fine: int, *, seed: int | None = None
+) -> Tensor: ...
+def near_far_aabb(
+    origins: Tensor, directions: Tensor, lo: Sequence[float], hi: Sequence[float], *, min_near: float = 0.0
+) -> tuple[Tensor, Tensor]: ...
+
+# --- SE(3) (pm_render::se3) -----------------------------------------------------------------
+def se3_quat_to_matrix(quat: Tensor) -> Tensor: ...
+def se3_matrix_to_quat(rot: Tensor) -> Tensor: ...
+def se3_axis_angle_to_matrix(axis_angle: Tensor) -> Tensor: ...
+def se3_matrix_to_axis_angle(rot: Tensor) -> Tensor: ...
+def se3_inverse(pose: Tensor) -> Tensor: ...
+def se3_compose(a: Tensor, b: Tensor) -> Tensor: ...
+def se3_project_to_so3(m: Tensor) -> Tensor: ...
+def se3_pose12_to_matrix(pose12: Tensor) -> Tensor: ...
+def se3_exp(twist: Tensor) -> Tensor: ...
+def se3_log(pose: Tensor) -> Tensor: ...
+def se3_interpolate(a: Tensor, b: Tensor, s: Tensor) -> Tensor: ...
+
+# --- metrics and RVS (pm_render::metrics, pm_render::rvs) -----------------------------------
+def metrics_pose_errors(pred: Tensor, gt: Tensor) -> tuple[Tensor, Tensor]: ...
+def metrics_summarize(
+    t_err_m: Tensor, r_err_deg: Tensor, thresholds: Sequence[tuple[float, float]] | None = None
+) -> dict[str, Any]: ...
+def metrics_kmeans(points: Tensor, k: int, seed: int, max_iter: int) -> dict[str, Any]: ...
+def metrics_outlier_analysis(
+    train_c2w: Tensor, test_c2w: Tensor, t_err_m: Tensor, r_err_deg: Tensor,
+    k: int, top_k: int, seed: int, max_iter: int,
+) -> dict[str, Any]: ...
+def rvs_perturb_poses(
+    c2w: Tensor,
+    trans_m: float | Sequence[float],
+    rot_deg: float | Sequence[float],
+    seed: int,
+    clamp_positions: Tensor | None = None,
+    margin_m: float | None = None,
+) -> Tensor: ...
+
+# --- bridge tests -----------------------------------------------------------------------------
+def _bridge_identity(x: Tensor) -> Tensor: ...
 def _panic_for_test() -> None: ...

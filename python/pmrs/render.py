@@ -9,7 +9,7 @@ from torch.autograd.function import once_differentiable
 
 from . import _core
 
-__all__ = ["Composited", "composite", "Backend"]
+__all__ = ["Composited", "composite", "Backend", "FUSED_MAX_AUTO_CHANNELS"]
 
 Backend = Literal["auto", "torch", "fused"]
 
@@ -56,8 +56,10 @@ def composite(
         backend: ``"torch"``: libtorch ops, any device, autograd through libtorch.
             ``"fused"``: the fused Rust CPU kernel (rayon across rays) for float32/float64, with
             a hand-written backward wired in as a ``torch.autograd.Function`` (first-order
-            gradients only). ``"auto"`` (default): ``"fused"`` for CPU float32 inputs,
-            ``"torch"`` otherwise. Both agree to float rounding.
+            gradients only). ``"auto"`` (default): ``"fused"`` for CPU float32 inputs with at
+            most :data:`FUSED_MAX_AUTO_CHANNELS` channels (colour: faster there, see
+            BENCHMARKS.md), ``"torch"`` otherwise (libtorch's batched matrix product is faster
+            for wide PoseMap features). Both agree to float rounding.
 
     All tensors share one floating dtype and one device. Differentiable with respect to every
     tensor input. The GIL is released while it runs.
@@ -73,18 +75,25 @@ def composite(
                 bg = bg.expand(values.shape[2]).contiguous()
             background = bg
     if backend == "auto":
-        backend = "fused" if _fused_eligible(sigma) else "torch"
+        backend = "fused" if _fused_eligible(sigma, values) else "torch"
     if backend == "fused":
         return Composited(*_FusedComposite.apply(sigma, deltas, values, t, background))
     return Composited(*_core.composite(sigma, deltas, values, t=t, background=background,
                                        backend=backend))
 
 
-def _fused_eligible(sigma: object) -> bool:
+FUSED_MAX_AUTO_CHANNELS: int = _core.FUSED_MAX_AUTO_CHANNELS
+"""Widest ``values`` for which ``backend="auto"`` picks the fused kernel (measured crossover)."""
+
+
+def _fused_eligible(sigma: object, values: object) -> bool:
     return (
         isinstance(sigma, torch.Tensor)
+        and isinstance(values, torch.Tensor)
         and sigma.device.type == "cpu"
         and sigma.dtype == torch.float32
+        and values.dim() == 3
+        and values.shape[2] <= FUSED_MAX_AUTO_CHANNELS
     )
 
 

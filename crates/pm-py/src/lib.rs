@@ -166,6 +166,10 @@ fn _panic_for_test(py: Python<'_>) -> PyResult<()> {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add(
+        "FUSED_MAX_AUTO_CHANNELS",
+        pm_render::composite::FUSED_MAX_AUTO_CHANNELS,
+    )?;
     m.add_function(wrap_pyfunction!(composite, m)?)?;
     m.add_function(wrap_pyfunction!(composite_fused_backward, m)?)?;
     m.add_function(wrap_pyfunction!(positional_encoding, m)?)?;

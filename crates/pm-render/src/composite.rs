@@ -159,9 +159,11 @@ pub fn exclusive_cumsum(x: &Tensor) -> Result<Tensor> {
 /// Which implementation computes a compositing call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// [`Backend::Fused`] for CPU float32 inputs that need no gradient, else [`Backend::Torch`].
-    /// (The Python binding also picks the fused kernel for CPU float32 inputs that need
-    /// gradients: it wires the hand-written backward in as a `torch.autograd.Function`.)
+    /// [`Backend::Fused`] for CPU float32 inputs of at most [`FUSED_MAX_AUTO_CHANNELS`]
+    /// channels that need no gradient, else [`Backend::Torch`]. (The Python binding also picks
+    /// the fused kernel for such inputs when they need gradients: it wires the hand-written
+    /// backward in as a `torch.autograd.Function`.) Wider features go to libtorch, whose
+    /// batched matrix product is faster there (BENCHMARKS.md).
     #[default]
     Auto,
     /// tch ops: any device and dtype, differentiable through libtorch's autograd.
@@ -186,6 +188,11 @@ impl std::str::FromStr for Backend {
     }
 }
 
+/// Widest `values` (channels) for which [`Backend::Auto`] picks the fused kernel: it is faster
+/// than libtorch for colour (C = 3) and slower for 256-d PoseMap features on the machines
+/// measured in BENCHMARKS.md.
+pub const FUSED_MAX_AUTO_CHANNELS: i64 = 64;
+
 /// Resolve [`Backend::Auto`] for these inputs.
 pub fn resolve_backend(
     backend: Backend,
@@ -208,7 +215,11 @@ pub fn resolve_backend(
             .into_iter()
             .flatten()
             .any(Tensor::requires_grad);
-            if cpu_f32 && !grad {
+            let narrow = values
+                .size()
+                .get(2)
+                .is_some_and(|&c| c <= FUSED_MAX_AUTO_CHANNELS);
+            if cpu_f32 && narrow && !grad {
                 Backend::Fused
             } else {
                 Backend::Torch
