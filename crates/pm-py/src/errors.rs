@@ -40,6 +40,8 @@ fn render_class(e: &RenderError) -> &'static str {
         RenderError::Device { .. } => "DeviceError",
         RenderError::Value { .. } => "InvalidValueError",
         RenderError::Torch(_) => "TorchError",
+        RenderError::NotFound { .. } => "PmFileNotFoundError",
+        RenderError::Dataset { .. } | RenderError::Io { .. } => "DatasetError",
     }
 }
 
@@ -59,11 +61,27 @@ impl BindError {
         }
     }
 
+    /// The missing file, for errors that are a `FileNotFoundError`.
+    fn missing_path(&self) -> Option<String> {
+        match self {
+            Self::Render(RenderError::NotFound { path })
+            | Self::Apr(AprError::Render(RenderError::NotFound { path })) => {
+                Some(path.display().to_string())
+            }
+            _ => None,
+        }
+    }
+
     /// Build the Python exception (needs the GIL).
     pub fn into_py_err(self, py: Python<'_>) -> PyErr {
         let (class, msg) = self.parts();
+        let missing = self.missing_path();
         match exception_class(py, class) {
-            Ok(cls) => PyErr::from_type(cls, msg),
+            // FileNotFoundError(errno, strerror, filename): `.filename` is set for callers.
+            Ok(cls) => match missing {
+                Some(path) => PyErr::from_type(cls, (2, msg, path)),
+                None => PyErr::from_type(cls, msg),
+            },
             Err(_) => PyRuntimeError::new_err(format!("{class}: {msg}")),
         }
     }

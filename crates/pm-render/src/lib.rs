@@ -12,6 +12,7 @@
 pub mod camera;
 pub mod check;
 pub mod composite;
+pub mod data;
 pub mod error;
 pub mod fused;
 pub mod metrics;
