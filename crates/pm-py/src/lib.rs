@@ -7,6 +7,7 @@ pub(crate) mod errors;
 mod py_metrics;
 mod py_render;
 mod py_se3;
+mod py_synthetic;
 
 use convert::{opt_tensor_arg, tensor_arg, to_py};
 use errors::{run_released, BindError};
@@ -178,5 +179,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     py_render::register(m)?;
     py_se3::register(m)?;
     py_metrics::register(m)?;
+    py_synthetic::register(m)?;
     Ok(())
 }

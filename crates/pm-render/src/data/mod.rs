@@ -12,7 +12,14 @@
 //! files are [`RenderError::NotFound`], malformed content [`RenderError::Dataset`]; a dataset is
 //! never returned partially.
 
+pub mod cambridge;
+pub mod colmap;
+pub mod image;
+pub mod seven_scenes;
+pub mod synthetic;
 pub mod text;
+pub mod transforms;
+pub mod world;
 
 use crate::camera::Intrinsics;
 use crate::error::{RenderError, Result};
