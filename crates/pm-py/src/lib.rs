@@ -4,6 +4,7 @@
 
 pub(crate) mod convert;
 pub(crate) mod errors;
+mod py_data;
 mod py_metrics;
 mod py_render;
 mod py_se3;
@@ -177,6 +178,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_bridge_identity, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     py_render::register(m)?;
+    py_data::register(m)?;
     py_se3::register(m)?;
     py_metrics::register(m)?;
     py_synthetic::register(m)?;

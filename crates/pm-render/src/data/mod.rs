@@ -116,3 +116,90 @@ pub fn non_empty_split(path: &Path, split: &str, frames: &[Frame]) -> Result<()>
     }
     Ok(())
 }
+
+/// An image whose pose is withheld: the unlabelled split for PMNet_ud's self-supervised
+/// fine-tuning. It has no pose field at all, so code that receives it cannot read one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnposedFrame {
+    /// Identifier within the dataset.
+    pub name: String,
+    /// The image file.
+    pub image_path: PathBuf,
+    /// Intrinsics of the image file.
+    pub intrinsics: Intrinsics,
+    /// Lens distortion, where known.
+    pub distortion: Option<Distortion>,
+}
+
+/// Split `frames` (a validation or test split) into an unlabelled part of about
+/// `fraction` of the frames (the paper: 10% indoors, 50% outdoors), drawn with a seeded
+/// shuffle and returned in dataset order **without poses**, and the remaining labelled frames,
+/// also in dataset order. At least one frame stays labelled.
+pub fn split_unlabelled(
+    frames: &[Frame],
+    fraction: f64,
+    seed: u64,
+) -> Result<(Vec<UnposedFrame>, Vec<Frame>)> {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    if !(0.0..1.0).contains(&fraction) {
+        return Err(RenderError::value(
+            "fraction",
+            format!("expected a fraction in [0, 1), got {fraction}"),
+        ));
+    }
+    let n = ((frames.len() as f64) * fraction).round() as usize;
+    let n = n.min(frames.len().saturating_sub(1));
+    let mut order: Vec<usize> = (0..frames.len()).collect();
+    order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    let mut chosen = vec![false; frames.len()];
+    for &i in &order[..n] {
+        chosen[i] = true;
+    }
+    let mut unlabelled = Vec::with_capacity(n);
+    let mut labelled = Vec::with_capacity(frames.len() - n);
+    for (f, &c) in frames.iter().zip(&chosen) {
+        if c {
+            unlabelled.push(UnposedFrame {
+                name: f.name.clone(),
+                image_path: f.image_path.clone(),
+                intrinsics: f.intrinsics,
+                distortion: f.distortion,
+            });
+        } else {
+            labelled.push(f.clone());
+        }
+    }
+    Ok((unlabelled, labelled))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unlabelled_split_is_seeded_disjoint_and_poseless() {
+        let frames: Vec<Frame> = (0..20)
+            .map(|i| Frame {
+                name: format!("f{i:02}"),
+                image_path: PathBuf::from(format!("f{i:02}.png")),
+                c2w: Matrix4::identity(),
+                intrinsics: Intrinsics::new(1.0, 1.0, 0.5, 0.5, 1, 1).expect("k"),
+                distortion: None,
+                sequence: None,
+            })
+            .collect();
+        let (u, l) = split_unlabelled(&frames, 0.5, 3).expect("split");
+        assert_eq!((u.len(), l.len()), (10, 10));
+        let (u2, _) = split_unlabelled(&frames, 0.5, 3).expect("split");
+        assert_eq!(u, u2);
+        let (u3, _) = split_unlabelled(&frames, 0.5, 4).expect("split");
+        assert_ne!(u, u3);
+        for x in &u {
+            assert!(l.iter().all(|f| f.name != x.name));
+        }
+        assert!(u.windows(2).all(|w| w[0].name < w[1].name));
+        assert_eq!(split_unlabelled(&frames, 0.1, 0).expect("s").0.len(), 2);
+        assert!(split_unlabelled(&frames, 1.0, 0).is_err());
+    }
+}

@@ -1,0 +1,93 @@
+"""Datasets and scenes (``pm-render``'s ``data`` module).
+
+One internal convention: camera-to-world poses with **OpenGL camera axes** (x right, y up,
+looking along -z), in the dataset's own units (metres for 7-Scenes and Cambridge). Loaders
+convert datasets stored with OpenCV axes. Images are decoded in Rust, on demand (optionally
+cached), RGBA composited on white, downsampled with an area filter and undistorted where the
+dataset gives OpenCV distortion.
+
+The automatic **world set-up** (``world=True``) re-centres on the average training pose and
+scales the scene into the NeRF's sampling bounds (``c2w`` items are then in the NeRF world;
+``c2w_dataset`` keeps dataset units, and metrics are always computed in dataset units). It is
+stored next to the dataset as ``pmrs_world.json`` when the folder is writable; ``world_file``
+overrides it.
+
+Example::
+
+    scene = pmrs.data.load_scene("transforms", "../shared/data/lego", downsample=8)
+    item = scene.train[0]            # {'image': [100, 100, 3], 'c2w': [4, 4], ...}
+    unlabelled, test = pmrs.data.split_unlabelled(scene.test, fraction=0.5, seed=0)
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from . import _core
+from ._core import PosedImages, UnlabelledImages
+
+__all__ = ["Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A loaded scene: posed training and test images and the world set-up."""
+
+    kind: str
+    root: str
+    train: PosedImages
+    test: PosedImages
+    world: dict[str, Any] | None
+    """``average_c2w``, ``scale``, ``near``, ``far`` (NeRF units), or None without a set-up."""
+    world_file: str | None
+    """The set-up file that was read or written, if any."""
+
+
+def load_scene(
+    kind: str,
+    root: str | os.PathLike[str],
+    *,
+    downsample: int = 1,
+    white_background: bool = True,
+    world: bool = True,
+    world_file: str | os.PathLike[str] | None = None,
+    world_dir: str | os.PathLike[str] | None = None,
+    eval_split: str = "test_or_val",
+    cache: int = 0,
+) -> Scene:
+    """Load a scene folder.
+
+    Args:
+        kind: ``"transforms"`` (NeRF-synthetic / instant-ngp ``transforms_*.json``).
+        root: the scene folder.
+        downsample: integer image downsampling factor (area filter); intrinsics follow.
+        white_background: composite RGBA images on white (else black).
+        world: attach the automatic world set-up (see the module docs).
+        world_file: an explicit world set-up JSON file, overriding the automatic one.
+        world_dir: where the automatic set-up is stored and looked up (default: ``root``; use
+            another folder for read-only datasets).
+        eval_split: for ``transforms``: ``"test_or_val"``, ``"val"`` or ``"test"``.
+        cache: keep up to this many decoded images in memory per split (0: decode every time).
+
+    Raises:
+        pmrs.PmFileNotFoundError: a file is missing (the message names it).
+        pmrs.DatasetError: a file is malformed (the message names the file and line).
+    """
+    train, test, wfile = _core.data_load_scene(
+        kind, os.fspath(root), downsample=downsample, white_background=white_background,
+        world=world, world_file=None if world_file is None else os.fspath(world_file),
+        world_dir=None if world_dir is None else os.fspath(world_dir),
+        eval_split=eval_split, cache=cache,
+    )
+    return Scene(kind, os.fspath(root), train, test, train.world, wfile)
+
+
+def split_unlabelled(
+    test: PosedImages, fraction: float, seed: int = 0
+) -> tuple[UnlabelledImages, PosedImages]:
+    """Split a validation/test set into an unlabelled part (about ``fraction`` of it; the paper
+    uses 0.1 indoors and 0.5 outdoors) whose poses are dropped in Rust, and the remaining
+    labelled part. Both keep dataset order; the draw is seeded."""
+    return _core.data_split_unlabelled(test, fraction, seed)

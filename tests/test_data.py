@@ -1,0 +1,155 @@
+"""Dataset loading: transforms.json fixtures written here, real lego/fox when present."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import zlib
+from pathlib import Path
+
+import pytest
+import torch
+
+import pmrs
+from pmrs import data
+
+
+def write_png(path: Path, w: int, h: int, rgba=(10, 20, 30, 255)) -> None:
+    """A minimal RGBA PNG writer (independent of the Rust decoder under test)."""
+    raw = b"".join(b"\x00" + bytes(rgba) * w for _ in range(h))
+
+    def chunk(kind, payload):
+        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def pose(angle: float, radius: float = 4.0) -> list[list[float]]:
+    """c2w on a ring, OpenGL axes, looking at the origin."""
+    c = torch.tensor([radius * math.cos(angle), 0.5, radius * math.sin(angle)], dtype=torch.float64)
+    z = c / c.norm()
+    x = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), z)
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    m = torch.eye(4, dtype=torch.float64)
+    m[:3, :3] = torch.stack([x, y, z], 1)
+    m[:3, 3] = c
+    return m.tolist()
+
+
+@pytest.fixture
+def ngp_scene(tmp_path: Path) -> Path:
+    root = tmp_path / "scene"
+    (root / "images").mkdir(parents=True)
+    frames = []
+    for i in range(6):
+        write_png(root / "images" / f"{i:03d}.png", 16, 12, (i * 40, 100, 200, 255))
+        frames.append({"file_path": f"images/{i:03d}.png", "transform_matrix": pose(i)})
+    meta = {"fl_x": 14.0, "fl_y": 14.5, "cx": 8.2, "cy": 5.9, "w": 16, "h": 12, "k1": -0.05, "k2": 0.0,
+            "p1": 0.0, "p2": 0.0}
+    (root / "transforms_train.json").write_text(json.dumps({**meta, "frames": frames[:4]}))
+    (root / "transforms_val.json").write_text(json.dumps({**meta, "frames": frames[4:]}))
+    return root
+
+
+def test_transforms_scene(ngp_scene: Path, tmp_path: Path):
+    scene = data.load_scene("transforms", ngp_scene, downsample=2, world_dir=tmp_path)
+    assert (len(scene.train), len(scene.test)) == (4, 2)
+    item = scene.train[1]
+    assert item["image"].shape == (6, 8, 3) and item["image"].dtype == torch.float32
+    assert abs(item["image"][..., 0].mean().item() - 40 / 255) < 0.02
+    k = item["intrinsics"]
+    assert (k.width, k.height, k.fx) == (8, 6, 7.0)
+    torch.testing.assert_close(item["c2w_dataset"], torch.tensor(pose(1), dtype=torch.float64))
+    # World set-up: stored in world_dir, c2w in the NeRF world, rotation preserved up to A.
+    assert scene.world_file == str(tmp_path / "pmrs_world.json")
+    assert Path(scene.world_file).is_file()
+    w = scene.world
+    assert w["scale"] > 0 and 0 < w["near"] < w["far"]
+    a = torch.tensor(w["average_c2w"], dtype=torch.float64)
+    back = item["c2w"].double().clone()
+    back[:3, 3] /= w["scale"]
+    torch.testing.assert_close(a @ back, item["c2w_dataset"], atol=1e-5, rtol=0)
+    assert scene.train.poses(world=False).shape == (4, 4, 4)
+    batch = scene.train.images([0, 2, -1])
+    assert batch.shape == (3, 6, 8, 3)
+    torch.testing.assert_close(batch[1], scene.train[2]["image"])
+    # An explicit world file overrides the automatic one.
+    override = tmp_path / "mine.json"
+    override.write_text(json.dumps({**json.loads(Path(scene.world_file).read_text()), "scale": 0.5}))
+    again = data.load_scene("transforms", ngp_scene, world_file=override)
+    assert again.world["scale"] == 0.5
+    assert data.load_scene("transforms", ngp_scene, world=False).world is None
+
+
+def test_unlabelled_split_has_no_poses(ngp_scene: Path):
+    scene = data.load_scene("transforms", ngp_scene, world=False)
+    unlabelled, labelled = data.split_unlabelled(scene.test, 0.5, seed=1)
+    assert (len(unlabelled), len(labelled)) == (1, 1)
+    item = unlabelled[0]
+    assert set(item) == {"image", "intrinsics", "name"}
+    assert not any("pose" in a or "c2w" in a for a in dir(unlabelled))
+    assert set(unlabelled.names).isdisjoint(labelled.names)
+    with pytest.raises(pmrs.InvalidValueError, match="^fraction: "):
+        data.split_unlabelled(scene.test, 1.5)
+
+
+def test_bad_datasets(tmp_path: Path, ngp_scene: Path):
+    with pytest.raises(FileNotFoundError) as info:
+        data.load_scene("transforms", tmp_path / "nowhere")
+    assert isinstance(info.value, pmrs.PmError)
+    assert "transforms_train.json" in info.value.filename
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "transforms_train.json").write_text('{"frames": [\n  {"file_path": ')
+    with pytest.raises(pmrs.DatasetError, match=r"transforms_train.json:2"):
+        data.load_scene("transforms", bad)
+    with pytest.raises(pmrs.InvalidValueError, match="^kind: "):
+        data.load_scene("tum", ngp_scene)
+    scene = data.load_scene("transforms", ngp_scene, world=False)
+    with pytest.raises(IndexError):
+        scene.train[10]
+    (ngp_scene / "images" / "001.png").write_bytes(b"garbage")
+    with pytest.raises(pmrs.DatasetError, match="001.png"):
+        scene.train[1]
+
+
+def looks_at(c2w: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Cosine between each camera's viewing direction (-z, OpenGL) and the direction to target."""
+    forward = -c2w[:, :3, 2]
+    to_target = target - c2w[:, :3, 3]
+    return (forward * to_target).sum(-1) / to_target.norm(dim=-1)
+
+
+def test_lego(shared_data: Path):
+    scene = data.load_scene("transforms", shared_data / "lego", downsample=8, world=False)
+    assert (len(scene.train), len(scene.test)) == (100, 100)
+    k = scene.train.intrinsics(0)
+    assert (k.width, k.height) == (100, 100) and abs(k.fx * 8 - 1111.111) < 0.01
+    c2w = scene.train.poses(world=False)
+    det = torch.linalg.det(c2w[:, :3, :3])
+    torch.testing.assert_close(det, torch.ones_like(det), atol=1e-5, rtol=0)
+    radius = c2w[:, :3, 3].norm(dim=-1)
+    assert (radius - 4.03).abs().max() < 0.05
+    assert looks_at(c2w, torch.zeros(3, dtype=torch.float64)).min() > 0.99
+    img = scene.train[0]["image"]
+    assert img.shape == (100, 100, 3) and img.max() <= 1.0
+    assert img[0, 0].tolist() == [1.0, 1.0, 1.0]  # transparent corner on white
+
+
+def test_fox(shared_data: Path):
+    scene = data.load_scene("transforms", shared_data / "fox", downsample=8, world=False)
+    assert (len(scene.train), len(scene.test)) == (51, 8)
+    item = scene.test[0]
+    assert item["image"].shape == (240, 135, 3)  # portrait 1080x1920 / 8
+    k = item["intrinsics"]
+    assert k.height > k.width
+    c2w = scene.train.poses(world=False)
+    det = torch.linalg.det(c2w[:, :3, :3])
+    torch.testing.assert_close(det, torch.ones_like(det), atol=1e-4, rtol=0)
+    # The cameras look at a common point: their mean viewing target.
+    centre = c2w[:, :3, 3].mean(0)
+    target = centre - c2w[:, :3, 2].mean(0) * c2w[:, :3, 3].sub(centre).norm(dim=-1).mean() * 2
+    assert looks_at(c2w, target).median() > 0.8
