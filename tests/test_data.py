@@ -153,3 +153,48 @@ def test_fox(shared_data: Path):
     centre = c2w[:, :3, 3].mean(0)
     target = centre - c2w[:, :3, 2].mean(0) * c2w[:, :3, 3].sub(centre).norm(dim=-1).mean() * 2
     assert looks_at(c2w, target).median() > 0.8
+
+
+def write_7scenes(root: Path, seqs: dict[int, int], split: dict[str, list[int]], size=(8, 6)) -> dict:
+    """A 7-Scenes layout: {sequence: n_frames}; poses (OpenCV axes) returned by name."""
+    poses = {}
+    for s, n in seqs.items():
+        d = root / f"seq-{s:02d}"
+        d.mkdir(parents=True)
+        for i in range(n):
+            m = torch.tensor(pose(0.3 * i + s), dtype=torch.float64)
+            m_cv = m.clone()
+            m_cv[:3, 1:3] *= -1  # OpenGL -> OpenCV: flip camera y and z
+            (d / f"frame-{i:06d}.pose.txt").write_text(
+                "\n".join(" ".join(f"{v:.17g}" for v in row) for row in m_cv.tolist()) + "\n")
+            write_png(d / f"frame-{i:06d}.color.png", *size)
+            poses[f"seq-{s:02d}/frame-{i:06d}"] = m
+    for name, ids in split.items():
+        (root / name).write_text("".join(f"sequence{i}\n" for i in ids))
+    return poses
+
+
+def test_seven_scenes_layout(tmp_path: Path):
+    root = tmp_path / "chess"
+    poses = write_7scenes(root, {1: 5, 2: 3, 3: 4}, {"TrainSplit.txt": [1, 2], "TestSplit.txt": [3]},
+                          size=(640, 480))
+    scene = data.load_scene("7scenes", root, train_every=2, world=False, downsample=16)
+    assert scene.train.names == ["seq-01/frame-000000", "seq-01/frame-000002", "seq-01/frame-000004",
+                                 "seq-02/frame-000000", "seq-02/frame-000002"]
+    assert len(scene.test) == 4
+    k = scene.train.intrinsics(0)
+    assert (k.width, k.height, k.fx * 16, k.cx * 16) == (40, 30, 585.0, 320.0)
+    for i, name in enumerate(scene.test.names):
+        torch.testing.assert_close(scene.test.poses(world=False)[i], poses[name])
+
+
+def test_scene_json_intrinsics(tmp_path: Path):
+    root = tmp_path / "synthetic"
+    write_7scenes(root, {1: 2, 2: 2}, {"TrainSplit.txt": [1], "TestSplit.txt": [2]}, size=(16, 12))
+    (root / "scene.json").write_text(json.dumps({"intrinsics": {"fx": 13.0, "fy": 13.0, "cx": 8.0,
+                                                               "cy": 6.0, "width": 16, "height": 12}}))
+    scene = data.load_scene("synthetic", root, train_every=1, world=False)
+    assert scene.test[1]["intrinsics"].fx == 13.0 and scene.test[1]["image"].shape == (12, 16, 3)
+    (root / "TestSplit.txt").write_text("sequence2\nsequenceX\n")
+    with pytest.raises(pmrs.DatasetError, match=r"TestSplit.txt:2"):
+        data.load_scene("7scenes", root, world=False)

@@ -56,11 +56,20 @@ def load_scene(
     world_dir: str | os.PathLike[str] | None = None,
     eval_split: str = "test_or_val",
     cache: int = 0,
+    train_every: int | None = None,
+    test_every: int | None = None,
+    images_dir: str | os.PathLike[str] | None = None,
+    holdout_every: int | None = None,
 ) -> Scene:
     """Load a scene folder.
 
     Args:
-        kind: ``"transforms"`` (NeRF-synthetic / instant-ngp ``transforms_*.json``).
+        kind: ``"transforms"`` (NeRF-synthetic / instant-ngp ``transforms_*.json``),
+            ``"7scenes"`` (Microsoft 7-Scenes; also any folder in that layout with a
+            ``scene.json`` of intrinsics, such as the built-in synthetic scene, ``"synthetic"``),
+            ``"cambridge"`` (Cambridge Landmarks, original or DSAC*/ACE layout, auto-detected),
+            ``"colmap"`` (a COLMAP sparse model, text or binary, in ``root/sparse`` or ``root``;
+            images in ``root/images`` or ``images_dir``).
         root: the scene folder.
         downsample: integer image downsampling factor (area filter); intrinsics follow.
         white_background: composite RGBA images on white (else black).
@@ -70,6 +79,11 @@ def load_scene(
             another folder for read-only datasets).
         eval_split: for ``transforms``: ``"test_or_val"``, ``"val"`` or ``"test"``.
         cache: keep up to this many decoded images in memory per split (0: decode every time).
+        train_every, test_every: subsampling of 7-Scenes / Cambridge splits (defaults: the
+            paper's: 7-Scenes every 5th training frame, 10th above 2000 frames; Cambridge every
+            2nd; test every frame).
+        images_dir: COLMAP's image folder.
+        holdout_every: COLMAP has no split: every k-th image (default 8) is held out as test.
 
     Raises:
         pmrs.PmFileNotFoundError: a file is missing (the message names it).
@@ -79,7 +93,9 @@ def load_scene(
         kind, os.fspath(root), downsample=downsample, white_background=white_background,
         world=world, world_file=None if world_file is None else os.fspath(world_file),
         world_dir=None if world_dir is None else os.fspath(world_dir),
-        eval_split=eval_split, cache=cache,
+        eval_split=eval_split, cache=cache, train_every=train_every, test_every=test_every,
+        images_dir=None if images_dir is None else os.fspath(images_dir),
+        holdout_every=holdout_every,
     )
     return Scene(kind, os.fspath(root), train, test, train.world, wfile)
 

@@ -275,7 +275,8 @@ impl PyUnlabelledImages {
 /// world set-up file used (or None). See `pmrs.data.load_scene`.
 #[pyfunction]
 #[pyo3(signature = (kind, root, *, downsample = 1, white_background = true, world = true,
-    world_file = None, world_dir = None, eval_split = "test_or_val", cache = 0))]
+    world_file = None, world_dir = None, eval_split = "test_or_val", cache = 0,
+    train_every = None, test_every = None, images_dir = None, holdout_every = None))]
 #[allow(clippy::too_many_arguments)]
 fn data_load_scene(
     py: Python<'_>,
@@ -288,6 +289,10 @@ fn data_load_scene(
     world_dir: Option<PathBuf>,
     eval_split: &str,
     cache: usize,
+    train_every: Option<usize>,
+    test_every: Option<usize>,
+    images_dir: Option<PathBuf>,
+    holdout_every: Option<usize>,
 ) -> PyResult<(PyPosedImages, PyPosedImages, Option<String>)> {
     if downsample == 0 {
         return Err(err(
@@ -296,9 +301,15 @@ fn data_load_scene(
         ));
     }
     let kind = kind.to_owned();
-    let eval_split = eval_split.to_owned();
+    let o = KindOptions {
+        eval_split: eval_split.to_owned(),
+        train_every,
+        test_every,
+        images_dir,
+        test_every_kth: holdout_every,
+    };
     let root2 = root.clone();
-    let (scene, points) = run_released(py, move || load_frames(&kind, &root2, &eval_split))?;
+    let (scene, points) = run_released(py, move || load_frames(&kind, &root2, &o))?;
     let (setup, file) = if world {
         let train = scene.train.clone();
         let store = world_dir.unwrap_or(root);
@@ -330,16 +341,27 @@ fn data_load_scene(
     Ok((make(scene.train), make(scene.test), file))
 }
 
+/// Options of `load_scene` that only some kinds use.
+#[derive(Debug, Clone, Default)]
+struct KindOptions {
+    eval_split: String,
+    train_every: Option<usize>,
+    test_every: Option<usize>,
+    images_dir: Option<PathBuf>,
+    test_every_kth: Option<usize>,
+}
+
 /// The frames of a scene of the given kind, and sparse points where the format has them.
 fn load_frames(
     kind: &str,
     root: &std::path::Path,
-    eval_split: &str,
+    o: &KindOptions,
 ) -> Result<(SceneFrames, Option<Vec<nalgebra::Vector3<f64>>>), BindError> {
     use pm_render::data::transforms::{self, EvalSplit};
+    use pm_render::data::{cambridge, colmap, seven_scenes};
     match kind {
         "transforms" | "nerf" | "instant-ngp" => {
-            let split = match eval_split {
+            let split = match o.eval_split.as_str() {
                 "test_or_val" => EvalSplit::TestOrVal,
                 "val" => EvalSplit::Val,
                 "test" => EvalSplit::Test,
@@ -353,6 +375,41 @@ fn load_frames(
             };
             Ok((transforms::load(root, split)?, None))
         }
+        "7scenes" | "synthetic" => {
+            let mut opts = match o.train_every {
+                Some(_) => seven_scenes::SevenScenesOptions::default(),
+                None => seven_scenes::SevenScenesOptions::paper(root)?,
+            };
+            if let Some(k) = o.train_every {
+                opts.train_every = k;
+            }
+            if let Some(k) = o.test_every {
+                opts.test_every = k;
+            }
+            Ok((seven_scenes::load(root, &opts)?, None))
+        }
+        "cambridge" => {
+            let mut opts = cambridge::CambridgeOptions::default();
+            if let Some(k) = o.train_every {
+                opts.train_every = k;
+            }
+            if let Some(k) = o.test_every {
+                opts.test_every = k;
+            }
+            Ok((cambridge::load(root, &opts)?, None))
+        }
+        "colmap" => {
+            let images = o.images_dir.clone().unwrap_or_else(|| root.join("images"));
+            let sparse = if root.join("sparse").is_dir() {
+                root.join("sparse")
+            } else {
+                root.to_path_buf()
+            };
+            let model = colmap::load(&sparse, &images)?;
+            let points = model.points.clone();
+            let scene = colmap::split_every(model.frames, o.test_every_kth.unwrap_or(8))?;
+            Ok((scene, Some(points)))
+        }
         other => Err(RenderError::value(
             "kind",
             format!("unknown dataset kind {other:?}; expected one of {KINDS:?}"),
@@ -362,7 +419,7 @@ fn load_frames(
 }
 
 /// Dataset kinds `load_scene` understands.
-const KINDS: &[&str] = &["transforms"];
+const KINDS: &[&str] = &["transforms", "7scenes", "cambridge", "colmap", "synthetic"];
 
 /// Split `test` into (unlabelled images without poses, remaining labelled images).
 #[pyfunction]

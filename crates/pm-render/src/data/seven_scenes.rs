@@ -119,9 +119,46 @@ pub fn load(root: &Path, opts: &SevenScenesOptions) -> Result<SceneFrames> {
             path: root.to_path_buf(),
         });
     }
-    let train = load_split(root, "TrainSplit.txt", "train", opts.train_every)?;
-    let test = load_split(root, "TestSplit.txt", "test", opts.test_every)?;
+    let mut train = load_split(root, "TrainSplit.txt", "train", opts.train_every)?;
+    let mut test = load_split(root, "TestSplit.txt", "test", opts.test_every)?;
+    if let Some(k) = scene_intrinsics(root)? {
+        for f in train.iter_mut().chain(test.iter_mut()) {
+            f.intrinsics = k;
+        }
+    }
     Ok(SceneFrames { train, test })
+}
+
+/// Name of the optional intrinsics file of a scene in the 7-Scenes layout whose camera is not
+/// the Kinect's (the built-in synthetic scene writes one).
+pub const SCENE_FILE: &str = "scene.json";
+
+/// Intrinsics from `<root>/scene.json` (`fx, fy, cx, cy, width, height`, at the top level or
+/// under `"intrinsics"`), if the file exists.
+pub fn scene_intrinsics(root: &Path) -> Result<Option<Intrinsics>> {
+    let path = root.join(SCENE_FILE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = crate::data::text::read(&path)?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| RenderError::dataset(&path, Some(e.line()), format!("invalid JSON: {e}")))?;
+    let obj = v.get("intrinsics").unwrap_or(&v);
+    let num = |key: &str| {
+        obj.get(key)
+            .and_then(serde_json::Value::as_f64)
+            .ok_or_else(|| RenderError::dataset(&path, None, format!("missing number {key:?}")))
+    };
+    let k = Intrinsics::new(
+        num("fx")?,
+        num("fy")?,
+        num("cx")?,
+        num("cy")?,
+        num("width")? as i64,
+        num("height")? as i64,
+    )
+    .map_err(|e| RenderError::dataset(&path, None, e.to_string()))?;
+    Ok(Some(k))
 }
 
 fn load_split(root: &Path, file: &str, split: &str, every: usize) -> Result<Vec<Frame>> {
