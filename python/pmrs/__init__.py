@@ -27,13 +27,14 @@ from .errors import (
     ShapeError,
     TorchError,
 )
-from . import camera, metrics, rvs, sampling, se3
+from . import camera, data, metrics, rvs, sampling, se3
 from .render import Composited, composite
 
 __all__ = [
     "__version__",
     "errors",
     "camera",
+    "data",
     "sampling",
     "se3",
     "metrics",

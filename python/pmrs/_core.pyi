@@ -114,6 +114,42 @@ def rvs_perturb_poses(
     margin_m: float | None = None,
 ) -> Tensor: ...
 
+# --- datasets (pm_render::data) --------------------------------------------------------------
+class PosedImages:
+    names: list[str]
+    paths: list[str]
+    world: dict[str, Any] | None
+    def __len__(self) -> int: ...
+    def __getitem__(self, i: int) -> dict[str, Any]: ...
+    def poses(self, world: bool = True) -> Tensor: ...
+    def images(self, indices: Sequence[int]) -> Tensor: ...
+    def intrinsics(self, i: int) -> Intrinsics: ...
+
+class UnlabelledImages:
+    names: list[str]
+    def __len__(self) -> int: ...
+    def __getitem__(self, i: int) -> dict[str, Any]: ...
+
+def data_load_scene(
+    kind: str,
+    root: str,
+    *,
+    downsample: int = 1,
+    white_background: bool = True,
+    world: bool = True,
+    world_file: str | None = None,
+    world_dir: str | None = None,
+    eval_split: str = "test_or_val",
+    cache: int = 0,
+    train_every: int | None = None,
+    test_every: int | None = None,
+    images_dir: str | None = None,
+    holdout_every: int | None = None,
+) -> tuple[PosedImages, PosedImages, str | None]: ...
+def data_split_unlabelled(
+    test: PosedImages, fraction: float, seed: int = 0
+) -> tuple[UnlabelledImages, PosedImages]: ...
+
 # --- bridge tests -----------------------------------------------------------------------------
 def _bridge_identity(x: Tensor) -> Tensor: ...
 def _panic_for_test() -> None: ...
