@@ -133,6 +133,7 @@ enum Bad {
     DeltasNegative,
     TNotFinite,
     BackgroundNotFinite,
+    ValuesNotFinite,
 }
 
 impl Bad {
@@ -144,6 +145,10 @@ impl Bad {
             Bad::DeltasNegative => ("deltas", "expected all entries >= 0, found a negative one"),
             Bad::TNotFinite => ("t", "contains NaN or inf"),
             Bad::BackgroundNotFinite => ("background", "contains NaN or inf"),
+            Bad::ValuesNotFinite => (
+                "values",
+                "contains NaN or inf (the composited result is not finite)",
+            ),
         };
         RenderError::value(arg, msg)
     }
@@ -280,10 +285,11 @@ fn forward_typed<T: Real>(
             })
             .min()
     };
+    // Checked in the kernel: no libtorch op runs here, so libtorch's OpenMP workers stay
+    // asleep instead of spinning against the rayon workers on the same cores.
     if let Some(bad) = bad {
         return Err(bad.error());
     }
-    check::finite_output("values", &out_v)?;
     Ok(Composited {
         values: out_v,
         weights: out_w,
@@ -413,6 +419,9 @@ fn forward_ray<T: Real>(
             }
             *o += left * b;
         }
+    }
+    if bad.is_none() && !out_v.iter().all(|x| x.is_finite()) {
+        bad = Some(Bad::ValuesNotFinite);
     }
     *out_op = opacity;
     *out_depth = depth;
