@@ -371,7 +371,10 @@ mod tests {
         // units, the origin at depth 4; near/far are 0.9x / 1.1x of the 1st / 99th percentiles.
         let (lo, hi) = (0.9 * 2.58 * s.scale, 0.9 * 4.0 * s.scale);
         assert!(s.near >= lo && s.near <= hi, "{s:?}");
-        assert!(s.far >= 1.1 * 4.0 * s.scale && s.far <= 1.1 * 5.42 * s.scale, "{s:?}");
+        assert!(
+            s.far >= 1.1 * 4.0 * s.scale && s.far <= 1.1 * 5.42 * s.scale,
+            "{s:?}"
+        );
         let dir = tempfile::tempdir().expect("tmp");
         let (a, written) =
             WorldSetup::resolve(dir.path(), &train, Some(&pts), None).expect("resolve");
