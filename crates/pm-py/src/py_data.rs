@@ -351,12 +351,15 @@ struct KindOptions {
     test_every_kth: Option<usize>,
 }
 
+/// Sparse scene points (dataset units), where a format has them.
+type Points = Option<Vec<nalgebra::Vector3<f64>>>;
+
 /// The frames of a scene of the given kind, and sparse points where the format has them.
 fn load_frames(
     kind: &str,
     root: &std::path::Path,
     o: &KindOptions,
-) -> Result<(SceneFrames, Option<Vec<nalgebra::Vector3<f64>>>), BindError> {
+) -> Result<(SceneFrames, Points), BindError> {
     use pm_render::data::transforms::{self, EvalSplit};
     use pm_render::data::{cambridge, colmap, seven_scenes};
     match kind {
