@@ -166,26 +166,31 @@ def test_exception_hierarchy():
 
 
 def test_gil_is_released_during_heavy_work():
-    """Another Python thread runs while composite works on a large batch."""
+    """Another Python thread runs in the middle of a long composite call."""
     import threading
+    import time
 
-    sigma, deltas, values, _ = make_inputs(r=4096, n=128, c=64, dtype=torch.float32)
+    sigma, deltas, values, _ = make_inputs(r=4096, n=128, c=96, dtype=torch.float32)
     done = threading.Event()
-    ticks = []
+    span = []
 
     def worker():
-        for _ in range(5):
-            pmrs.composite(sigma, deltas, values)
+        t0 = time.perf_counter()
+        for _ in range(3):
+            pmrs.composite(sigma, deltas, values, backend="torch")
+        span.append((t0, time.perf_counter()))
         done.set()
 
+    stamps = []
     th = threading.Thread(target=worker)
     th.start()
     while not done.is_set():
-        ticks.append(1)
-        done.wait(0.001)
+        stamps.append(time.perf_counter())
     th.join()
-    # With the GIL held for the whole call this loop could only run between calls.
-    assert len(ticks) > 50
+    t0, t1 = span[0]
+    middle = [t for t in stamps if t0 + 0.25 * (t1 - t0) < t < t1 - 0.25 * (t1 - t0)]
+    # With the GIL held during the calls, this thread could only run at their boundaries.
+    assert middle, f"no progress of the main thread during {t1 - t0:.3f} s of compositing"
 
 
 def test_positional_encoding():

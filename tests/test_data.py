@@ -198,3 +198,18 @@ def test_scene_json_intrinsics(tmp_path: Path):
     (root / "TestSplit.txt").write_text("sequence2\nsequenceX\n")
     with pytest.raises(pmrs.DatasetError, match=r"TestSplit.txt:2"):
         data.load_scene("7scenes", root, world=False)
+
+
+def test_synthetic_dataset_round_trip(tmp_path: Path):
+    """The built-in scene written in the 7-Scenes layout loads back with the same poses."""
+    ds = pmrs.synthetic.write_dataset(tmp_path / "room", seed=3, frames_per_sequence=12)
+    scene = data.load_scene("synthetic", tmp_path / "room", train_every=1, world=False)
+    assert len(scene.train) == ds.train_c2w.shape[0] and len(scene.test) == ds.test_c2w.shape[0]
+    torch.testing.assert_close(scene.train.poses(world=False), ds.train_c2w, atol=1e-9, rtol=0)
+    torch.testing.assert_close(scene.test.poses(world=False), ds.test_c2w, atol=1e-9, rtol=0)
+    item = scene.test[0]
+    k = item["intrinsics"]
+    assert (k.width, k.height) == (160, 120) and item["image"].shape == (120, 160, 3)
+    # The decoded PNG matches a fresh render of the same pose (8-bit quantisation).
+    rgb, _ = pmrs.synthetic.render(ds.test_c2w[:1], k)
+    assert (rgb[0] - item["image"]).abs().max() <= 1.0 / 255 + 1e-6

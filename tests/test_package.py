@@ -19,6 +19,6 @@ def test_stubs_match_the_native_module():
 
 
 def test_submodules_are_exposed():
-    for name in ("camera", "data", "sampling", "se3", "metrics", "rvs", "errors"):
+    for name in ("camera", "data", "sampling", "se3", "metrics", "rvs", "synthetic", "errors"):
         assert hasattr(pmrs, name), name
     assert pmrs.camera.Intrinsics is core.Intrinsics

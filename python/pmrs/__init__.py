@@ -27,7 +27,7 @@ from .errors import (
     ShapeError,
     TorchError,
 )
-from . import camera, data, metrics, rvs, sampling, se3
+from . import camera, data, metrics, rvs, sampling, se3, synthetic
 from .render import Composited, composite
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "se3",
     "metrics",
     "rvs",
+    "synthetic",
     "composite",
     "Composited",
     "positional_encoding",
