@@ -1,8 +1,13 @@
 """``make demo``: the main job on the built-in default scene.
 
 The full pipeline (built-in scene -> NeRF-H -> NeRF-P -> PMNet -> PMNet_ud -> pm-eval) does
-not exist yet. Until it does, this demo runs the largest real piece that exists, the rendering
-core ``pm-render`` end to end on an analytic volumetric scene:
+not exist yet. Until it does, this demo runs the largest real pieces that exist:
+
+0. the built-in synthetic room: a dataset in the 7-Scenes layout (training loops and a separate
+   test path), loaded back with its automatic world set-up (``pmrs.synthetic``, ``pmrs.data``),
+   and the error of always predicting the mean training pose (the floor an APR must beat);
+
+then the rendering core ``pm-render`` end to end on an analytic volumetric scene:
 
 1. cameras on a ring around the scene, rays through every pixel (``pmrs.camera``);
 2. box bounds, stratified coarse samples, hierarchical fine samples (``pmrs.sampling``);
@@ -17,12 +22,16 @@ core ``pm-render`` end to end on an analytic volumetric scene:
 from __future__ import annotations
 
 import math
+import os
 import time
+from pathlib import Path
 
 import torch
 
 import pmrs
-from pmrs import camera, metrics, rvs, sampling
+from pmrs import camera, data, metrics, rvs, sampling, synthetic
+
+OUT = Path(os.environ.get("PMRS_OUT", "out"))
 
 
 def look_at_ring(n: int, radius: float, height: float) -> torch.Tensor:
@@ -71,8 +80,24 @@ def main() -> None:
     torch.manual_seed(0)
     print(f"pmrs {pmrs.__version__} (torch {torch.__version__}, {torch.get_num_threads()} threads)")
     print("The full PoseMap pipeline (NeRF-P, APR training, pm-eval) is not built yet; this demo")
-    print("runs the largest real piece that exists: the rendering core pm-render, end to end on")
-    print("an analytic volumetric scene.\n")
+    print("runs the largest real pieces that exist: the built-in scene and its dataset, then the")
+    print("rendering core pm-render end to end on an analytic volumetric scene.\n")
+
+    start = time.perf_counter()
+    ds = synthetic.write_dataset(OUT / "demo" / "room", seed=0)
+    scene = data.load_scene("synthetic", ds.root, train_every=1)
+    took = time.perf_counter() - start
+    test_gt = scene.test.poses(world=False)
+    mean_pose = scene.train.poses(world=False).mean(0, keepdim=True).expand_as(test_gt)
+    t_err, r_err = metrics.pose_errors(mean_pose, test_gt)
+    base = metrics.summarize(t_err, r_err)
+    print(f"0.   built-in scene: {len(scene.train)} training + {len(scene.test)} test frames "
+          f"({ds.intrinsics.width}x{ds.intrinsics.height}) written and loaded in {took:.2f} s -> {ds.root}")
+    print(f"     world set-up: scale {scene.world['scale']:.3f}, near {scene.world['near']:.2f}, "
+          f"far {scene.world['far']:.2f} (file {scene.world_file})")
+    print(f"     mean-training-pose baseline on the test path: median {base.t_err_median_m:.3f} m, "
+          f"{base.r_err_median_deg:.1f} deg")
+    print(f"     a test image: {scene.test.paths[0]}\n")
 
     c2w = look_at_ring(8, radius=4.0, height=1.0)
     k = camera.Intrinsics.from_fov_x(160, 120, fov_x_rad=0.9)
@@ -115,7 +140,7 @@ def main() -> None:
     summary = metrics.summarize(t_err, r_err)
     print(f"\n5.   RVS (0.2 m / 10 deg) on {len(c2w)} poses: median {summary.t_err_median_m:.3f} m, "
           f"{summary.r_err_median_deg:.2f} deg; recall {summary.recalls}")
-    print("\ndemo finished: rendering core only (the PoseMap pipeline is pending).")
+    print("\ndemo finished: built-in scene and rendering core only (the PoseMap pipeline is pending).")
 
 
 if __name__ == "__main__":
