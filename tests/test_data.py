@@ -73,6 +73,12 @@ def test_transforms_scene(ngp_scene: Path, tmp_path: Path):
     back[:3, 3] /= w["scale"]
     torch.testing.assert_close(a @ back, item["c2w_dataset"], atol=1e-5, rtol=0)
     assert scene.train.poses(world=False).shape == (4, 4, 4)
+    # Scene.to_dataset / to_nerf invert each other and match the items.
+    torch.testing.assert_close(scene.to_nerf(scene.train.poses(world=False)), scene.train.poses(), atol=1e-12, rtol=0)
+    torch.testing.assert_close(scene.to_dataset(scene.train.poses()), scene.train.poses(world=False), atol=1e-12, rtol=0)
+    t_err, _ = pmrs.metrics.pose_errors(scene.to_dataset(scene.train.poses()[:2]), scene.train.poses(world=False)[1:3])
+    t_ref = (scene.train.poses(world=False)[:2, :3, 3] - scene.train.poses(world=False)[1:3, :3, 3]).norm(dim=-1)
+    torch.testing.assert_close(t_err, t_ref)
     batch = scene.train.images([0, 2, -1])
     assert batch.shape == (3, 6, 8, 3)
     torch.testing.assert_close(batch[1], scene.train[2]["image"])

@@ -146,6 +146,9 @@ def data_load_scene(
     images_dir: str | None = None,
     holdout_every: int | None = None,
 ) -> tuple[PosedImages, PosedImages, str | None]: ...
+def data_world_map(
+    c2w: Tensor, average_c2w: Sequence[Sequence[float]], scale: float, *, to_dataset: bool = True
+) -> Tensor: ...
 def data_split_unlabelled(
     test: PosedImages, fraction: float, seed: int = 0
 ) -> tuple[UnlabelledImages, PosedImages]: ...

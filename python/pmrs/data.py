@@ -27,6 +27,7 @@ from typing import Any
 
 from . import _core
 from ._core import PosedImages, UnlabelledImages
+from .errors import ConfigError
 
 __all__ = ["Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
 
@@ -43,6 +44,21 @@ class Scene:
     """``average_c2w``, ``scale``, ``near``, ``far`` (NeRF units), or None without a set-up."""
     world_file: str | None
     """The set-up file that was read or written, if any."""
+
+    def to_dataset(self, c2w_nerf):
+        """Map NeRF-world poses ``[B, 3|4, 4]`` back to dataset units (float64 ``[B, 4, 4]``),
+        e.g. an APR's predictions before computing metrics."""
+        return self._map(c2w_nerf, True)
+
+    def to_nerf(self, c2w_dataset):
+        """Map dataset poses ``[B, 3|4, 4]`` into the NeRF world (float64 ``[B, 4, 4]``)."""
+        return self._map(c2w_dataset, False)
+
+    def _map(self, c2w, to_dataset: bool):
+        if self.world is None:
+            raise ConfigError("world: this scene was loaded with world=False")
+        return _core.data_world_map(c2w, self.world["average_c2w"], self.world["scale"],
+                                    to_dataset=to_dataset)
 
 
 def load_scene(

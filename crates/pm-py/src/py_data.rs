@@ -451,11 +451,59 @@ fn data_split_unlabelled(
     ))
 }
 
+/// Map poses between the NeRF world and dataset units with a world set-up given by its
+/// `average_c2w` (4x4) and `scale`: `to_dataset=True` maps NeRF -> dataset, else dataset ->
+/// NeRF. `c2w` is `[B, 3, 4]` or `[B, 4, 4]` (any float dtype); returns float64 `[B, 4, 4]`.
+#[pyfunction]
+#[pyo3(signature = (c2w, average_c2w, scale, *, to_dataset = true))]
+fn data_world_map(
+    py: Python<'_>,
+    c2w: &Bound<'_, PyAny>,
+    average_c2w: [[f64; 4]; 4],
+    scale: f64,
+    to_dataset: bool,
+) -> PyResult<PyObject> {
+    let c2w = crate::convert::tensor_arg("c2w", c2w)?;
+    let out = run_released(py, move || {
+        let b = pm_render::camera::check_c2w("c2w", &c2w)?;
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(RenderError::value("scale", format!("expected > 0, got {scale}")).into());
+        }
+        let setup = WorldSetup { average_c2w, scale, near: 0.0, far: 1.0, n_train: 0 };
+        let host = c2w
+            .f_to_kind(tch::Kind::Double)
+            .and_then(|t| t.f_to_device(tch::Device::Cpu))
+            .and_then(|t| t.f_contiguous())
+            .map_err(RenderError::from)?;
+        let rows = host.size()[1] as usize;
+        let flat: Vec<f64> = Vec::try_from(host.f_view([-1]).map_err(RenderError::from)?)
+            .map_err(RenderError::from)?;
+        let mut out = Vec::with_capacity(b as usize * 16);
+        for k in 0..b as usize {
+            let mut m = nalgebra::Matrix4::identity();
+            for i in 0..rows.min(3) {
+                for j in 0..4 {
+                    m[(i, j)] = flat[k * rows * 4 + i * 4 + j];
+                }
+            }
+            let r = if to_dataset { setup.to_dataset(&m) } else { setup.to_nerf(&m) };
+            for i in 0..4 {
+                for j in 0..4 {
+                    out.push(r[(i, j)]);
+                }
+            }
+        }
+        Ok(tch::Tensor::from_slice(&out).f_view([b, 4, 4]).map_err(RenderError::from)?)
+    })?;
+    to_py(py, out)
+}
+
 /// Add this module's classes and functions to `pmrs._core`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyPosedImages>()?;
     m.add_class::<PyUnlabelledImages>()?;
     m.add_function(wrap_pyfunction!(data_load_scene, m)?)?;
     m.add_function(wrap_pyfunction!(data_split_unlabelled, m)?)?;
+    m.add_function(wrap_pyfunction!(data_world_map, m)?)?;
     Ok(())
 }
