@@ -469,7 +469,13 @@ fn data_world_map(
         if !(scale.is_finite() && scale > 0.0) {
             return Err(RenderError::value("scale", format!("expected > 0, got {scale}")).into());
         }
-        let setup = WorldSetup { average_c2w, scale, near: 0.0, far: 1.0, n_train: 0 };
+        let setup = WorldSetup {
+            average_c2w,
+            scale,
+            near: 0.0,
+            far: 1.0,
+            n_train: 0,
+        };
         let host = c2w
             .f_to_kind(tch::Kind::Double)
             .and_then(|t| t.f_to_device(tch::Device::Cpu))
@@ -486,14 +492,20 @@ fn data_world_map(
                     m[(i, j)] = flat[k * rows * 4 + i * 4 + j];
                 }
             }
-            let r = if to_dataset { setup.to_dataset(&m) } else { setup.to_nerf(&m) };
+            let r = if to_dataset {
+                setup.to_dataset(&m)
+            } else {
+                setup.to_nerf(&m)
+            };
             for i in 0..4 {
                 for j in 0..4 {
                     out.push(r[(i, j)]);
                 }
             }
         }
-        Ok(tch::Tensor::from_slice(&out).f_view([b, 4, 4]).map_err(RenderError::from)?)
+        Ok(tch::Tensor::from_slice(&out)
+            .f_view([b, 4, 4])
+            .map_err(RenderError::from)?)
     })?;
     to_py(py, out)
 }
