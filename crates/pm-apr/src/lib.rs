@@ -1,11 +1,17 @@
 //! # pm-apr
 //!
 //! Networks of pmrs, written with tch: NeRF-H/NeRF-P fields and the APRNet regressor.
-//! This first module holds NeRF's positional encoding, the input layer of every field.
+//! [`encoding`] holds NeRF's positional encoding, the input layer of every field; [`nerf`] the
+//! NeRF-H field, NeRF-P's pose branch and the PoseMap pose decoder.
 
 pub mod encoding;
+pub mod nerf;
 
 pub use encoding::positional_encoding;
+pub use nerf::{
+    luminance_histogram, nerfw_loss, FieldOutput, NerfH, NerfHConfig, NerfP, NerfPOutput,
+    PoseBranch, PoseDecoder, TransientOutput,
+};
 
 /// Errors of the network crate.
 #[derive(Debug, thiserror::Error)]
