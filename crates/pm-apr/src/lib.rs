@@ -6,6 +6,7 @@
 
 pub mod encoding;
 pub mod nerf;
+pub mod render;
 
 pub use encoding::positional_encoding;
 pub use nerf::{

@@ -541,6 +541,22 @@ impl PoseBranch {
         check::floating("features", features)?;
         self.out.forward(&self.hidden.relu(features)?)
     }
+
+    /// The composited pose features `sum_i w_i pose(h_i)` `[R, pose_feature_dim]` of the
+    /// per-sample field features `[R, N, width]` and weights `[R, N]`, computed by compositing
+    /// the hidden layer first and applying the linear output layer once per ray: exact, since
+    /// `sum_i w_i (W x_i + b) = W (sum_i w_i x_i) + b sum_i w_i`, and `N` times cheaper.
+    pub fn composite(&self, features: &Tensor, weights: &Tensor) -> Result<Tensor> {
+        let hidden = self.hidden.relu(features)?; // [R, N, 256]
+        let pooled = weights
+            .f_unsqueeze(1)?
+            .f_matmul(&hidden)?
+            .f_squeeze_dim(1)?; // [R, 256]
+        let opacity = weights.f_sum_dim_intlist(-1, true, None)?; // [R, 1]
+        Ok(pooled
+            .f_linear(&self.out.ws, None::<&Tensor>)?
+            .f_add(&opacity.f_mul(&self.out.bs)?)?)
+    }
 }
 
 /// Output of [`NerfP::forward`].

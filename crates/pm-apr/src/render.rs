@@ -1,0 +1,262 @@
+//! Rendering rays through NeRF-H / NeRF-P fields with the `pm-render` samplers and
+//! compositing: coarse samples, hierarchical fine samples, colour, depth and opacity from the
+//! static branch (the transient branch explains training-image clutter and is left out of
+//! renders, as in NeRF-W), and the PoseMap features composited with the fine static weights,
+//! **detached** by default (NeRF-P's stage 2: the pose branch's loss does not move the
+//! geometry); L_posemap renders with `detach_weights = false` so that the gradient with respect
+//! to the camera pose includes the weights' dependence on it (the fields are frozen then).
+//!
+//! Everything is tch ops, so gradients flow to the field's parameters and, through the rays, to
+//! the camera pose (L_posemap).
+
+use crate::nerf::{NerfH, PoseBranch};
+use crate::{AprError, Result};
+use pm_render::composite::{composite, CompositeOptions};
+use pm_render::sampling::{self, NERFW_LAST_DELTA};
+use tch::Tensor;
+
+/// Sampling and compositing settings of a render.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RenderSettings {
+    /// Near bound along unit rays (NeRF world units).
+    pub near: f64,
+    /// Far bound.
+    pub far: f64,
+    /// Stratified coarse samples per ray.
+    pub n_coarse: i64,
+    /// Importance (fine) samples per ray, added to the coarse ones.
+    pub n_fine: i64,
+    /// Seed of the stratified jitter and the importance draws (`None`: deterministic midpoints
+    /// and quantiles, for evaluation).
+    pub seed: Option<u64>,
+    /// Background grey level blended in with the leftover transmittance (`None`: black).
+    pub background: Option<f64>,
+    /// Length of the last interval of each ray.
+    pub last_delta: f64,
+    /// Composite the pose features with detached weights (no gradient through the density).
+    pub detach_weights: bool,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self {
+            near: 0.05,
+            far: 2.5,
+            n_coarse: 64,
+            n_fine: 64,
+            seed: None,
+            background: None,
+            last_delta: NERFW_LAST_DELTA,
+            detach_weights: true,
+        }
+    }
+}
+
+/// What [`render_rays`] returns, per ray.
+#[derive(Debug)]
+pub struct RenderedRays {
+    /// Fine static colour `[R, 3]`.
+    pub rgb: Tensor,
+    /// Coarse static colour `[R, 3]` (for the coarse network's loss).
+    pub rgb_coarse: Tensor,
+    /// Expected depth along the unit ray `[R]`.
+    pub depth: Tensor,
+    /// Accumulated opacity `[R]`.
+    pub opacity: Tensor,
+    /// Composited pose features `[R, C]` when a pose branch was given.
+    pub pose_features: Option<Tensor>,
+}
+
+/// Render rays `origins`, `directions` (unit) `[R, 3]` through `coarse` and `fine` fields with
+/// the appearance `histogram` `[1, bins]` or `[R, bins]`; with `pose`, also the PoseMap features.
+pub fn render_rays(
+    coarse: &NerfH,
+    fine: &NerfH,
+    pose: Option<&PoseBranch>,
+    origins: &Tensor,
+    directions: &Tensor,
+    histogram: &Tensor,
+    s: &RenderSettings,
+) -> Result<RenderedRays> {
+    if s.n_coarse < 3 || s.n_fine < 0 {
+        return Err(AprError::Config {
+            arg: "n_coarse".into(),
+            message: format!(
+                "expected n_coarse >= 3 and n_fine >= 0, got {} and {}",
+                s.n_coarse, s.n_fine
+            ),
+        });
+    }
+    let rays = pm_render::check::ndim("origins", origins, 2, "[R, 3]")?[0];
+    let (near, far) = sampling::near_far_constant(rays, s.near, s.far, origins)?;
+    let bg = match s.background {
+        Some(v) => Some(Tensor::f_full(
+            [3],
+            v,
+            (origins.f_kind()?, origins.device()),
+        )?),
+        None => None,
+    };
+    let t_c = sampling::stratified(&near, &far, s.n_coarse, false, s.seed)?;
+    let out_c = coarse.forward(
+        &sampling::points(origins, directions, &t_c)?,
+        directions,
+        histogram,
+    )?;
+    let opts_c = CompositeOptions {
+        t: Some(&t_c),
+        background: bg.as_ref(),
+    };
+    let comp_c = composite(
+        &out_c.sigma,
+        &sampling::deltas(&t_c, s.last_delta)?,
+        &out_c.rgb,
+        &opts_c,
+    )?;
+    let t_f = if s.n_fine > 0 {
+        sampling::importance(
+            &t_c,
+            &comp_c.weights.f_detach()?,
+            s.n_fine,
+            s.seed.map(|x| x ^ 0x9e37),
+        )?
+    } else {
+        t_c.f_detach()?
+    };
+    let out_f = fine.forward(
+        &sampling::points(origins, directions, &t_f)?,
+        directions,
+        histogram,
+    )?;
+    let opts_f = CompositeOptions {
+        t: Some(&t_f),
+        background: bg.as_ref(),
+    };
+    let comp_f = composite(
+        &out_f.sigma,
+        &sampling::deltas(&t_f, s.last_delta)?,
+        &out_f.rgb,
+        &opts_f,
+    )?;
+    let pose_features = match pose {
+        Some(p) => {
+            let w = if s.detach_weights {
+                comp_f.weights.f_detach()?
+            } else {
+                comp_f.weights.shallow_clone()
+            };
+            Some(p.composite(&out_f.features, &w)?)
+        }
+        None => None,
+    };
+    Ok(RenderedRays {
+        rgb: comp_f.values,
+        rgb_coarse: comp_c.values,
+        depth: comp_f.depth,
+        opacity: comp_f.opacity,
+        pose_features,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nerf::NerfHConfig;
+    use pm_render::camera::{posemap_rays, Intrinsics};
+    use tch::{nn, Device, Kind};
+
+    fn small() -> NerfHConfig {
+        NerfHConfig {
+            width: 16,
+            depth: 2,
+            skip: 1,
+            pos_freqs: 3,
+            dir_freqs: 2,
+            appearance_dim: 4,
+            transient: false,
+            pose_feature_dim: 8,
+            ..NerfHConfig::default()
+        }
+    }
+
+    #[test]
+    fn shapes_ranges_and_exact_linear_head() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let coarse = NerfH::new(&(vs.root() / "coarse"), small()).expect("coarse");
+        let fine = NerfH::new(&(vs.root() / "fine"), small()).expect("fine");
+        let pose = PoseBranch::new(&(vs.root() / "pose"), 16, 8).expect("pose");
+        let o = Tensor::zeros([5, 3], (Kind::Float, Device::Cpu));
+        let d = Tensor::from_slice(&[0.0f32, 0.0, -1.0])
+            .view([1, 3])
+            .repeat([5, 1]);
+        let hist = Tensor::full([1, 10], 0.1, (Kind::Float, Device::Cpu));
+        let s = RenderSettings {
+            n_coarse: 8,
+            n_fine: 8,
+            background: Some(1.0),
+            ..Default::default()
+        };
+        let out = render_rays(&coarse, &fine, Some(&pose), &o, &d, &hist, &s).expect("render");
+        assert_eq!(out.rgb.size(), vec![5, 3]);
+        assert_eq!(out.pose_features.as_ref().expect("pose").size(), vec![5, 8]);
+        assert!(
+            out.rgb.min().double_value(&[]) >= 0.0 && out.rgb.max().double_value(&[]) <= 1.0 + 1e-6
+        );
+        // The composited linear head equals compositing the per-sample pose features.
+        let feats = Tensor::randn([5, 12, 16], (Kind::Float, Device::Cpu));
+        let w = Tensor::rand([5, 12], (Kind::Float, Device::Cpu)) * 0.1;
+        let per_sample = pose.forward(&feats).expect("pose");
+        let want = (w.unsqueeze(-1) * per_sample).sum_dim_intlist(1, false, None::<Kind>);
+        let got = pose.composite(&feats, &w).expect("composite");
+        assert!((got - want).abs().max().double_value(&[]) < 1e-5);
+    }
+
+    /// L_posemap's path: PoseMap rendered at a pose is differentiable w.r.t. the pose, and the
+    /// gradient matches central finite differences (float64).
+    #[test]
+    fn posemap_gradient_wrt_pose_matches_finite_differences() {
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let coarse = NerfH::new(&(vs.root() / "coarse"), small()).expect("coarse");
+        let fine = NerfH::new(&(vs.root() / "fine"), small()).expect("fine");
+        let pose = PoseBranch::new(&(vs.root() / "pose"), 16, 8).expect("pose");
+        vs.double();
+        vs.freeze();
+        let k = Intrinsics::new(20.0, 20.0, 16.0, 12.0, 32, 24).expect("k");
+        let hist = Tensor::full([1, 10], 0.1, (Kind::Double, Device::Cpu));
+        let s = RenderSettings {
+            near: 0.5,
+            far: 2.0,
+            n_coarse: 8,
+            n_fine: 0,
+            detach_weights: false,
+            ..Default::default()
+        };
+        let target = Tensor::randn([6 * 8], (Kind::Double, Device::Cpu));
+        let loss = |c2w: &Tensor| -> Tensor {
+            let rays = posemap_rays(c2w, &k, 8).expect("rays"); // 3 x 4 grid
+            let o = rays.origins.reshape([-1, 3]);
+            let d = rays.directions.reshape([-1, 3]);
+            let out = render_rays(&coarse, &fine, Some(&pose), &o, &d, &hist, &s).expect("render");
+            let f = out.pose_features.expect("features").reshape([-1]);
+            (f.narrow(0, 0, 48) * &target).sum(Kind::Double)
+        };
+        let c2w = Tensor::from_slice(&[
+            1.0f64, 0.0, 0.0, 0.1, 0.0, 1.0, 0.0, -0.2, 0.0, 0.0, 1.0, 0.3,
+        ])
+        .view([1, 3, 4]);
+        let x = c2w.detach().set_requires_grad(true);
+        let g = Tensor::run_backward(&[loss(&x)], &[&x], false, false).remove(0);
+        let eps = 1e-6;
+        let mut worst = 0.0f64;
+        for idx in [3i64, 7, 11, 0, 5] {
+            let e = Tensor::zeros([12], (Kind::Double, Device::Cpu));
+            let _ = e.get(idx).fill_(eps);
+            let e = e.view([1, 3, 4]);
+            let fd = (loss(&(&c2w + &e)).double_value(&[]) - loss(&(&c2w - &e)).double_value(&[]))
+                / (2.0 * eps);
+            let an = g.view([-1]).double_value(&[idx]);
+            worst = worst.max((fd - an).abs() / (1e-6 + fd.abs().max(an.abs())));
+        }
+        assert!(worst < 1e-4, "relative gradient error {worst}");
+    }
+}
