@@ -42,10 +42,9 @@ impl Cache {
     }
 }
 
-fn index(py: Python<'_>, i: isize, len: usize) -> PyResult<usize> {
+fn index(i: isize, len: usize) -> PyResult<usize> {
     let j = if i < 0 { i + len as isize } else { i };
     if j < 0 || j as usize >= len {
-        let _ = py;
         return Err(PyIndexError::new_err(format!(
             "index {i} out of range for a dataset of {len} images"
         )));
@@ -111,7 +110,7 @@ impl PyPosedImages {
     }
 
     fn __getitem__<'py>(&self, py: Python<'py>, i: isize) -> PyResult<Bound<'py, PyDict>> {
-        let i = index(py, i, self.frames.len())?;
+        let i = index(i, self.frames.len())?;
         let im = py
             .allow_threads(|| crate::errors::guard(|| self.decode(i)))
             .map_err(|e| e.into_py_err(py))?;
@@ -148,7 +147,7 @@ impl PyPosedImages {
     fn images(&self, py: Python<'_>, indices: Vec<isize>) -> PyResult<PyObject> {
         let idx: Vec<usize> = indices
             .iter()
-            .map(|&i| index(py, i, self.frames.len()))
+            .map(|&i| index(i, self.frames.len()))
             .collect::<PyResult<_>>()?;
         let frames: Vec<&Frame> = idx.iter().map(|&i| &self.frames[i]).collect();
         let opts = self.opts;
@@ -183,7 +182,7 @@ impl PyPosedImages {
 
     /// Intrinsics of frame `i` after downsampling.
     fn intrinsics(&self, py: Python<'_>, i: isize) -> PyResult<PyIntrinsics> {
-        let i = index(py, i, self.frames.len())?;
+        let i = index(i, self.frames.len())?;
         self.scaled_intrinsics(&self.frames[i])
             .map_err(|e| e.into_py_err(py))
     }
@@ -237,7 +236,7 @@ impl PyUnlabelledImages {
     }
 
     fn __getitem__<'py>(&self, py: Python<'py>, i: isize) -> PyResult<Bound<'py, PyDict>> {
-        let i = index(py, i, self.frames.len())?;
+        let i = index(i, self.frames.len())?;
         let f = self.frames[i].clone();
         let opts = self.opts;
         let im = run_released(py, move || {

@@ -185,15 +185,22 @@ fn rays_shared(c2w: &Tensor, dirs_cam: &Tensor) -> Result<Rays> {
     let raw = dirs_cam.f_matmul(&rot.f_transpose(1, 2)?)?; // [B, P, 3]
     let p = dirs_cam.size()[0];
     let origins = origin.f_unsqueeze(1)?.f_expand([b, p, 3], false)?;
-    let norm = raw
-        .f_square()?
-        .f_sum_dim_intlist(-1, true, None)?
-        .f_sqrt()?;
-    Ok(Rays {
-        origins,
-        directions: raw.f_div(&norm)?,
-        directions_raw: raw,
-    })
+    Rays::from_raw(origins, raw)
+}
+
+impl Rays {
+    /// Rays from origins and raw directions; the unit directions are derived.
+    fn from_raw(origins: Tensor, directions_raw: Tensor) -> Result<Self> {
+        let norm = directions_raw
+            .f_square()?
+            .f_sum_dim_intlist(-1, true, None)?
+            .f_sqrt()?;
+        Ok(Self {
+            origins,
+            directions: directions_raw.f_div(&norm)?,
+            directions_raw,
+        })
+    }
 }
 
 fn reshape_rays(rays: Rays, shape: &[i64]) -> Result<Rays> {
@@ -258,18 +265,7 @@ pub fn random_rays(c2w: &Tensor, intr: &Intrinsics, n: i64, seed: u64) -> Result
     let rot = pose.f_narrow(1, 0, 3)?.f_narrow(2, 0, 3)?;
     let origins = pose.f_narrow(1, 0, 3)?.f_select(2, 3)?;
     let raw = rot.f_matmul(&dirs.f_unsqueeze(-1)?)?.f_squeeze_dim(-1)?;
-    let norm = raw
-        .f_square()?
-        .f_sum_dim_intlist(-1, true, None)?
-        .f_sqrt()?;
-    Ok((
-        Rays {
-            origins,
-            directions: raw.f_div(&norm)?,
-            directions_raw: raw,
-        },
-        indices,
-    ))
+    Ok((Rays::from_raw(origins, raw)?, indices))
 }
 
 /// OpenGL <-> OpenCV camera axes for `c2w` `[B, 3, 4]` / `[B, 4, 4]`: negate the camera's y and

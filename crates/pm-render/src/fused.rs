@@ -621,23 +621,9 @@ fn backward_typed<T: Real>(
         let ov = as_slice_mut::<T>(&out_v);
         let ot = as_slice_mut::<T>(&out_t);
         let obg = as_slice_mut::<T>(&out_bg);
-        // Chunk sizes for the optional outputs: a full-size chunk when present, else the
-        // chunks of an empty slice are never produced, so zip with a repeat of empty slices.
-        let ov_chunks: Vec<&mut [T]> = if need_v {
-            ov.chunks_mut(n * c).collect()
-        } else {
-            (0..r).map(|_| <&mut [T]>::default()).collect()
-        };
-        let ot_chunks: Vec<&mut [T]> = if t_s.is_some() {
-            ot.chunks_mut(n).collect()
-        } else {
-            (0..r).map(|_| <&mut [T]>::default()).collect()
-        };
-        let obg_chunks: Vec<&mut [T]> = if obg.is_empty() {
-            (0..r).map(|_| <&mut [T]>::default()).collect()
-        } else {
-            obg.chunks_mut(c).collect()
-        };
+        let ov_chunks = per_ray(ov, n * c, r);
+        let ot_chunks = per_ray(ot, n, r);
+        let obg_chunks = per_ray(obg, c, r);
         as_slice_mut::<T>(&out_s)
             .par_chunks_mut(n)
             .zip(as_slice_mut::<T>(&out_d).par_chunks_mut(n))
@@ -700,6 +686,16 @@ fn backward_typed<T: Real>(
         t: t.map(|_| out_t),
         background,
     })
+}
+
+/// One `chunk`-sized slice per ray of an optional output, or `rays` empty slices when the
+/// output is absent (allocated empty), so that all outputs zip alike across rays.
+fn per_ray<T>(buf: &mut [T], chunk: usize, rays: usize) -> Vec<&mut [T]> {
+    if buf.is_empty() {
+        (0..rays).map(|_| <&mut [T]>::default()).collect()
+    } else {
+        buf.chunks_mut(chunk).collect()
+    }
 }
 
 /// Inputs of one ray's backward pass.
