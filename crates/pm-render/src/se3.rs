@@ -1483,7 +1483,13 @@ mod tests {
         assert!(max_diff(&back, &want) < 1e-10);
         assert!(max_diff(&back, &v) < 1e-8);
 
-        let noisy = &r + Tensor::randn([r.size()[0], 3, 3], F64) * 0.1;
+        // Seeded noise (the torch global generator is shared between parallel tests and
+        // unseeded): 0.1 keeps every matrix well away from rank deficiency, where the
+        // projection is ill-conditioned and two correct SVDs differ by far more than 1e-10.
+        let noise: Vec<Vec<f64>> = (0..r.size()[0])
+            .map(|_| (0..9).map(|_| rng.gen_range(-0.1..0.1)).collect())
+            .collect();
+        let noisy = &r + to_tensor(&noise, &[3, 3]);
         let got = project_to_so3(&noisy).expect("tch");
         let noisy_rows: Vec<Vec<f64>> =
             Vec::<Vec<f64>>::try_from(noisy.view([-1, 9])).expect("rows");
