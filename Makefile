@@ -52,6 +52,7 @@ $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
 	@test -n "$$LIBTORCH" || { echo "error: no torch package found in $(VENV); remove $(DEPS_STAMP) and retry" >&2; exit 1; }
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
 	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
+	printf '#!/bin/sh\nexec "%s" -m pmrs "$$@"\n' "$(abspath $(PY))" > $(VENV)/bin/pmrs && chmod +x $(VENV)/bin/pmrs
 	@touch $@
 
 # Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"

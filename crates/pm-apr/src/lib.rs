@@ -2,17 +2,22 @@
 //!
 //! Networks of pmrs, written with tch: NeRF-H/NeRF-P fields and the APRNet regressor.
 //! [`encoding`] holds NeRF's positional encoding, the input layer of every field; [`nerf`] the
-//! NeRF-H field, NeRF-P's pose branch and the PoseMap pose decoder.
+//! NeRF-H field, NeRF-P's pose branch and the PoseMap pose decoder; [`render`] renders rays
+//! through them; [`model`] holds a whole NeRF-P model (colour and pose variable groups) with
+//! image and PoseMap rendering.
 
 pub mod encoding;
+pub mod model;
 pub mod nerf;
 pub mod render;
 
 pub use encoding::positional_encoding;
+pub use model::{Group, ImageRender, NerfModel};
 pub use nerf::{
     luminance_histogram, nerfw_loss, FieldOutput, NerfH, NerfHConfig, NerfP, NerfPOutput,
     PoseBranch, PoseDecoder, TransientOutput,
 };
+pub use render::{RenderSettings, RenderedRays, TransientRender};
 
 /// Errors of the network crate.
 #[derive(Debug, thiserror::Error)]

@@ -9,11 +9,11 @@
 //! Everything is tch ops, so gradients flow to the field's parameters and, through the rays, to
 //! the camera pose (L_posemap).
 
-use crate::nerf::{NerfH, PoseBranch};
+use crate::nerf::{NerfH, PoseBranch, TransientOutput, BETA_MIN};
 use crate::{AprError, Result};
 use pm_render::composite::{composite, CompositeOptions};
 use pm_render::sampling::{self, NERFW_LAST_DELTA};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 /// Sampling and compositing settings of a render.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,6 +35,9 @@ pub struct RenderSettings {
     pub last_delta: f64,
     /// Composite the pose features with detached weights (no gradient through the density).
     pub detach_weights: bool,
+    /// Also composite the fine field's transient branch (NeRF-W training renders; the field
+    /// must have one).
+    pub transient: bool,
 }
 
 impl Default for RenderSettings {
@@ -48,8 +51,74 @@ impl Default for RenderSettings {
             background: None,
             last_delta: NERFW_LAST_DELTA,
             detach_weights: true,
+            transient: false,
         }
     }
+}
+
+impl RenderSettings {
+    /// Check the settings; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |arg: &str, message: String| AprError::Config {
+            arg: arg.into(),
+            message,
+        };
+        if !(self.near.is_finite() && self.near >= 0.0) {
+            return Err(bad(
+                "near",
+                format!("expected a finite number >= 0, got {}", self.near),
+            ));
+        }
+        if !(self.far.is_finite() && self.far > self.near) {
+            return Err(bad(
+                "far",
+                format!(
+                    "expected a finite number > near ({}), got {}",
+                    self.near, self.far
+                ),
+            ));
+        }
+        if self.n_coarse < 3 {
+            return Err(bad(
+                "n_coarse",
+                format!("expected >= 3 samples, got {}", self.n_coarse),
+            ));
+        }
+        if self.n_fine < 0 {
+            return Err(bad(
+                "n_fine",
+                format!("expected >= 0 samples, got {}", self.n_fine),
+            ));
+        }
+        if let Some(b) = self.background {
+            if !(0.0..=1.0).contains(&b) {
+                return Err(bad(
+                    "background",
+                    format!("expected a grey level in [0, 1], got {b}"),
+                ));
+            }
+        }
+        if !(self.last_delta.is_finite() && self.last_delta > 0.0) {
+            return Err(bad(
+                "last_delta",
+                format!("expected a finite number > 0, got {}", self.last_delta),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// NeRF-W's training composite of the fine samples: static and transient densities share one
+/// transmittance, `T_i = exp(-sum_{j<i} (sigma_j + sigma_tau_j) delta_j)`.
+#[derive(Debug)]
+pub struct TransientRender {
+    /// `sum_i T_i (1 - exp(-sigma_i delta_i)) c_i + sum_i T_i (1 - exp(-sigma_tau_i delta_i))
+    /// c_tau_i` (+ background), `[R, 3]`: what the training pixel is compared with.
+    pub rgb: Tensor,
+    /// Composited uncertainty `BETA_MIN + sum_i w_tau_i (beta_i - BETA_MIN)`, `[R]`.
+    pub beta: Tensor,
+    /// Per-sample transient densities `[R, N]` (the sparsity penalty's input).
+    pub sigma: Tensor,
 }
 
 /// What [`render_rays`] returns, per ray.
@@ -65,6 +134,8 @@ pub struct RenderedRays {
     pub opacity: Tensor,
     /// Composited pose features `[R, C]` when a pose branch was given.
     pub pose_features: Option<Tensor>,
+    /// The NeRF-W training composite, with [`RenderSettings::transient`].
+    pub transient: Option<TransientRender>,
 }
 
 /// Render rays `origins`, `directions` (unit) `[R, 3]` through `coarse` and `fine` fields with
@@ -78,13 +149,11 @@ pub fn render_rays(
     histogram: &Tensor,
     s: &RenderSettings,
 ) -> Result<RenderedRays> {
-    if s.n_coarse < 3 || s.n_fine < 0 {
+    s.validate()?;
+    if s.transient && !fine.config().transient {
         return Err(AprError::Config {
-            arg: "n_coarse".into(),
-            message: format!(
-                "expected n_coarse >= 3 and n_fine >= 0, got {} and {}",
-                s.n_coarse, s.n_fine
-            ),
+            arg: "transient".into(),
+            message: "the fine field has no transient branch (config.transient = false)".into(),
         });
     }
     let rays = pm_render::check::ndim("origins", origins, 2, "[R, 3]")?[0];
@@ -138,6 +207,21 @@ pub fn render_rays(
         &out_f.rgb,
         &opts_f,
     )?;
+    let transient = if s.transient {
+        let tr = out_f.transient.as_ref().ok_or_else(|| AprError::Config {
+            arg: "transient".into(),
+            message: "the fine field returned no transient outputs".into(),
+        })?;
+        Some(composite_transient(
+            &out_f.sigma,
+            &out_f.rgb,
+            tr,
+            &sampling::deltas(&t_f, s.last_delta)?,
+            s.background,
+        )?)
+    } else {
+        None
+    };
     let pose_features = match pose {
         Some(p) => {
             let w = if s.detach_weights {
@@ -155,6 +239,47 @@ pub fn render_rays(
         depth: comp_f.depth,
         opacity: comp_f.opacity,
         pose_features,
+        transient,
+    })
+}
+
+fn composite_transient(
+    sigma: &Tensor,
+    rgb: &Tensor,
+    tr: &TransientOutput,
+    deltas: &Tensor,
+    background: Option<f64>,
+) -> Result<TransientRender> {
+    let tau_s = sigma.f_mul(deltas)?;
+    let tau_t = tr.sigma.f_mul(deltas)?;
+    let tau = tau_s.f_add(&tau_t)?;
+    // Exclusive cumulative optical depth: T_i = exp(-sum_{j<i} tau_j).
+    let excl = tau.f_cumsum(-1, None::<Kind>)?.f_sub(&tau)?;
+    let trans = excl.f_neg()?.f_exp()?;
+    let w_s = trans.f_mul(&tau_s.f_neg()?.f_exp()?.f_neg()?.f_add_scalar(1.0)?)?;
+    let w_t = trans.f_mul(&tau_t.f_neg()?.f_exp()?.f_neg()?.f_add_scalar(1.0)?)?;
+    let mut out = w_s
+        .f_unsqueeze(-1)?
+        .f_mul(rgb)?
+        .f_sum_dim_intlist(1, false, None::<Kind>)?
+        .f_add(&w_t.f_unsqueeze(-1)?.f_mul(&tr.rgb)?.f_sum_dim_intlist(
+            1,
+            false,
+            None::<Kind>,
+        )?)?;
+    if let Some(bg) = background {
+        // Leftover transmittance after the last sample.
+        let total = tau.f_sum_dim_intlist(-1, true, None::<Kind>)?;
+        out = out.f_add(&total.f_neg()?.f_exp()?.f_mul_scalar(bg)?)?;
+    }
+    let beta = w_t
+        .f_mul(&tr.beta.f_sub_scalar(BETA_MIN)?)?
+        .f_sum_dim_intlist(-1, false, None::<Kind>)?
+        .f_add_scalar(BETA_MIN)?;
+    Ok(TransientRender {
+        rgb: out,
+        beta,
+        sigma: tr.sigma.shallow_clone(),
     })
 }
 

@@ -6,6 +6,7 @@ pub(crate) mod convert;
 pub(crate) mod errors;
 mod py_data;
 mod py_metrics;
+mod py_nerf;
 mod py_render;
 mod py_se3;
 mod py_synthetic;
@@ -182,5 +183,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     py_se3::register(m)?;
     py_metrics::register(m)?;
     py_synthetic::register(m)?;
+    py_nerf::register(m)?;
     Ok(())
 }

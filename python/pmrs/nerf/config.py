@@ -1,0 +1,981 @@
+"""Configuration of ``pmrs nerf train --config FILE``: a TOML file, read into frozen dataclasses.
+
+Training runs in two stages:
+
+* **stage 1** trains NeRF-H, the colour NeRF (DFNet's histogram-conditioned NeRF-W variant:
+  per-image appearance embedding, optional transient head);
+* **stage 2** trains NeRF-P, the pose-feature branch, and the pose decoder, on training poses
+  and RVS-perturbed training poses (random view synthesis, :mod:`pmrs.rvs`).
+
+A configuration is built in layers, each overriding the one before::
+
+    defaults  <-  preset  <-  the file's values  <-  command-line overrides
+
+The preset comes from ``load_config(..., preset=...)`` (``--preset``) or else from a top-level
+``preset = "..."`` key in the file; see :data:`PRESETS`. Overrides are ``"dotted.key=value"``
+strings (``--set stage1.steps=100``); values are read as TOML values where they parse
+(``100``, ``0.5``, ``false``, ``"text"``), else as bare strings (``data.root=data/chess``); for
+string fields the text is always taken as the string. TOML has no null: for an optional field
+the strings ``"none"`` / ``"null"`` (any case) mean None, in the file and in overrides alike
+(``render.background = "none"``, ``--set data.world_dir=none``).
+
+Checking is strict: an unknown key, a value of the wrong type (an integer field does not accept
+``1.0`` or ``true``; a float field accepts an integer) or a value out of range raises
+:class:`pmrs.errors.ConfigError` naming the dotted key, e.g.
+``stage1.lr: expected a number > 0, got -1`` or
+``stage1.stepz: unknown key; did you mean 'steps'? valid keys of [stage1]: steps, ...``.
+
+Units: lengths in ``render`` are NeRF-world units (after the dataset's world set-up, see
+:mod:`pmrs.data`); RVS translations are dataset units (metres for 7-Scenes and Cambridge);
+angles are degrees; ``steps`` count optimiser steps.
+
+A complete file (these are the defaults, i.e. DFNet's numbers):
+
+.. code-block:: toml
+
+    # preset = "quick"            # start from a preset (see PRESETS); omit for the defaults
+    run_dir = "runs/nerf"         # checkpoints, logs, renders; relative to the current dir
+    seed = 0
+    device = "auto"               # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
+
+    [data]
+    kind = "synthetic"            # synthetic | transforms | 7scenes | cambridge | colmap
+    root = "out/builtin/dataset"  # "synthetic": the built-in scene is generated here if missing
+    downsample = 1                # integer image downsampling factor
+    white_background = true       # composite RGBA images on white (else black)
+    eval_split = "test_or_val"    # transforms datasets: test_or_val | val | test
+    # world_dir = "out/world"     # where the world set-up is stored (default: root)
+    max_eval_images = 8           # held-out views rendered for PSNR / pose error
+    cache_images = true           # keep decoded images in memory
+
+    [model]                       # NeRF-H
+    width = 128                   # hidden units of the MLP (even)
+    depth = 8                     # hidden layers
+    skip = 4                      # layer that re-reads the encoded position (0: none)
+    pos_freqs = 10                # positional-encoding frequencies of x
+    dir_freqs = 4                 # positional-encoding frequencies of the view direction
+    appearance_dim = 48           # appearance embedding size
+    histogram_bins = 10           # colour-histogram bins per channel (appearance input)
+    transient = true              # NeRF-W transient head
+    transient_dim = 16            # transient embedding size
+    pose_feature_dim = 256        # NeRF-P feature channels
+
+    [render]
+    # near = 0.5                  # NeRF units; default: from the dataset's world set-up
+    # far = 6.0
+    n_coarse = 64                 # stratified samples per ray
+    n_fine = 64                   # importance samples per ray (0: coarse only)
+    background = 1.0              # grey level behind the scene; "none": no background
+    chunk = 8192                  # rays per forward pass
+    posemap_stride = 16           # pixel stride of the rendered pose-feature map
+
+    [stage1]                      # NeRF-H colour training
+    steps = 50000
+    batch_rays = 1024
+    lr = 5e-4                     # decays exponentially to lr_final over the steps
+    lr_final = 5e-5
+    lambda_u = 0.01               # transient sparsity weight (NeRF-W)
+    log_every = 50
+    eval_every = 5000
+    checkpoint_every = 2500
+
+    [stage2]                      # NeRF-P pose branch + pose decoder
+    steps = 10000
+    batch_poses = 8
+    perturbed_fraction = 0.5      # share of each batch drawn as RVS-perturbed poses
+    perturb_trans_m = 0.2         # RVS translation bound, dataset units (metres)
+    perturb_rot_deg = 10.0        # RVS rotation bound, degrees
+    lr = 1e-4
+    lr_final = 1e-5
+    log_every = 50
+    eval_every = 1000
+    checkpoint_every = 1000
+
+Example::
+
+    from pmrs.nerf import config
+    cfg = config.load_config("my.toml", preset="quick", overrides=["stage1.steps=100"])
+    cfg = config.replace(cfg, **{"render.near": 0.5})
+    config.save_config(cfg, "runs/quick/config.toml")   # load_config() of it == cfg
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import errno
+import math
+import os
+import re
+import tempfile
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import tomli_w
+
+from ..errors import ArgumentTypeError, ConfigError, PmFileNotFoundError
+
+__all__ = [
+    "DATA_KINDS",
+    "EVAL_SPLITS",
+    "PRESETS",
+    "DataConfig",
+    "ModelConfig",
+    "RenderConfig",
+    "Stage1Config",
+    "Stage2Config",
+    "TrainConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "default_config",
+    "load_config",
+    "preset_names",
+    "replace",
+    "save_config",
+]
+
+DATA_KINDS: tuple[str, ...] = ("synthetic", "transforms", "7scenes", "cambridge", "colmap")
+"""Valid values of ``data.kind`` (the loaders of :func:`pmrs.data.load_scene`)."""
+
+EVAL_SPLITS: tuple[str, ...] = ("test_or_val", "val", "test")
+"""Valid values of ``data.eval_split``."""
+
+_NONE_WORDS = ("none", "null")
+_DEVICE_RE = re.compile(r"auto|cpu|cuda(:[0-9]+)?")
+_SEED_MAX = 2**63 - 1  # TOML integers are signed 64-bit
+
+
+# --------------------------------------------------------------------------------------------
+# Checking helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _fmt(value: Any) -> str:
+    """A value as written in messages: integer-valued floats without ``.0`` (``-1``)."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e16:
+        return str(int(value))
+    return repr(value)
+
+
+def _got(value: Any) -> str:
+    return f"{_fmt(value)} ({type(value).__name__})"
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    """``X | None`` -> ``(X, True)``; ``X`` -> ``(X, False)``."""
+    args = typing.get_args(tp)
+    if args and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return rest[0], True
+    return tp, False
+
+
+_TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "a boolean"}
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Type-check ``value`` for a field of annotation ``tp``; return it normalised.
+
+    Ints are accepted for floats (and become floats); ``"none"``/``"null"`` become None for
+    optional fields; bool is never an int.
+    """
+    base, optional = _unwrap_optional(tp)
+    if optional:
+        if value is None:
+            return None
+        if isinstance(value, str) and value.strip().lower() in _NONE_WORDS:
+            return None
+    what = _TYPE_WORDS[base] + (" or none" if optional else "")
+    if base is bool:
+        if isinstance(value, bool):
+            return value
+    elif base is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return int(value)
+    elif base is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = float(value)
+            if not math.isfinite(value):
+                raise ConfigError(f"{key}: expected a finite number, got {_fmt(value)}")
+            return value
+    elif base is str:
+        if isinstance(value, str):
+            return value
+    else:  # pragma: no cover - a schema bug
+        raise TypeError(f"{key}: unsupported field type {tp!r}")
+    if value is None:
+        raise ConfigError(f"{key}: expected {what}, got none (this field is not optional)")
+    raise ConfigError(f"{key}: expected {what}, got {_got(value)}")
+
+
+# A rule is (predicate, description of what is expected); it sees the normalised, non-None value.
+_Rule = tuple[Callable[[Any], bool], str]
+
+
+def _ge(lo: float, what: str = "an integer") -> _Rule:
+    return (lambda v: v >= lo), f"{what} >= {_fmt(lo)}"
+
+
+def _gt(lo: float, what: str = "a number") -> _Rule:
+    return (lambda v: v > lo), f"{what} > {_fmt(lo)}"
+
+
+def _within(lo: float, hi: float, what: str = "a number") -> _Rule:
+    return (lambda v: lo <= v <= hi), f"{what} in [{_fmt(lo)}, {_fmt(hi)}]"
+
+
+def _one_of(choices: Sequence[str]) -> _Rule:
+    return (lambda v: v in choices), "one of " + ", ".join(repr(c) for c in choices)
+
+
+_NON_EMPTY: _Rule = ((lambda v: v.strip() != ""), "a non-empty string")
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    cached = _TYPES_CACHE.get(cls)
+    if cached is None:
+        hints = typing.get_type_hints(cls)
+        cached = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+        _TYPES_CACHE[cls] = cached
+    return cached
+
+
+_TYPES_CACHE: dict[type, dict[str, Any]] = {}
+
+
+class _Section:
+    """Shared checking of the five section dataclasses (``[data]``, ``[model]``, ...)."""
+
+    def _normalised(self) -> dict[str, Any]:
+        prefix = _SECTION_NAME[type(self)] + "."
+        out = {}
+        for name, tp in _field_types(type(self)).items():
+            value = _coerce(prefix + name, getattr(self, name), tp)
+            rule = _RULES[type(self)].get(name)
+            if rule is not None and value is not None:
+                ok, what = rule
+                if not ok(value):
+                    raise ConfigError(f"{prefix}{name}: expected {what}, got {_fmt(value)}")
+            out[name] = value
+        return out
+
+    def __post_init__(self) -> None:
+        for name, value in self._normalised().items():
+            object.__setattr__(self, name, value)
+        self._cross_check()
+
+    def _cross_check(self) -> None:
+        """Checks that involve several fields (run after the per-field ones)."""
+
+    def validate(self) -> None:
+        """Re-check every field; raise :class:`ConfigError` naming the dotted key if one is bad."""
+        self._normalised()
+        self._cross_check()
+
+
+# --------------------------------------------------------------------------------------------
+# The configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataConfig(_Section):
+    """``[data]``: which scene to train on and how to load it (see :func:`pmrs.data.load_scene`)."""
+
+    kind: str = "synthetic"
+    """Dataset loader: one of :data:`DATA_KINDS`. ``"synthetic"`` is the built-in synthetic
+    room, generated into ``root`` if that folder has no scene yet."""
+    root: str = "out/builtin/dataset"
+    """The scene folder (relative paths are relative to the current directory)."""
+    downsample: int = 1
+    """Integer image downsampling factor (>= 1, area filter); intrinsics follow."""
+    white_background: bool = True
+    """Composite RGBA images on white (else black)."""
+    eval_split: str = "test_or_val"
+    """Held-out split of ``transforms`` datasets: ``"test_or_val"``, ``"val"`` or ``"test"``."""
+    world_dir: str | None = None
+    """Folder where the automatic world set-up is stored and looked up (None: ``root``; use
+    another folder for read-only datasets)."""
+    max_eval_images: int = 8
+    """Number of held-out views (>= 1) rendered at each evaluation, for PSNR and pose error."""
+    cache_images: bool = True
+    """Keep decoded images in memory (else decode them on every use)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig(_Section):
+    """``[model]``: the NeRF-H / NeRF-P architecture (DFNet's defaults)."""
+
+    width: int = 128
+    """Hidden units per MLP layer (even, >= 2)."""
+    depth: int = 8
+    """Number of hidden layers of the density MLP (>= 1)."""
+    skip: int = 4
+    """Layer after which the encoded position is concatenated again: 0 for none, else in
+    ``[1, depth - 1]``."""
+    pos_freqs: int = 10
+    """Positional-encoding frequencies of the 3-d position (0..30)."""
+    dir_freqs: int = 4
+    """Positional-encoding frequencies of the view direction (0..30)."""
+    appearance_dim: int = 48
+    """Size of the per-image appearance embedding (>= 1)."""
+    histogram_bins: int = 10
+    """Colour-histogram bins per channel fed to the appearance encoder (>= 1)."""
+    transient: bool = True
+    """Add the NeRF-W transient head (uncertainty + transient colour) for cluttered scenes."""
+    transient_dim: int = 16
+    """Size of the transient embedding (>= 1; unused without ``transient``)."""
+    pose_feature_dim: int = 256
+    """Channels of NeRF-P's pose features, i.e. of the rendered pose-feature map (>= 1)."""
+
+    def _cross_check(self) -> None:
+        if self.skip != 0 and not 1 <= self.skip <= self.depth - 1:
+            allowed = "0 (no skip)" if self.depth < 2 else (
+                f"0 (no skip) or an integer in [1, depth - 1] = [1, {self.depth - 1}]"
+            )
+            raise ConfigError(f"model.skip: expected {allowed}, got {self.skip}")
+
+
+@dataclass(frozen=True)
+class RenderConfig(_Section):
+    """``[render]``: volume rendering along rays."""
+
+    near: float | None = None
+    """Near bound of the rays, NeRF-world units (>= 0; None: from the dataset's world set-up)."""
+    far: float | None = None
+    """Far bound of the rays, NeRF-world units (> near; None: from the world set-up)."""
+    n_coarse: int = 64
+    """Stratified samples per ray (>= 3)."""
+    n_fine: int = 64
+    """Importance (hierarchical) samples per ray (>= 0; 0 renders the coarse samples only)."""
+    background: float | None = 1.0
+    """Grey level in [0, 1] blended with the transmittance left at the far bound (1.0: white);
+    None: no background (the leftover transmittance contributes nothing, as on black)."""
+    chunk: int = 8192
+    """Rays per forward pass when rendering images (>= 1; bounds memory, not results)."""
+    posemap_stride: int = 16
+    """Pixel stride (>= 1) at which NeRF-P's pose-feature map is rendered."""
+
+    def _cross_check(self) -> None:
+        if self.near is not None and self.far is not None and not self.far > self.near:
+            raise ConfigError(
+                f"render.far: expected a number > render.near ({_fmt(self.near)}), "
+                f"got {_fmt(self.far)}"
+            )
+
+
+@dataclass(frozen=True)
+class Stage1Config(_Section):
+    """``[stage1]``: NeRF-H colour training on random batches of training rays."""
+
+    steps: int = 50000
+    """Optimiser steps (>= 0; 0 skips the stage)."""
+    batch_rays: int = 1024
+    """Rays per step (>= 1)."""
+    lr: float = 5e-4
+    """Initial Adam learning rate (> 0)."""
+    lr_final: float = 5e-5
+    """Learning rate at the last step (> 0); it decays exponentially from ``lr``."""
+    lambda_u: float = 0.01
+    """Weight of NeRF-W's transient-density sparsity loss (>= 0)."""
+    log_every: int = 50
+    """Steps between log lines / scalars (>= 1)."""
+    eval_every: int = 5000
+    """Steps between evaluations on held-out views (>= 1)."""
+    checkpoint_every: int = 2500
+    """Steps between checkpoints (>= 1)."""
+
+
+@dataclass(frozen=True)
+class Stage2Config(_Section):
+    """``[stage2]``: NeRF-P pose branch and pose decoder training (NeRF-H frozen)."""
+
+    steps: int = 10000
+    """Optimiser steps (>= 0; 0 skips the stage)."""
+    batch_poses: int = 8
+    """Camera poses per step (>= 1)."""
+    perturbed_fraction: float = 0.5
+    """Share (in [0, 1]) of each batch drawn as RVS-perturbed training poses; the rest are
+    training poses."""
+    perturb_trans_m: float = 0.2
+    """RVS translation bound per axis (>= 0), dataset units (metres)."""
+    perturb_rot_deg: float = 10.0
+    """RVS rotation bound per axis, degrees (in [0, 180])."""
+    lr: float = 1e-4
+    """Initial Adam learning rate (> 0)."""
+    lr_final: float = 1e-5
+    """Learning rate at the last step (> 0); it decays exponentially from ``lr``."""
+    log_every: int = 50
+    """Steps between log lines / scalars (>= 1)."""
+    eval_every: int = 1000
+    """Steps between evaluations (pose error on held-out views, >= 1)."""
+    checkpoint_every: int = 1000
+    """Steps between checkpoints (>= 1)."""
+
+
+_RULES: dict[type, dict[str, _Rule]] = {
+    DataConfig: {
+        "kind": _one_of(DATA_KINDS),
+        "root": _NON_EMPTY,
+        "downsample": _ge(1),
+        "eval_split": _one_of(EVAL_SPLITS),
+        "world_dir": _NON_EMPTY,
+        "max_eval_images": _ge(1),
+    },
+    ModelConfig: {
+        "width": ((lambda v: v >= 2 and v % 2 == 0), "an even integer >= 2"),
+        "depth": _ge(1),
+        "skip": _ge(0),
+        "pos_freqs": _within(0, 30, "an integer"),
+        "dir_freqs": _within(0, 30, "an integer"),
+        "appearance_dim": _ge(1),
+        "histogram_bins": _ge(1),
+        "transient_dim": _ge(1),
+        "pose_feature_dim": _ge(1),
+    },
+    RenderConfig: {
+        "near": _ge(0, "a number"),
+        "far": _gt(0),
+        "n_coarse": _ge(3),
+        "n_fine": _ge(0),
+        "background": _within(0, 1),
+        "chunk": _ge(1),
+        "posemap_stride": _ge(1),
+    },
+    Stage1Config: {
+        "steps": _ge(0),
+        "batch_rays": _ge(1),
+        "lr": _gt(0),
+        "lr_final": _gt(0),
+        "lambda_u": _ge(0, "a number"),
+        "log_every": _ge(1),
+        "eval_every": _ge(1),
+        "checkpoint_every": _ge(1),
+    },
+    Stage2Config: {
+        "steps": _ge(0),
+        "batch_poses": _ge(1),
+        "perturbed_fraction": _within(0, 1),
+        "perturb_trans_m": _ge(0, "a number"),
+        "perturb_rot_deg": _within(0, 180),
+        "lr": _gt(0),
+        "lr_final": _gt(0),
+        "log_every": _ge(1),
+        "eval_every": _ge(1),
+        "checkpoint_every": _ge(1),
+    },
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The whole configuration of ``pmrs nerf train``. Build it with :func:`load_config`,
+    :func:`config_from_dict`, :func:`default_config` or directly; every path validates."""
+
+    preset: str | None = None
+    """Name of the preset (:data:`PRESETS`) this configuration started from, or None. Only a
+    record: changing it (e.g. with :func:`replace`) does not re-apply a preset."""
+    run_dir: str = "runs/nerf"
+    """Output folder: checkpoints, logs, renders (relative paths: relative to the current
+    directory)."""
+    seed: int = 0
+    """Seed of every random generator (ray batches, RVS poses, initialisation), >= 0."""
+    device: str = "auto"
+    """``"auto"`` (cuda if available, else cpu), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """``[data]``: the scene."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """``[model]``: the network architecture."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+    """``[render]``: volume rendering."""
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    """``[stage1]``: NeRF-H colour training."""
+    stage2: Stage2Config = field(default_factory=Stage2Config)
+    """``[stage2]``: NeRF-P pose branch + pose decoder training."""
+
+    def __post_init__(self) -> None:
+        for name, cls in _SECTIONS.items():
+            value = getattr(self, name)
+            if isinstance(value, Mapping):  # friendly: a partial table becomes its section
+                _check_table(name, value, cls, "")
+                object.__setattr__(self, name, cls(**value))
+        for name, value in self._normalised_scalars().items():
+            object.__setattr__(self, name, value)
+        self.validate()
+
+    def _normalised_scalars(self) -> dict[str, Any]:
+        types = _field_types(TrainConfig)
+        out = {name: _coerce(name, getattr(self, name), types[name]) for name in _SCALARS}
+        if out["preset"] is not None:
+            _check_preset(out["preset"])
+        if not out["run_dir"].strip():
+            raise ConfigError(f"run_dir: expected a non-empty string, got {out['run_dir']!r}")
+        if not 0 <= out["seed"] <= _SEED_MAX:
+            raise ConfigError(f"seed: expected an integer in [0, 2**63 - 1], got {out['seed']}")
+        if not _DEVICE_RE.fullmatch(out["device"]):
+            raise ConfigError(
+                f"device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {out['device']!r}"
+            )
+        return out
+
+    def validate(self) -> None:
+        """Check every value; raise :class:`ConfigError` naming the first bad dotted key, e.g.
+        ``stage1.lr: expected a number > 0, got -1``. Every constructor path runs it."""
+        self._normalised_scalars()
+        for name, cls in _SECTIONS.items():
+            value = getattr(self, name)
+            if not isinstance(value, cls):
+                raise ConfigError(
+                    f"{name}: expected a {cls.__name__} or a table, got {_got(value)}"
+                )
+            value.validate()
+
+
+_SECTIONS: dict[str, type] = {
+    "data": DataConfig,
+    "model": ModelConfig,
+    "render": RenderConfig,
+    "stage1": Stage1Config,
+    "stage2": Stage2Config,
+}
+_SECTION_NAME: dict[type, str] = {cls: name for name, cls in _SECTIONS.items()}
+_SCALARS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.name not in _SECTIONS
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------------------------
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The built-in synthetic room (pmrs.synthetic), 160x120 at downsample 1, generated into
+    # out/builtin/dataset if missing. No clutter or lighting change in a synthetic scene, so no
+    # transient head. Shorter schedules than DFNet's real-scene ones suffice.
+    "builtin": {
+        "data": {"kind": "synthetic", "root": "out/builtin/dataset", "downsample": 1},
+        "model": {"transient": False},
+        "render": {"posemap_stride": 16},
+        "stage1": {"steps": 20000},
+        "stage2": {"steps": 4000},
+    },
+    # The built-in scene at downsample 2 (80x60) with a small network and short schedules:
+    # trains both stages in a few minutes on 2 CPU cores (a smoke test of the whole pipeline,
+    # not a good model).
+    "quick": {
+        "run_dir": "runs/quick",
+        "data": {
+            "kind": "synthetic",
+            "root": "out/builtin/dataset",
+            "downsample": 2,
+            "max_eval_images": 4,
+        },
+        "model": {
+            "width": 64,
+            "depth": 4,
+            "skip": 2,
+            "pos_freqs": 6,
+            "dir_freqs": 2,
+            "appearance_dim": 8,
+            "transient": False,
+            "pose_feature_dim": 64,
+        },
+        "render": {"n_coarse": 32, "n_fine": 32, "chunk": 4096, "posemap_stride": 16},
+        "stage1": {
+            "steps": 1500,
+            "batch_rays": 1024,
+            "lr": 5e-3,
+            "lr_final": 5e-4,
+            "log_every": 25,
+            "eval_every": 500,
+            "checkpoint_every": 500,
+        },
+        "stage2": {
+            "steps": 300,
+            "batch_poses": 8,
+            "lr": 1e-3,
+            "lr_final": 1e-4,
+            "log_every": 25,
+            "eval_every": 150,
+            "checkpoint_every": 150,
+        },
+    },
+    # Microsoft 7-Scenes (indoor, real RGB-D captures), 320x240 at downsample 2. The root is a
+    # placeholder: point data.root at the scene folder (chess, fire, heads, ...). Real captures
+    # have exposure changes and clutter: transient head on. The paper's indoor RVS bounds
+    # (0.2 m, 10 deg); no background (the rays end inside the room).
+    "7scenes": {
+        "data": {"kind": "7scenes", "root": "data/7scenes/chess", "downsample": 2},
+        "model": {"transient": True},
+        "render": {"background": None},
+        "stage1": {"steps": 200000},
+        "stage2": {"steps": 20000, "perturb_trans_m": 0.2, "perturb_rot_deg": 10.0},
+    },
+    # Cambridge Landmarks (outdoor, city scale), downsample 4. The root is a placeholder (e.g.
+    # ShopFacade, KingsCollege, OldHospital, StMarysChurch). Pedestrians and cars: transient
+    # head on. The paper's outdoor RVS bounds (3 m, 7.5 deg); no background.
+    "cambridge": {
+        "data": {"kind": "cambridge", "root": "data/cambridge/ShopFacade", "downsample": 4},
+        "model": {"transient": True},
+        "render": {"background": None},
+        "stage1": {"steps": 200000},
+        "stage2": {"perturb_trans_m": 3.0, "perturb_rot_deg": 7.5},
+    },
+    # NeRF-synthetic scenes (Blender transforms_*.json, RGBA on white), downsample 2 (400x400
+    # for 800x800 images). Clean renders: no transient head; white background to match the
+    # composited images; RVS bounds suited to the object-centric scale.
+    "nerf_synthetic": {
+        "data": {
+            "kind": "transforms",
+            "root": "../shared/data/lego",
+            "downsample": 2,
+            "white_background": True,
+        },
+        "model": {"transient": False},
+        "render": {"background": 1.0},
+        "stage1": {"steps": 50000},
+        "stage2": {"perturb_trans_m": 0.3, "perturb_rot_deg": 10.0},
+    },
+}
+"""Named partial overrides of the defaults, as nested tables (see the comments in the source)."""
+
+
+def preset_names() -> tuple[str, ...]:
+    """The names of :data:`PRESETS`, in definition order."""
+    return tuple(PRESETS)
+
+
+def _check_preset(name: Any) -> str:
+    if not isinstance(name, str):
+        raise ConfigError(f"preset: expected a string, got {_got(name)}")
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ConfigError(
+            f"preset: unknown preset {name!r}; {hint}valid presets: {', '.join(PRESETS)}"
+        )
+    return name
+
+
+# --------------------------------------------------------------------------------------------
+# Building from nested tables
+# --------------------------------------------------------------------------------------------
+
+
+def _unknown_key(dotted: str, key: str, valid: Sequence[str], table: str, source: str) -> None:
+    close = difflib.get_close_matches(key, list(valid), n=1)
+    if close:
+        hint = f"did you mean {close[0]!r}? "
+    else:  # the key may belong to another table: "stage1.width" -> "model.width"
+        elsewhere = [f"{s}.{key}" for s, cls in _SECTIONS.items() if key in _field_types(cls)]
+        hint = f"did you mean {' or '.join(repr(e) for e in elsewhere)}? " if elsewhere else ""
+    raise ConfigError(f"{source}{dotted}: unknown key; {hint}valid keys of {table}: "
+                      + ", ".join(valid))
+
+
+def _check_table(name: str, table: Any, cls: type, source: str) -> None:
+    """Check that ``table`` is a mapping with known keys of the right types for section ``cls``."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{source}{name}: expected a table, got {_got(table)}")
+    types = _field_types(cls)
+    for key, value in table.items():
+        if key not in types:
+            _unknown_key(f"{name}.{key}", str(key), list(types), f"[{name}]", source)
+        try:
+            _coerce(f"{name}.{key}", value, types[key])
+        except ConfigError as e:
+            raise ConfigError(f"{source}{e}") from None
+
+
+def _check_layer(layer: Any, source: str) -> None:
+    """Check one layer (a preset, the file, the overrides): known keys and right types."""
+    if not isinstance(layer, Mapping):
+        raise ConfigError(f"{source}expected a table of settings, got {_got(layer)}")
+    types = _field_types(TrainConfig)
+    for key, value in layer.items():
+        if key in _SECTIONS:
+            _check_table(key, value, _SECTIONS[key], source)
+        elif key in _SCALARS:
+            if isinstance(value, Mapping):
+                raise ConfigError(f"{source}{key}: expected a value, got a table")
+            try:
+                _coerce(key, value, types[key])
+            except ConfigError as e:
+                raise ConfigError(f"{source}{e}") from None
+        else:
+            _unknown_key(str(key), str(key), list(types), "the top-level table", source)
+
+
+def _merge(into: dict[str, Any], layer: Mapping[str, Any]) -> None:
+    for key, value in layer.items():
+        if isinstance(value, Mapping):
+            _merge(into.setdefault(key, {}), value)
+        else:
+            into[key] = copy.deepcopy(value)
+
+
+def _build(preset: str | None, layers: Sequence[tuple[str, Mapping[str, Any]]]) -> TrainConfig:
+    """defaults <- PRESETS[preset] <- each layer, then construct (and validate)."""
+    if preset is not None:
+        _check_preset(preset)
+        layers = [(f"preset {preset!r}: ", PRESETS[preset]), *layers]
+    merged: dict[str, Any] = {}
+    for source, layer in layers:
+        _check_layer(layer, source)
+        _merge(merged, layer)
+    merged["preset"] = preset
+    sections = {name: cls(**merged.pop(name, {})) for name, cls in _SECTIONS.items()}
+    return TrainConfig(**merged, **sections)
+
+
+def _preset_of(d: Mapping[str, Any], source: str) -> str | None:
+    value = d.get("preset")
+    try:
+        return _coerce("preset", value, str | None)
+    except ConfigError as e:
+        raise ConfigError(f"{source}{e}") from None
+
+
+def default_config() -> TrainConfig:
+    """The defaults (DFNet's numbers) on the built-in synthetic scene."""
+    return TrainConfig()
+
+
+def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
+    """Build a configuration from nested tables (the shape of the TOML file).
+
+    Keys left out take their defaults; if ``d`` has a top-level ``preset``, that preset's
+    values stand in for the keys left out. Strict: an unknown key raises :class:`ConfigError`
+    naming the dotted key, suggesting a close match and listing the valid keys of its table.
+    """
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"expected a table of settings, got {_got(d)}")
+    return _build(_preset_of(d, ""), [("", {k: v for k, v in d.items() if k != "preset"})])
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The configuration as nested plain dicts (the shape of the TOML file); None values are
+    omitted, since TOML has no null."""
+    _check_cfg(cfg)
+    out: dict[str, Any] = {}
+    for name in _SCALARS:
+        value = getattr(cfg, name)
+        if value is not None:
+            out[name] = value
+    for name in _SECTIONS:
+        section = getattr(cfg, name)
+        out[name] = {
+            f.name: getattr(section, f.name)
+            for f in dataclasses.fields(section)
+            if getattr(section, f.name) is not None
+        }
+    return out
+
+
+def _check_cfg(cfg: Any) -> None:
+    if not isinstance(cfg, TrainConfig):
+        raise ArgumentTypeError(f"cfg: expected a TrainConfig, got {type(cfg).__name__}")
+
+
+# --------------------------------------------------------------------------------------------
+# Files and overrides
+# --------------------------------------------------------------------------------------------
+
+
+def _read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    p = Path(path)
+    if not p.exists():
+        raise PmFileNotFoundError(errno.ENOENT, f"config file not found: {p}", str(p))
+    if p.is_dir():
+        raise ConfigError(f"{p}: expected a TOML file, got a directory")
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not a UTF-8 text file ({e})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: invalid TOML: {e}") from None
+
+
+def _field_type_at(parts: Sequence[str], source: str) -> Any:
+    """The annotation of the field named by dotted ``parts``; ConfigError if there is none."""
+    top = _field_types(TrainConfig)
+    dotted = ".".join(parts)
+    head = parts[0]
+    if head not in top:
+        _unknown_key(dotted, head, list(top), "the top-level table", source)
+    if head in _SCALARS:
+        if len(parts) > 1:
+            raise ConfigError(f"{source}{dotted}: unknown key; {head!r} is a value, not a table")
+        return top[head]
+    if len(parts) == 1:
+        return Mapping  # a whole section
+    types = _field_types(_SECTIONS[head])
+    if parts[1] not in types:
+        _unknown_key(dotted, parts[1], list(types), f"[{head}]", source)
+    if len(parts) > 2:
+        raise ConfigError(
+            f"{source}{dotted}: unknown key; '{head}.{parts[1]}' is a value, not a table"
+        )
+    return types[parts[1]]
+
+
+def _parse_override(text: Any) -> tuple[list[str], Any]:
+    """``"stage1.steps=100"`` -> ``(["stage1", "steps"], 100)``."""
+    if not isinstance(text, str):
+        raise ConfigError(f"override {text!r}: expected a 'dotted.key=value' string")
+    source = f"override {text!r}: "
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ConfigError(f"{source}expected 'dotted.key=value', e.g. 'stage1.steps=100'")
+    parts = [p.strip() for p in key.split(".")]
+    if any(not p for p in parts):
+        raise ConfigError(f"{source}malformed key {key!r}")
+    if parts == ["preset"]:
+        raise ConfigError(
+            f"{source}the preset cannot be set by an override; pass it as the preset "
+            "(--preset) instead"
+        )
+    tp = _field_type_at(parts, source)
+    base, _ = _unwrap_optional(tp)
+    try:
+        value: Any = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    if base is str and not isinstance(value, str):
+        value = raw  # "data.root=2024" is the folder "2024"
+    elif base is bool and isinstance(value, str) and value.lower() in ("true", "false"):
+        value = value.lower() == "true"
+    return parts, value
+
+
+def _overrides_layer(overrides: Sequence[str]) -> list[tuple[str, dict[str, Any]]]:
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    layers = []
+    for text in overrides:
+        parts, value = _parse_override(text)
+        layer: dict[str, Any] = {}
+        node = layer
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+        layers.append((f"override {text!r}: ", layer))
+    return layers
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    *,
+    preset: str | None = None,
+    overrides: Sequence[str] = (),
+) -> TrainConfig:
+    """Read a configuration: defaults <- preset <- the file's values <- ``overrides``.
+
+    Args:
+        path: a TOML file (see the module docs), or None for no file.
+        preset: a name of :data:`PRESETS`; it wins over the file's top-level ``preset`` key.
+        overrides: ``"dotted.key=value"`` strings, applied in order (``"stage1.steps=100"``,
+            ``"render.near=0.5"``, ``"data.world_dir=none"``, ``"model.transient=false"``).
+
+    Raises:
+        PmFileNotFoundError: ``path`` does not exist.
+        ConfigError: invalid TOML (with tomllib's line and column), an unknown key or preset,
+            a wrong type or a value out of range; the message names the dotted key.
+    """
+    file_layer: dict[str, Any] = {}
+    source = ""
+    if path is not None:
+        file_layer = _read_toml(path)
+        source = f"{os.fspath(path)}: "
+        file_preset = _preset_of(file_layer, source)
+        file_layer.pop("preset", None)
+        if preset is None:
+            preset = file_preset
+    if preset is not None:
+        _check_preset(preset)
+    return _build(preset, [(source, file_layer), *_overrides_layer(overrides)])
+
+
+def _toml_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """:func:`config_to_dict`, plus ``"none"`` for None values whose preset/default is not
+    None (so that :func:`load_config` of the file gives ``cfg`` back)."""
+    out = config_to_dict(cfg)
+    base = _build(cfg.preset, [])
+    for name in _SECTIONS:
+        section, base_section = getattr(cfg, name), getattr(base, name)
+        for f in dataclasses.fields(section):
+            if getattr(section, f.name) is None and getattr(base_section, f.name) is not None:
+                out[name][f.name] = "none"
+    return out
+
+
+def save_config(cfg: TrainConfig, path: str | os.PathLike[str]) -> None:
+    """Write ``cfg`` as TOML, atomically (a temporary file in the same folder, then
+    ``os.replace``); missing parent folders are created. ``load_config(path) == cfg``."""
+    _check_cfg(cfg)
+    cfg.validate()
+    text = (
+        "# pmrs nerf train configuration (pmrs.nerf.config); load with --config FILE\n"
+        + tomli_w.dumps(_toml_dict(cfg))
+    )
+    p = Path(path)
+    parent = p.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = p.stat().st_mode & 0o777
+    except FileNotFoundError:
+        mode = 0o644
+    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def replace(cfg: TrainConfig, /, **changes: Any) -> TrainConfig:
+    """A copy of ``cfg`` with dotted keys changed, validated:
+    ``replace(cfg, **{"stage1.steps": 10, "render.near": None, "seed": 3})``.
+
+    A section name takes a section instance (replacing it) or a mapping (a partial update):
+    ``replace(cfg, stage2={"steps": 5})``. Values are Python values (not override strings).
+    Changing ``preset`` only changes the recorded name.
+    """
+    _check_cfg(cfg)
+    top: dict[str, Any] = {}
+    per_section: dict[str, dict[str, Any]] = {}
+    for key, value in changes.items():
+        parts = key.split(".")
+        _field_type_at(parts, "")
+        if len(parts) == 1 and parts[0] in _SECTIONS:
+            cls = _SECTIONS[key]
+            if isinstance(value, cls):
+                top[key] = value
+            else:
+                _check_table(key, value, cls, "")
+                per_section.setdefault(key, {}).update(value)
+        elif len(parts) == 1:
+            top[key] = value
+        else:
+            per_section.setdefault(parts[0], {})[parts[1]] = value
+    for name, updates in per_section.items():
+        section = top.get(name, getattr(cfg, name))
+        top[name] = dataclasses.replace(section, **updates)
+    return dataclasses.replace(cfg, **top)

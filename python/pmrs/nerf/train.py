@@ -1,0 +1,455 @@
+"""Two-stage NeRF-P training: stage 1 trains the colour fields (NeRF-H, NeRF-W loss), stage 2
+freezes them and trains the pose branch and the PoseMap pose decoder (L2 on the 12 numbers of
+the 3x4 ``c2w``, on training poses and on RVS-perturbed training poses).
+
+Everything random is drawn from generators keyed by ``(seed, stage, step)``: the rays of a
+batch, the stratified jitter, the importance draws and the pose perturbations. A run that is
+interrupted (Ctrl-C, or ``stop_after``) writes a checkpoint and can be resumed
+(``resume=True``); the resumed run ends bit-identical to an uninterrupted one.
+
+Run directory layout::
+
+    <run_dir>/config.toml            the resolved configuration
+    <run_dir>/pmrs_world.json        the world set-up (dataset -> NeRF world)
+    <run_dir>/checkpoints/step-XXXXXXXX.safetensors   weights + optimizer + training state
+    <run_dir>/tb/                    TensorBoard scalars (stage1/*, stage2/*, eval/*)
+    <run_dir>/metrics.jsonl          one JSON line per evaluation
+    <run_dir>/summary.json           the final evaluation and wall times
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .. import data as pm_data
+from .. import metrics as pm_metrics
+from .. import rvs as pm_rvs
+from .. import synthetic as pm_synthetic
+from ..camera import Intrinsics
+from ..errors import ConfigError, DatasetError
+from . import NerfModel, RenderSettings, luminance_histogram, nerfw_loss, psnr
+from . import checkpoint as ckpt
+from .config import TrainConfig, config_to_dict, save_config
+
+__all__ = ["SceneTensors", "load_scene_tensors", "build_model", "train", "evaluate_psnr",
+           "evaluate_pose"]
+
+_KINDS = {"synthetic": "7scenes", "transforms": "transforms", "7scenes": "7scenes",
+          "cambridge": "cambridge", "colmap": "colmap"}
+
+
+@dataclass
+class SceneTensors:
+    """A scene prepared for training: images as uint8, poses in the NeRF world."""
+
+    images: torch.Tensor
+    """Training images ``[N, H, W, 3]`` uint8."""
+    c2w: torch.Tensor
+    """Training poses ``[N, 4, 4]`` float32, NeRF world, OpenGL axes."""
+    focal: torch.Tensor
+    """Per-image ``[N, 4]`` float32: ``fx, fy, cx, cy`` (pixels)."""
+    histograms: torch.Tensor
+    """Per-image luminance histograms ``[N, bins]`` float32."""
+    intrinsics: Intrinsics
+    """Intrinsics of the first training image (the PoseMap grid's)."""
+    test_images: torch.Tensor
+    """Held-out images ``[M, H, W, 3]`` float32 in ``[0, 1]`` (at most ``max_eval_images``)."""
+    test_c2w: torch.Tensor
+    """Their poses ``[M, 4, 4]`` float32, NeRF world."""
+    test_histograms: torch.Tensor
+    """``[M, bins]``."""
+    test_intrinsics: list[Intrinsics]
+    near: float
+    far: float
+    scale: float
+    """NeRF units per dataset unit (metres for 7-Scenes / Cambridge)."""
+    world_file: str | None
+
+
+def _ensure_builtin(root: Path, seed: int) -> None:
+    if not (root / "scene.json").is_file():
+        pm_synthetic.write_dataset(root, seed=seed)
+
+
+def _decode_all(split, indices: list[int], batch: int = 64) -> torch.Tensor:
+    out = []
+    for i in range(0, len(indices), batch):
+        out.append(split.images(indices[i:i + batch]))
+    return torch.cat(out, 0)
+
+
+def _evenly(n: int, k: int) -> list[int]:
+    if n <= k:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
+
+
+def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
+    """Load (and for ``kind = "synthetic"`` first generate) the scene of ``cfg.data``; the world
+    set-up is kept in ``data.world_dir`` or the run directory."""
+    d = cfg.data
+    root = Path(d.root)
+    if d.kind == "synthetic":
+        _ensure_builtin(root, 0)
+    world_dir = Path(d.world_dir) if d.world_dir else run_dir
+    world_dir.mkdir(parents=True, exist_ok=True)
+    scene = pm_data.load_scene(_KINDS[d.kind], root, downsample=d.downsample,
+                               white_background=d.white_background, world=True,
+                               world_dir=world_dir, eval_split=d.eval_split)
+    if len(scene.train) == 0 or len(scene.test) == 0:
+        raise DatasetError(f"{root}: needs training and held-out images, got "
+                           f"{len(scene.train)} and {len(scene.test)}")
+    sizes = {(k.width, k.height) for k in (scene.train.intrinsics(i)
+                                           for i in range(len(scene.train)))}
+    if len(sizes) != 1:
+        raise DatasetError(f"{root}: training images of different sizes {sorted(sizes)}; "
+                           "pmrs trains on one image size")
+    n = len(scene.train)
+    images = _decode_all(scene.train, list(range(n)))
+    bins = cfg.model.histogram_bins
+    hist = torch.cat([luminance_histogram(images[i:i + 256], bins)
+                      for i in range(0, n, 256)], 0)
+    images_u8 = (images * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+    del images
+    ks = [scene.train.intrinsics(i) for i in range(n)]
+    focal = torch.tensor([[k.fx, k.fy, k.cx, k.cy] for k in ks], dtype=torch.float32)
+    c2w = scene.train.poses(world=True).to(torch.float32)
+    test_idx = _evenly(len(scene.test), d.max_eval_images)
+    test_images = _decode_all(scene.test, test_idx)
+    world = scene.world or {}
+    near = cfg.render.near if cfg.render.near is not None else float(world["near"])
+    far = cfg.render.far if cfg.render.far is not None else float(world["far"])
+    if not far > near:
+        raise ConfigError(f"render.far: expected > near ({near}), got {far}")
+    return SceneTensors(
+        images=images_u8, c2w=c2w, focal=focal, histograms=hist, intrinsics=ks[0],
+        test_images=test_images,
+        test_c2w=scene.test.poses(world=True)[test_idx].to(torch.float32),
+        test_histograms=luminance_histogram(test_images, bins),
+        test_intrinsics=[scene.test.intrinsics(i) for i in test_idx],
+        near=near, far=far, scale=float(world.get("scale", 1.0)), world_file=scene.world_file,
+    )
+
+
+def build_model(cfg: TrainConfig, device: str) -> NerfModel:
+    """A freshly initialised model of ``cfg.model`` (seeded by ``cfg.seed``)."""
+    m = cfg.model
+    torch.manual_seed(cfg.seed)
+    return NerfModel(width=m.width, depth=m.depth, skip=m.skip, pos_freqs=m.pos_freqs,
+                     dir_freqs=m.dir_freqs, appearance_dim=m.appearance_dim,
+                     histogram_bins=m.histogram_bins, transient=m.transient,
+                     transient_dim=m.transient_dim, pose_feature_dim=m.pose_feature_dim,
+                     device=device)
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def _seed(cfg: TrainConfig, stage: int, step: int) -> int:
+    # A fixed mixing of (seed, stage, step) into 63 bits: every batch has its own stream.
+    x = (cfg.seed * 0x9E3779B97F4A7C15 + stage * 0xBF58476D1CE4E5B9 + step * 0x94D049BB133111EB)
+    return x % (1 << 63)
+
+
+def _lr(base: float, final: float, step: int, steps: int) -> float:
+    if steps <= 1:
+        return base
+    return base * (final / base) ** (step / (steps - 1))
+
+
+def settings_of(cfg: TrainConfig, scene: SceneTensors, **changes: Any) -> RenderSettings:
+    r = cfg.render
+    s = RenderSettings(near=scene.near, far=scene.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
+                       background=r.background)
+    return s.replace(**changes) if changes else s
+
+
+def _ray_batch(scene: SceneTensors, n: int, gen: torch.Generator, device: torch.device):
+    num, h, w, _ = scene.images.shape
+    img = torch.randint(num, (n,), generator=gen)
+    row = torch.randint(h, (n,), generator=gen)
+    col = torch.randint(w, (n,), generator=gen)
+    target = scene.images[img, row, col].to(torch.float32) / 255.0
+    f = scene.focal[img]
+    x = (col.to(torch.float32) + 0.5 - f[:, 2]) / f[:, 0]
+    y = -(row.to(torch.float32) + 0.5 - f[:, 3]) / f[:, 1]
+    d_cam = torch.stack([x, y, -torch.ones_like(x)], -1)
+    pose = scene.c2w[img]
+    dirs = torch.einsum("nij,nj->ni", pose[:, :3, :3], d_cam)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    origins = pose[:, :3, 3]
+    hist = scene.histograms[img]
+    return (origins.to(device), dirs.to(device), hist.to(device), target.to(device))
+
+
+def _pose_batch(cfg: TrainConfig, scene: SceneTensors, step: int, device: torch.device):
+    s2 = cfg.stage2
+    gen = torch.Generator().manual_seed(_seed(cfg, 2, step))
+    idx = torch.randint(scene.c2w.shape[0], (s2.batch_poses,), generator=gen)
+    c2w = scene.c2w[idx].clone()
+    n_pert = int(round(s2.batch_poses * s2.perturbed_fraction))
+    if n_pert > 0 and (s2.perturb_trans_m > 0 or s2.perturb_rot_deg > 0):
+        c2w[:n_pert] = pm_rvs.perturb_poses(
+            c2w[:n_pert], s2.perturb_trans_m * scene.scale, s2.perturb_rot_deg,
+            seed=_seed(cfg, 3, step), clamp_positions=scene.c2w, margin_m=0.0)
+    return c2w.to(device), scene.histograms[idx].to(device)
+
+
+@torch.no_grad()
+def evaluate_psnr(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> dict[str, Any]:
+    """PSNR (dB) of the static fine render of each held-out view; returns the mean and the
+    per-view values."""
+    dev = model.device
+    settings = settings_of(cfg, scene)
+    values = []
+    for i in range(scene.test_images.shape[0]):
+        out = model.render_image(scene.test_c2w[i].to(dev), scene.test_intrinsics[i],
+                                 scene.test_histograms[i:i + 1].to(dev), settings,
+                                 chunk=cfg.render.chunk)
+        values.append(psnr(out.rgb.cpu().clamp(0, 1), scene.test_images[i]))
+    return {"psnr": sum(values) / len(values), "psnr_per_view": values}
+
+
+@torch.no_grad()
+def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> dict[str, Any]:
+    """The pose decoder on PoseMaps rendered at the held-out poses: median translation error in
+    dataset units (``t_err_m``) and rotation error in degrees (``r_err_deg``)."""
+    dev = model.device
+    settings = settings_of(cfg, scene)
+    pm = model.render_posemap(scene.test_c2w.to(dev), scene.intrinsics,
+                              scene.test_histograms.to(dev), settings,
+                              stride=cfg.render.posemap_stride)
+    pred = model.decode_pose(pm).cpu().double()
+    t_err, r_err = pm_metrics.pose_errors(pred, scene.test_c2w.double())
+    t_err_m = t_err / scene.scale  # the world set-up is a similarity: scale back to metres
+    return {"median_t_err_m": float(t_err_m.median()),
+            "median_r_err_deg": float(r_err.median()),
+            "posemap_shape": list(pm.shape)}
+
+
+def _mean(v: list[float]) -> float:
+    return sum(v) / len(v) if v else math.nan
+
+
+class _StopRequest:
+    """The first Ctrl-C (SIGINT) asks the loop to stop at the end of the current step (a
+    checkpoint is then written); a second one interrupts at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+
+class _Log:
+    """TensorBoard scalars and the metrics.jsonl file."""
+
+    def __init__(self, run_dir: Path, purge_step: int | None) -> None:
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(logdir=str(run_dir / "tb"), purge_step=purge_step)
+        self.metrics = run_dir / "metrics.jsonl"
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        for k, v in values.items():
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.tb.add_scalar(k, v, step)
+
+    def record(self, entry: dict[str, Any]) -> None:
+        with open(self.metrics, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    def close(self) -> None:
+        self.tb.flush()
+        self.tb.close()
+
+
+def _stage1_step(model, cfg, scene, opt, step, device):
+    s1 = cfg.stage1
+    for g in opt.param_groups:
+        g["lr"] = _lr(s1.lr, s1.lr_final, step, s1.steps)
+    gen = torch.Generator().manual_seed(_seed(cfg, 1, step))
+    o, d, hist, target = _ray_batch(scene, s1.batch_rays, gen, device)
+    settings = settings_of(cfg, scene, seed=_seed(cfg, 4, step), transient=cfg.model.transient)
+    out = model.render_rays(o, d, hist, settings)
+    coarse = torch.mean((out.rgb_coarse - target) ** 2)
+    if cfg.model.transient:
+        fine = nerfw_loss(out.rgb_transient, target, beta=out.beta,
+                          transient_sigma=out.transient_sigma, lambda_u=s1.lambda_u)
+        shown = out.rgb_transient
+    else:
+        fine = torch.mean((out.rgb - target) ** 2)
+        shown = out.rgb
+    loss = 0.5 * coarse + fine
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return {"loss": float(loss.detach()), "psnr": psnr(shown, target), "lr": opt.param_groups[0]["lr"]}
+
+
+def _stage2_step(model, cfg, scene, opt, step, device):
+    s2 = cfg.stage2
+    for g in opt.param_groups:
+        g["lr"] = _lr(s2.lr, s2.lr_final, step, s2.steps)
+    c2w, hist = _pose_batch(cfg, scene, step, device)
+    settings = settings_of(cfg, scene, seed=_seed(cfg, 5, step))
+    pm = model.render_posemap(c2w, scene.intrinsics, hist, settings,
+                              stride=cfg.render.posemap_stride)
+    pred = model.decode_pose(pm)
+    loss = torch.mean((pred - c2w[:, :3, :4].reshape(-1, 12)) ** 2)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return {"loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"]}
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None) -> dict[str, Any]:
+    """Run (or resume) both stages of ``cfg``; returns the summary (also written to
+    ``<run_dir>/summary.json``).
+
+    Args:
+        resume: continue from the newest checkpoint in ``cfg.run_dir`` (error if none).
+        progress: show a tqdm progress bar.
+        stop_after: stop after this many steps in all (stage 1 then stage 2) as if
+            interrupted: a checkpoint is written and the summary has ``interrupted = True``.
+
+    Ctrl-C stops at the end of the current step, writes a checkpoint and returns with
+    ``interrupted = True`` (a second Ctrl-C interrupts at once). ``summary["losses"]`` has
+    the mean training loss of the first and last 5 steps run by this call, per stage.
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device_name = resolve_device(cfg.device)
+    device = torch.device(device_name)
+    t_start = time.perf_counter()
+    scene = load_scene_tensors(cfg, run_dir)
+    model = build_model(cfg, device_name)
+    opt1 = torch.optim.Adam(model.parameters("color"), lr=cfg.stage1.lr)
+    opt2 = torch.optim.Adam(model.parameters("pose"), lr=cfg.stage2.lr)
+    optimizers = {"stage1": opt1, "stage2": opt2}
+    tensors = model.named_parameters()
+
+    stage, done, history = 1, 0, []
+    if resume:
+        path = ckpt.latest_checkpoint(run_dir)
+        if path is None:
+            raise ConfigError(f"resume: no checkpoint in {run_dir / 'checkpoints'}")
+        state = ckpt.load_checkpoint(path, tensors, optimizers)
+        if state.get("config", {}).get("model") != config_to_dict(cfg)["model"]:
+            raise ConfigError(f"resume: the model configuration differs from the one of {path}")
+        stage, done, history = int(state["stage"]), int(state["step"]), list(state["history"])
+    save_config(cfg, run_dir / "config.toml")
+    steps = {1: cfg.stage1.steps, 2: cfg.stage2.steps}
+    global_done = (done if stage == 1 else steps[1] + done)
+    log = _Log(run_dir, purge_step=global_done if resume else None)
+    times = {"load_s": time.perf_counter() - t_start, "stage1_s": 0.0, "stage2_s": 0.0}
+
+    def save(stage_: int, step_: int) -> Path:
+        state = {"stage": stage_, "step": step_, "global_step": global_done,
+                 "config": config_to_dict(cfg), "history": history}
+        path = ckpt.checkpoint_path(run_dir, global_done)
+        ckpt.save_checkpoint(path, tensors, optimizers, state)
+        return path
+
+    def evaluate(stage_: int, step_: int) -> dict[str, Any]:
+        entry: dict[str, Any] = {"stage": stage_, "step": step_, "global_step": global_done}
+        entry.update(evaluate_psnr(model, cfg, scene))
+        if stage_ == 2:
+            entry.update(evaluate_pose(model, cfg, scene))
+        history.append({k: v for k, v in entry.items() if k != "psnr_per_view"})
+        log.record(entry)
+        log.scalars(global_done, {"eval/psnr": entry["psnr"],
+                                  "eval/median_t_err_m": entry.get("median_t_err_m", math.nan),
+                                  "eval/median_r_err_deg": entry.get("median_r_err_deg",
+                                                                     math.nan)})
+        return entry
+
+    interrupted = False
+    losses: dict[int, list[float]] = {1: [], 2: []}
+    stop = _StopRequest()
+    bar = tqdm(total=steps[1] + steps[2], initial=global_done, disable=not progress,
+               dynamic_ncols=True, desc="nerf")
+    try:
+        for st in (1, 2):
+            if st < stage:
+                continue
+            first = done if st == stage else 0
+            s_cfg = cfg.stage1 if st == 1 else cfg.stage2
+            model.set_trainable("color", st == 1)
+            model.set_trainable("pose", st == 2)
+            step_fn = _stage1_step if st == 1 else _stage2_step
+            opt = opt1 if st == 1 else opt2
+            t0 = time.perf_counter()
+            for step in range(first, steps[st]):
+                stats = step_fn(model, cfg, scene, opt, step, device)
+                losses[st].append(stats["loss"])
+                global_done += 1
+                n = step + 1
+                bar.update(1)
+                if n % s_cfg.log_every == 0 or n == steps[st]:
+                    bar.set_postfix(stage=st, **{k: f"{v:.4g}" for k, v in stats.items()})
+                    log.scalars(global_done, {f"stage{st}/{k}": v for k, v in stats.items()})
+                if n % s_cfg.eval_every == 0 or n == steps[st]:
+                    evaluate(st, n)
+                if n % s_cfg.checkpoint_every == 0 or n == steps[st]:
+                    save(st, n)
+                if stop.requested or (stop_after is not None and global_done >= stop_after):
+                    save(st, n)
+                    interrupted = True
+                    break
+            times[f"stage{st}_s"] += time.perf_counter() - t0
+            if interrupted:
+                break
+    finally:
+        stop.restore()
+        bar.close()
+        log.close()
+
+    summary: dict[str, Any] = {
+        "run_dir": str(run_dir), "device": device_name, "interrupted": interrupted,
+        "global_step": global_done, "steps": steps, "times": times,
+        "train_images": int(scene.images.shape[0]),
+        "resolution": [int(scene.images.shape[2]), int(scene.images.shape[1])],
+        "eval_images": int(scene.test_images.shape[0]),
+        "parameters": {"color": model.parameter_count("color"),
+                       "pose": model.parameter_count("pose")},
+        "near": scene.near, "far": scene.far, "scale": scene.scale,
+    }
+    summary["losses"] = {f"stage{k}": {"first": _mean(v[:5]), "last": _mean(v[-5:]),
+                                        "steps": len(v)} for k, v in losses.items() if v}
+    if not interrupted:
+        final = [h for h in history if h["global_step"] == global_done]
+        summary["final"] = final[-1] if final else history[-1] if history else None
+        summary["history"] = history
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, run_dir / "summary.json")
+    summary["model"] = model
+    return summary
