@@ -97,7 +97,8 @@ def test_presets_apply_their_values():
         64, 4, 2, 6, 2, 8)
     assert (m.transient, m.pose_feature_dim) == (False, 64)
     assert (quick.render.n_coarse, quick.render.n_fine, quick.render.chunk) == (32, 32, 4096)
-    assert (quick.stage1.steps, quick.stage1.lr, quick.stage1.lr_final) == (1500, 5e-3, 5e-4)
+    assert (quick.stage1.steps, quick.stage1.lr, quick.stage1.lr_final) == (1000, 5e-3, 5e-4)
+    assert (quick.apr.steps, quick.apr.batch_size, quick.apr.image_pairs) == (200, 8, 2)
     assert (quick.stage1.log_every, quick.stage1.eval_every, quick.stage1.checkpoint_every) == (
         25, 500, 500)
     assert (quick.stage2.steps, quick.stage2.lr, quick.stage2.lr_final) == (300, 1e-3, 1e-4)
@@ -361,7 +362,7 @@ def test_replace_dotted_keys_validated():
     new = config.replace(cfg, **{"stage1.steps": 10, "render.near": 0.5, "seed": 4})
     assert (new.stage1.steps, new.render.near, new.seed) == (10, 0.5, 4)
     assert new.stage1.lr == cfg.stage1.lr and new.model == cfg.model
-    assert cfg.stage1.steps == 1500  # the original is untouched
+    assert cfg.stage1.steps == 1000  # the original is untouched
     assert config.replace(cfg, stage2={"steps": 5}).stage2.steps == 5
     assert config.replace(cfg, model=config.ModelConfig()).model.width == 128
     with pytest.raises(ConfigError, match=r"^stage1\.lr: expected a number > 0, got -1$"):
@@ -374,7 +375,8 @@ def test_config_to_dict_omits_none():
     d = config.config_to_dict(config.default_config())
     assert "preset" not in d and "near" not in d["render"] and "world_dir" not in d["data"]
     assert d["stage1"]["steps"] == 50000 and d["render"]["background"] == 1.0
-    assert set(d) == {"run_dir", "seed", "device", "data", "model", "render", "stage1", "stage2"}
+    assert set(d) == {"run_dir", "seed", "device", "data", "model", "render", "stage1", "stage2",
+                      "apr", "finetune"}
     assert config.config_from_dict(d) == config.default_config()
     d7 = config.config_to_dict(config.load_config(preset="7scenes"))
     assert d7["preset"] == "7scenes" and "background" not in d7["render"]

@@ -5,6 +5,9 @@ Commands::
     pmrs nerf train --config FILE [--preset NAME] [--set KEY=VALUE ...] [--run-dir DIR]
                     [--device DEV] [--resume] [--no-progress]
     pmrs nerf presets
+    pmrs apr train --config FILE [same options as nerf train]    APRNet / PMNet (Exp. 1-4)
+    pmrs apr finetune --config FILE [same options]               PMNet_ud (Exp. 5-6)
+    pmrs weights import-vgg16 SRC DST     torchvision VGG-16 (.pth / .safetensors) -> pmrs
 
 ``--set`` overrides any configuration value with a dotted key (``--set stage1.steps=100``);
 ``--resume`` continues the newest checkpoint of the run directory (its saved ``config.toml``
@@ -26,23 +29,35 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     nerf = sub.add_parser("nerf", help="NeRF-H / NeRF-P training")
     nsub = nerf.add_subparsers(dest="nerf_command", required=True)
-    t = nsub.add_parser("train", help="train stage 1 (colour) and stage 2 (pose branch)")
-    t.add_argument("--config", type=Path, help="a TOML configuration file")
-    t.add_argument("--preset", help="start from a preset (see `pmrs nerf presets`)")
-    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a value, e.g. stage1.steps=100 (repeatable)")
-    t.add_argument("--run-dir", help="run directory (overrides run_dir)")
-    t.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N" (overrides device)')
-    t.add_argument("--resume", action="store_true",
-                   help="continue from the newest checkpoint in the run directory")
-    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _run_options(nsub.add_parser("train", help="train stage 1 (colour) and stage 2 (pose branch)"))
     nsub.add_parser("presets", help="list the configuration presets")
+    apr = sub.add_parser("apr", help="APRNet / PMNet training against the trained NeRF-P")
+    asub = apr.add_subparsers(dest="apr_command", required=True)
+    for name, text in [("train", "train the APR (apr.experiment 1-4)"),
+                       ("finetune", "PMNet_ud: fine-tune on the unlabelled split")]:
+        _run_options(asub.add_parser(name, help=text))
+    w = sub.add_parser("weights", help="pretrained weights")
+    wsub = w.add_subparsers(dest="weights_command", required=True)
+    imp = wsub.add_parser("import-vgg16", help="convert a torchvision VGG-16 state dict")
+    imp.add_argument("src", type=Path, help="vgg16-*.pth or .safetensors (torchvision names)")
+    imp.add_argument("dst", type=Path, help="output .safetensors (pmrs checkpoint format)")
     return p
 
 
-def _nerf_train(args: argparse.Namespace) -> int:
+def _run_options(t: argparse.ArgumentParser) -> None:
+    t.add_argument("--config", type=Path, help="a TOML configuration file")
+    t.add_argument("--preset", help="start from a preset (see `pmrs nerf presets`)")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value, e.g. apr.steps=100 (repeatable)")
+    t.add_argument("--run-dir", help="run directory (overrides run_dir)")
+    t.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N" (overrides device)')
+    t.add_argument("--resume", action="store_true",
+                   help="continue from the newest checkpoint of the run")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _load_cfg(args: argparse.Namespace):
     from .nerf import config as cfgmod
-    from .nerf.train import train
 
     overrides = list(args.overrides)
     if args.run_dir:
@@ -50,11 +65,35 @@ def _nerf_train(args: argparse.Namespace) -> int:
     if args.device:
         overrides.append(f"device={args.device}")
     path = args.config
-    if path is None and args.preset is None and args.resume:
-        # Resume with the run's own configuration.
+    if path is None and args.preset is None:
         run_dir = args.run_dir or cfgmod.default_config().run_dir
-        path = Path(run_dir) / "config.toml"
-    cfg = cfgmod.load_config(path, preset=args.preset, overrides=overrides)
+        saved = Path(run_dir) / "config.toml"
+        if saved.is_file():
+            path = saved  # the run's own configuration
+    return cfgmod.load_config(path, preset=args.preset, overrides=overrides)
+
+
+def _print_apr(summary: dict) -> int:
+    summary.pop("model", None)
+    print(f"run: {summary['run_dir']}  device: {summary['device']}  "
+          f"train {summary['train_images']} / val {summary['val_images']} / test "
+          f"{summary['test_images']} / unlabelled {summary['unlabelled_images']} images")
+    print(f"time: {summary['train_s']:.1f} s training ({summary['steps']} steps)")
+    if summary["interrupted"]:
+        print("interrupted; resume with --resume")
+        return 130
+    t = summary.get("test") or {}
+    b = summary["mean_pose_baseline"]
+    print(f"test (best validation model): median {t.get('median_t_err_m', float('nan')):.3f} m, "
+          f"{t.get('median_r_err_deg', float('nan')):.2f} deg  |  mean training pose: "
+          f"{b['median_t_err_m']:.3f} m, {b['median_r_err_deg']:.2f} deg")
+    return 0
+
+
+def _nerf_train(args: argparse.Namespace) -> int:
+    from .nerf.train import train
+
+    cfg = _load_cfg(args)
     summary = train(cfg, resume=args.resume, progress=not args.no_progress)
     summary.pop("model", None)
     final = summary.get("final") or {}
@@ -78,6 +117,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "nerf" and args.nerf_command == "train":
             return _nerf_train(args)
+        if args.command == "apr":
+            from .apr.train import finetune_apr, train_apr
+
+            fn = train_apr if args.apr_command == "train" else finetune_apr
+            return _print_apr(fn(_load_cfg(args), resume=args.resume,
+                                 progress=not args.no_progress))
+        if args.command == "weights":
+            from .weights import import_vgg16
+
+            report = import_vgg16(args.src, args.dst)
+            print(f"wrote {report['tensors']} tensors ({report['parameters']} parameters) to "
+                  f"{args.dst}; dropped {report['dropped']} classifier tensors")
+            return 0
         if args.command == "nerf" and args.nerf_command == "presets":
             from .nerf import config as cfgmod
 

@@ -6,11 +6,13 @@
 //! through them; [`model`] holds a whole NeRF-P model (colour and pose variable groups) with
 //! image and PoseMap rendering.
 
+pub mod apr;
 pub mod encoding;
 pub mod model;
 pub mod nerf;
 pub mod render;
 
+pub use apr::{AprConfig, AprNet, AprOutput};
 pub use encoding::positional_encoding;
 pub use model::{Group, ImageRender, NerfModel};
 pub use nerf::{

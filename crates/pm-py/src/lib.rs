@@ -4,6 +4,7 @@
 
 pub(crate) mod convert;
 pub(crate) mod errors;
+mod py_apr;
 mod py_data;
 mod py_metrics;
 mod py_nerf;
@@ -184,5 +185,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     py_metrics::register(m)?;
     py_synthetic::register(m)?;
     py_nerf::register(m)?;
+    py_apr::register(m)?;
     Ok(())
 }

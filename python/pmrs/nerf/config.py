@@ -129,6 +129,8 @@ __all__ = [
     "RenderConfig",
     "Stage1Config",
     "Stage2Config",
+    "AprConfig",
+    "FinetuneConfig",
     "TrainConfig",
     "config_from_dict",
     "config_to_dict",
@@ -419,6 +421,108 @@ class Stage2Config(_Section):
     """Steps between checkpoints (>= 1)."""
 
 
+
+@dataclass(frozen=True)
+class AprConfig(_Section):
+    """``[apr]``: APRNet / PMNet training (``pmrs apr train``) against the frozen NeRF-P of the
+    same run directory.
+
+    The paper's ablation is chosen with ``experiment`` (our reading of it; the weights below
+    still scale each term): 1 = L_pose + L_image + L_rvs without PoseMap (a DFNet-style
+    baseline), 2 = + L_posemap on the predictions, 3 = + PoseMap term in L_rvs only,
+    4 = PMNet (every term)."""
+
+    experiment: int = 4
+    """Ablation: 1 (no PoseMap), 2 (L_posemap), 3 (PoseMap in RVS), 4 (PMNet, all terms)."""
+    steps: int = 20000
+    """Optimiser steps (>= 0)."""
+    batch_size: int = 8
+    """Real training images per step (>= 2: L_image draws its negatives from the batch)."""
+    lr: float = 1e-4
+    """Initial Adam learning rate (> 0)."""
+    lr_final: float = 1e-5
+    """Learning rate at the last step (> 0, exponential decay)."""
+    feature_dim: int = 128
+    """Channels of each DFNet feature level (>= 1)."""
+    feature_stride: int = 2
+    """The feature maps are upsampled to the conv1_2 resolution divided by this (>= 1)."""
+    backbone_weights: str | None = None
+    """A VGG-16 backbone written by ``pmrs weights import-vgg16``; None: train from scratch."""
+    w_pose: float = 1.0
+    """Weight of L_pose (L2 on the 12 numbers of the 3x4 ``c2w``, NeRF world), >= 0."""
+    w_image: float = 0.1
+    """Weight of L_image (DFNet triplet loss, real vs rendered features), >= 0."""
+    w_posemap: float = 1.0
+    """Weight of L_posemap (1 - cosine of the PoseMaps at predicted and true pose), >= 0."""
+    w_rvs: float = 1.0
+    """Weight of L_rvs's pose term (L2 on rendered RVS views), >= 0."""
+    w_rvs_posemap: float = 1.0
+    """Weight of L_rvs's PoseMap term (L2 of the PoseMaps at predicted and RVS pose), >= 0."""
+    triplet_margin: float = 1.0
+    """Margin of the triplet loss (> 0)."""
+    image_pairs: int = 0
+    """Real/rendered pairs of each batch that L_image uses (0: the whole batch; else the
+    first ``k >= 2``: cheaper on CPU)."""
+    rvs_pool: int = 32
+    """Rendered RVS views kept (>= 1), re-rendered every ``rvs_refresh_every`` steps."""
+    rvs_refresh_every: int = 200
+    """Steps between RVS pool refreshes (>= 1)."""
+    rvs_batch: int = 4
+    """RVS views per step (>= 0; 0 disables L_rvs)."""
+    rvs_trans_m: float | None = None
+    """RVS translation bound (dataset units); None: ``stage2.perturb_trans_m``."""
+    rvs_rot_deg: float | None = None
+    """RVS rotation bound (degrees); None: ``stage2.perturb_rot_deg``."""
+    train_fraction: float = 1.0
+    """Share of the (non-validation) training images used, in (0, 1] (the paper's 100/50/25%
+    study: evenly spaced frames)."""
+    val_stride: int = 10
+    """Every k-th training frame is held out as the validation split (model selection; the
+    test split is never used for it), >= 2."""
+    unlabelled_fraction: float = 0.1
+    """Share of the test split given to PMNet_ud without poses (the paper: 0.1 indoors, 0.5
+    outdoors); every experiment is evaluated on the remaining labelled part. In [0, 0.9]."""
+    log_every: int = 25
+    """Steps between logged scalars (>= 1)."""
+    eval_every: int = 500
+    """Steps between validation evaluations (>= 1)."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (>= 1)."""
+    run_name: str = "apr"
+    """Sub-folder of ``run_dir`` for this APR run."""
+
+
+@dataclass(frozen=True)
+class FinetuneConfig(_Section):
+    """``[finetune]``: PMNet_ud, self-supervised fine-tuning on the unlabelled split
+    (``pmrs apr finetune``): 5 = L_image only, 6 = L_image + L_posemap."""
+
+    experiment: int = 6
+    """5 (L_image) or 6 (L_image + L_posemap)."""
+    steps: int = 2000
+    """Optimiser steps (>= 0)."""
+    batch_size: int = 1
+    """Unlabelled images per step (the paper: 1)."""
+    lr: float = 1e-5
+    """Adam learning rate (the paper: 1e-5), constant."""
+    w_image: float = 1.0
+    """Weight of the self-supervised L_image (real features vs features of the NeRF render
+    at the predicted pose), >= 0."""
+    w_posemap: float = 1.0
+    """Weight of the self-supervised L_posemap (PoseMap at the predicted pose vs at the pose
+    re-predicted from the render), >= 0."""
+    init: str = "apr"
+    """The APR run (sub-folder of ``run_dir``) to start from (its best validation model)."""
+    log_every: int = 25
+    """Steps between logged scalars (>= 1)."""
+    eval_every: int = 250
+    """Steps between validation evaluations (>= 1)."""
+    checkpoint_every: int = 250
+    """Steps between checkpoints (>= 1)."""
+    run_name: str = "apr_ud"
+    """Sub-folder of ``run_dir`` for this run."""
+
+
 _RULES: dict[type, dict[str, _Rule]] = {
     DataConfig: {
         "kind": _one_of(DATA_KINDS),
@@ -457,6 +561,48 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "log_every": _ge(1),
         "eval_every": _ge(1),
         "checkpoint_every": _ge(1),
+    },
+    AprConfig: {
+        "experiment": _within(1, 4, "an integer"),
+        "steps": _ge(0),
+        "batch_size": _ge(2),
+        "lr": _gt(0),
+        "lr_final": _gt(0),
+        "feature_dim": _ge(1),
+        "feature_stride": _ge(1),
+        "backbone_weights": _NON_EMPTY,
+        "w_pose": _ge(0, "a number"),
+        "w_image": _ge(0, "a number"),
+        "w_posemap": _ge(0, "a number"),
+        "w_rvs": _ge(0, "a number"),
+        "w_rvs_posemap": _ge(0, "a number"),
+        "triplet_margin": _gt(0),
+        "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
+        "rvs_pool": _ge(1),
+        "rvs_refresh_every": _ge(1),
+        "rvs_batch": _ge(0),
+        "rvs_trans_m": _ge(0, "a number"),
+        "rvs_rot_deg": _within(0, 180),
+        "train_fraction": ((lambda v: 0 < v <= 1), "a number in (0, 1]"),
+        "val_stride": _ge(2),
+        "unlabelled_fraction": _within(0, 0.9),
+        "log_every": _ge(1),
+        "eval_every": _ge(1),
+        "checkpoint_every": _ge(1),
+        "run_name": _NON_EMPTY,
+    },
+    FinetuneConfig: {
+        "experiment": _within(5, 6, "an integer"),
+        "steps": _ge(0),
+        "batch_size": _ge(1),
+        "lr": _gt(0),
+        "w_image": _ge(0, "a number"),
+        "w_posemap": _ge(0, "a number"),
+        "init": _NON_EMPTY,
+        "log_every": _ge(1),
+        "eval_every": _ge(1),
+        "checkpoint_every": _ge(1),
+        "run_name": _NON_EMPTY,
     },
     Stage2Config: {
         "steps": _ge(0),
@@ -498,6 +644,10 @@ class TrainConfig:
     """``[stage1]``: NeRF-H colour training."""
     stage2: Stage2Config = field(default_factory=Stage2Config)
     """``[stage2]``: NeRF-P pose branch + pose decoder training."""
+    apr: AprConfig = field(default_factory=AprConfig)
+    """``[apr]``: APRNet / PMNet training."""
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    """``[finetune]``: PMNet_ud self-supervised fine-tuning."""
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
@@ -543,6 +693,8 @@ _SECTIONS: dict[str, type] = {
     "render": RenderConfig,
     "stage1": Stage1Config,
     "stage2": Stage2Config,
+    "apr": AprConfig,
+    "finetune": FinetuneConfig,
 }
 _SECTION_NAME: dict[type, str] = {cls: name for name, cls in _SECTIONS.items()}
 _SCALARS: tuple[str, ...] = tuple(
@@ -588,7 +740,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "render": {"n_coarse": 32, "n_fine": 32, "chunk": 4096, "posemap_stride": 16},
         "stage1": {
-            "steps": 1500,
+            "steps": 1000,
             "batch_rays": 1024,
             "lr": 5e-3,
             "lr_final": 5e-4,
@@ -604,6 +756,26 @@ PRESETS: dict[str, dict[str, Any]] = {
             "log_every": 25,
             "eval_every": 150,
             "checkpoint_every": 150,
+        },
+        "apr": {
+            "steps": 200,
+            "batch_size": 8,
+            "lr": 1e-3,
+            "lr_final": 1e-4,
+            "image_pairs": 2,
+            "feature_dim": 64,
+            "rvs_pool": 16,
+            "rvs_refresh_every": 100,
+            "rvs_batch": 2,
+            "log_every": 10,
+            "eval_every": 50,
+            "checkpoint_every": 100,
+        },
+        "finetune": {
+            "steps": 60,
+            "log_every": 10,
+            "eval_every": 20,
+            "checkpoint_every": 30,
         },
     },
     # Microsoft 7-Scenes (indoor, real RGB-D captures), 320x240 at downsample 2. The root is a

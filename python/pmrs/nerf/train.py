@@ -94,6 +94,17 @@ def _evenly(n: int, k: int) -> list[int]:
     return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
 
 
+def load_scene(cfg: TrainConfig, world_dir: Path) -> "pm_data.Scene":
+    """The scene of ``cfg.data`` with its world set-up in ``world_dir``. The built-in scene
+    uses every frame (the 7-Scenes loader's default keeps every 5th training frame, the
+    paper's subsampling of real 7-Scenes sequences)."""
+    d = cfg.data
+    every = {"train_every": 1, "test_every": 1} if d.kind == "synthetic" else {}
+    return pm_data.load_scene(_KINDS[d.kind], Path(d.root), downsample=d.downsample,
+                              white_background=d.white_background, world=True,
+                              world_dir=world_dir, eval_split=d.eval_split, **every)
+
+
 def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
     """Load (and for ``kind = "synthetic"`` first generate) the scene of ``cfg.data``; the world
     set-up is kept in ``data.world_dir`` or the run directory."""
@@ -103,9 +114,7 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
         _ensure_builtin(root, 0)
     world_dir = Path(d.world_dir) if d.world_dir else run_dir
     world_dir.mkdir(parents=True, exist_ok=True)
-    scene = pm_data.load_scene(_KINDS[d.kind], root, downsample=d.downsample,
-                               white_background=d.white_background, world=True,
-                               world_dir=world_dir, eval_split=d.eval_split)
+    scene = load_scene(cfg, world_dir)
     if len(scene.train) == 0 or len(scene.test) == 0:
         raise DatasetError(f"{root}: needs training and held-out images, got "
                            f"{len(scene.train)} and {len(scene.test)}")

@@ -1,0 +1,204 @@
+//! Bindings of `pm_apr::apr` (APRNet: VGG-16 pose regressor and DFNet feature extractor).
+
+use crate::convert::{tensor_arg, to_py};
+use crate::errors::{raise, run_released, BindError};
+use crate::py_nerf::device_arg;
+use pm_apr::{AprConfig, AprNet};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::sync::{Mutex, MutexGuard};
+use tch::{Device, Kind, Tensor};
+
+fn dtype_arg(py: Python<'_>, dtype: &str) -> PyResult<Kind> {
+    match dtype {
+        "float32" => Ok(Kind::Float),
+        "float64" => Ok(Kind::Double),
+        other => Err(raise(
+            py,
+            "DTypeError",
+            format!("dtype: expected \"float32\" or \"float64\", got {other:?}"),
+        )),
+    }
+}
+
+/// APRNet (`pm_apr::AprNet`): images `[B, H, W, 3]` in `[0, 1]` -> pose `[B, 12]` and DFNet
+/// features `[B, 3, feature_dim, h, w]`.
+#[pyclass(name = "AprNet", module = "pmrs.apr", frozen)]
+#[derive(Debug)]
+pub struct PyAprNet {
+    inner: Mutex<AprNet>,
+}
+
+impl PyAprNet {
+    fn lock(&self) -> Result<MutexGuard<'_, AprNet>, BindError> {
+        self.inner.lock().map_err(|_| {
+            BindError::Raise(
+                "InternalError",
+                "the network's lock is poisoned (an earlier call panicked)".into(),
+            )
+        })
+    }
+}
+
+fn named_dict<'py>(py: Python<'py>, vars: Vec<(String, Tensor)>) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (name, t) in vars {
+        d.set_item(name, to_py(py, t)?)?;
+    }
+    Ok(d)
+}
+
+#[pymethods]
+impl PyAprNet {
+    #[new]
+    #[pyo3(signature = (*, feature_dim = 128, adapt_hidden = 64, feature_stride = 2,
+        dtype = "float32", device = "cpu"))]
+    fn new(
+        py: Python<'_>,
+        feature_dim: i64,
+        adapt_hidden: i64,
+        feature_stride: i64,
+        dtype: &str,
+        device: &str,
+    ) -> PyResult<Self> {
+        let config = AprConfig {
+            feature_dim,
+            adapt_hidden,
+            feature_stride,
+        };
+        let kind = dtype_arg(py, dtype)?;
+        let device = device_arg(py, device)?;
+        let net = run_released(py, move || Ok(AprNet::new(config, kind, device)?))?;
+        Ok(Self {
+            inner: Mutex::new(net),
+        })
+    }
+
+    /// The configuration as a dict (the constructor's keyword arguments but dtype/device).
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let c = *self.lock().map_err(|e| e.into_py_err(py))?.config();
+        let d = PyDict::new(py);
+        d.set_item("feature_dim", c.feature_dim)?;
+        d.set_item("adapt_hidden", c.adapt_hidden)?;
+        d.set_item("feature_stride", c.feature_stride)?;
+        Ok(d)
+    }
+
+    /// `"float32"` or `"float64"`.
+    #[getter]
+    fn dtype(&self, py: Python<'_>) -> PyResult<&'static str> {
+        let m = self.lock().map_err(|e| e.into_py_err(py))?;
+        Ok(if m.kind() == Kind::Double {
+            "float64"
+        } else {
+            "float32"
+        })
+    }
+
+    /// `"cpu"` or `"cuda:N"`.
+    #[getter]
+    fn device(&self, py: Python<'_>) -> PyResult<String> {
+        let m = self.lock().map_err(|e| e.into_py_err(py))?;
+        Ok(match m.device() {
+            Device::Cuda(i) => format!("cuda:{i}"),
+            _ => "cpu".to_owned(),
+        })
+    }
+
+    /// Every variable (running statistics included) by name, sorted; the tensors alias the
+    /// network's.
+    fn variables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let vars = self.lock().map_err(|e| e.into_py_err(py))?.variables();
+        named_dict(py, vars)
+    }
+
+    /// The trainable variables (no batch-norm running statistics) by name, aliasing.
+    fn trainable_variables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let vars = self
+            .lock()
+            .map_err(|e| e.into_py_err(py))?
+            .trainable_variables();
+        named_dict(py, vars)
+    }
+
+    /// Number of scalar parameters (running statistics not counted).
+    fn parameter_count(&self, py: Python<'_>) -> PyResult<i64> {
+        Ok(self
+            .lock()
+            .map_err(|e| e.into_py_err(py))?
+            .parameter_count())
+    }
+
+    /// Freeze (`False`) or unfreeze (`True`) every parameter.
+    fn set_trainable(&self, py: Python<'_>, trainable: bool) -> PyResult<()> {
+        self.lock()
+            .map_err(|e| e.into_py_err(py))?
+            .set_trainable(trainable);
+        Ok(())
+    }
+
+    /// Copy named tensors (every variable, running statistics included) into the network, in
+    /// place.
+    fn load_variables(&self, py: Python<'_>, tensors: &Bound<'_, PyDict>) -> PyResult<()> {
+        let mut named = Vec::with_capacity(tensors.len());
+        for (k, v) in tensors.iter() {
+            let name: String = k.extract().map_err(|_| {
+                raise(
+                    py,
+                    "ArgumentTypeError",
+                    "tensors: expected a dict with str keys",
+                )
+            })?;
+            let t = tensor_arg(&name, &v)?;
+            named.push((name, t));
+        }
+        run_released(py, move || Ok(self.lock()?.load_variables(&named)?))
+    }
+
+    /// `(pose [B, 12], features [B, 3, feature_dim, h, w] or None)` of `images`
+    /// `[B, H, W, 3]`; `train` selects the batch norms' mode.
+    #[pyo3(signature = (images, *, train = false, features = false))]
+    fn forward(
+        &self,
+        py: Python<'_>,
+        images: &Bound<'_, PyAny>,
+        train: bool,
+        features: bool,
+    ) -> PyResult<(PyObject, PyObject)> {
+        let x = tensor_arg("images", images)?;
+        let out = run_released(py, move || Ok(self.lock()?.forward(&x, train, features)?))?;
+        let f = match out.features {
+            Some(t) => to_py(py, t)?,
+            None => py.None(),
+        };
+        Ok((to_py(py, out.pose)?, f))
+    }
+
+    fn __repr__(&self) -> String {
+        match self.inner.lock() {
+            Ok(m) => {
+                let c = m.config();
+                format!(
+                    "AprNet(feature_dim={}, adapt_hidden={}, feature_stride={}, dtype={}, \
+                     parameters={})",
+                    c.feature_dim,
+                    c.adapt_hidden,
+                    c.feature_stride,
+                    if m.kind() == Kind::Double {
+                        "float64"
+                    } else {
+                        "float32"
+                    },
+                    m.parameter_count()
+                )
+            }
+            Err(_) => "AprNet(<poisoned>)".to_owned(),
+        }
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyAprNet>()?;
+    Ok(())
+}

@@ -1,0 +1,548 @@
+"""APRNet / PMNet training (``pmrs apr train``) and PMNet_ud fine-tuning (``pmrs apr
+finetune``) against the frozen NeRF-P trained by :mod:`pmrs.nerf.train` in the same run
+directory.
+
+Splits: every ``apr.val_stride``-th training frame is the **validation** split (model
+selection: the best validation model is kept as ``best.safetensors``); the dataset's test split
+is divided by :func:`pmrs.data.split_unlabelled` into the **unlabelled** part (poses dropped;
+PMNet_ud trains on it) and the labelled **test** part, on which every experiment is evaluated
+once, at the end, with the best validation model. ``apr.train_fraction`` keeps evenly spaced
+frames of the remaining training split.
+
+One APR step (PMNet, ``apr.experiment = 4``), batch ``B`` of real training images ``I`` with
+poses ``P``::
+
+    pred = APR(I)
+    L  = w_pose        * |pred - P|^2                                    (L_pose)
+       + w_image       * triplet(F(I), F(NeRF(P)))                        (L_image)
+       + w_posemap     * (1 - cos(PoseMap(pred), PoseMap(P)))            (L_posemap; the
+                          gradient flows through the frozen NeRF-P into pred and the APR)
+       + w_rvs         * |APR(NeRF(P')) - P'|^2                          (L_rvs, P' = RVS(P))
+       + w_rvs_posemap * |PoseMap(APR(NeRF(P'))) - PoseMap(P')|^2
+
+Renders at the true training poses are cached (the NeRF is frozen); the RVS views are a pool of
+``apr.rvs_pool`` renders refreshed every ``apr.rvs_refresh_every`` steps. NeRF renders are made
+at the APR resolution divided by ``render_downsample`` (2) and upsampled, to keep CPU runs
+short.
+
+PMNet_ud (``finetune``), batch of unlabelled images ``U``: ``pred = APR(U)``, ``R = NeRF(pred)``
+rendered *with* gradients with respect to the pose,
+``L = w_image |F(U) - F(R)|^2 + w_posemap (1 - cos(PoseMap(pred), PoseMap(APR(R))))``
+(experiment 6; experiment 5 drops the PoseMap term). Batch norm stays in evaluation mode
+(batch 1). This is our reading of the paper's self-supervised objective.
+
+Predicted 3x4 poses are projected onto SO(3) (SVD) before rendering and before metrics;
+translation errors are reported in dataset units (metres).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from .. import data as pm_data
+from .. import metrics as pm_metrics
+from .. import rvs as pm_rvs
+from ..camera import Intrinsics, image_rays
+from ..errors import CheckpointError, ConfigError
+from ..nerf import NerfModel, RenderSettings, luminance_histogram
+from ..nerf import checkpoint as ckpt
+from ..nerf.config import TrainConfig, config_to_dict, save_config
+from ..nerf.train import (_StopRequest, load_scene, _ensure_builtin, _lr, _mean, _Log, _seed,
+                          build_model, resolve_device)
+from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
+               triplet_loss)
+
+__all__ = ["AprData", "load_apr_data", "load_nerf", "build_apr", "train_apr", "finetune_apr",
+           "evaluate", "predict", "mean_pose_baseline"]
+
+RENDER_DOWNSAMPLE = 2
+APR_FORMAT = "pmrs-apr-1"
+
+
+@dataclass
+class AprData:
+    train_images: torch.Tensor  # [N, H, W, 3] uint8
+    train_c2w: torch.Tensor     # [N, 4, 4] float32 NeRF world
+    train_hist: torch.Tensor    # [N, bins]
+    val_images: torch.Tensor
+    val_c2w: torch.Tensor
+    test_images: torch.Tensor
+    test_c2w: torch.Tensor
+    test_names: list[str]
+    unlabelled_images: torch.Tensor  # [U, H, W, 3] uint8
+    unlabelled_hist: torch.Tensor
+    intrinsics: Intrinsics
+    near: float
+    far: float
+    scale: float
+    world: dict[str, Any]
+
+
+def _u8(x: torch.Tensor) -> torch.Tensor:
+    return (x * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+
+
+def _f32(x: torch.Tensor) -> torch.Tensor:
+    return x.to(torch.float32) / 255.0
+
+
+def _decode(split, idx: list[int]) -> torch.Tensor:
+    if not idx:
+        k = split.intrinsics(0)
+        return torch.zeros(0, k.height, k.width, 3, dtype=torch.uint8)
+    return torch.cat([_u8(split.images(idx[i:i + 64])) for i in range(0, len(idx), 64)], 0)
+
+
+def _evenly_fraction(idx: list[int], fraction: float) -> list[int]:
+    if fraction >= 1.0:
+        return idx
+    k = max(2, int(round(len(idx) * fraction)))
+    step = len(idx) / k
+    return [idx[int(i * step)] for i in range(k)]
+
+
+def load_apr_data(cfg: TrainConfig) -> AprData:
+    """The splits of the APR run (see the module docs), world set-up of ``cfg.run_dir``."""
+    d, a = cfg.data, cfg.apr
+    run_dir = Path(cfg.run_dir)
+    root = Path(d.root)
+    if d.kind == "synthetic":
+        _ensure_builtin(root, 0)
+    world_dir = Path(d.world_dir) if d.world_dir else run_dir
+    scene = load_scene(cfg, world_dir)
+    n = len(scene.train)
+    val_idx = list(range(a.val_stride - 1, n, a.val_stride))
+    rest = [i for i in range(n) if i not in set(val_idx)]
+    train_idx = _evenly_fraction(rest, a.train_fraction)
+    poses = scene.train.poses(world=True).to(torch.float32)
+    unl, test = pm_data.split_unlabelled(scene.test, a.unlabelled_fraction, seed=cfg.seed)
+    train_images = _decode(scene.train, train_idx)
+    bins = cfg.model.histogram_bins
+    hist = luminance_histogram(_f32(train_images), bins)
+    unl_images = torch.cat([_u8(unl[i]["image"][None]) for i in range(len(unl))], 0) \
+        if len(unl) else torch.zeros(0, *train_images.shape[1:], dtype=torch.uint8)
+    world = scene.world or {}
+    near = cfg.render.near if cfg.render.near is not None else float(world["near"])
+    far = cfg.render.far if cfg.render.far is not None else float(world["far"])
+    return AprData(
+        train_images=train_images, train_c2w=poses[train_idx], train_hist=hist,
+        val_images=_decode(scene.train, val_idx), val_c2w=poses[val_idx],
+        test_images=_decode(test, list(range(len(test)))),
+        test_c2w=test.poses(world=True).to(torch.float32), test_names=list(test.names),
+        unlabelled_images=unl_images,
+        unlabelled_hist=luminance_histogram(_f32(unl_images), bins) if len(unl) else
+        torch.zeros(0, bins),
+        intrinsics=scene.train.intrinsics(0), near=near, far=far,
+        scale=float(world.get("scale", 1.0)),
+        world={"average_c2w": world.get("average_c2w"), "scale": world.get("scale", 1.0)},
+    )
+
+
+def load_nerf(cfg: TrainConfig, device: str) -> NerfModel:
+    """The frozen NeRF-P of ``cfg.run_dir`` (its newest checkpoint)."""
+    path = ckpt.latest_checkpoint(cfg.run_dir)
+    if path is None:
+        raise CheckpointError(f"{Path(cfg.run_dir) / 'checkpoints'}: no NeRF checkpoint; run "
+                              "`pmrs nerf train` with this configuration first")
+    state = ckpt.read_state(path)
+    if state.get("stage") != 2 or state.get("step") != cfg.stage2.steps:
+        raise CheckpointError(f"{path}: the NeRF run is not finished (stage {state.get('stage')}"
+                              f", step {state.get('step')}); finish `pmrs nerf train` first")
+    model = build_model(cfg, device)
+    model.load_state_dict(ckpt.read_tensors(path))
+    model.set_trainable("color", False)
+    model.set_trainable("pose", False)
+    return model
+
+
+def build_apr(cfg: TrainConfig, device: str, *, announce: bool = True) -> AprNet:
+    """A fresh APR (seeded), with the imported VGG-16 backbone when ``apr.backbone_weights``
+    is set; without it, training starts from scratch (said once)."""
+    from ..weights import load_backbone_into
+
+    torch.manual_seed(cfg.seed + 17)
+    apr = AprNet(feature_dim=cfg.apr.feature_dim, feature_stride=cfg.apr.feature_stride,
+                 device=device)
+    if cfg.apr.backbone_weights:
+        load_backbone_into(apr.named_parameters(), cfg.apr.backbone_weights)
+    elif announce:
+        print("pmrs apr: no backbone_weights given: the VGG-16 backbone trains from scratch")
+    return apr
+
+
+def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
+    r = cfg.render
+    return RenderSettings(near=data.near, far=data.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
+                          background=r.background, **changes)
+
+
+def _render_small(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,
+                  hist: torch.Tensor) -> torch.Tensor:
+    """NeRF renders ``[B, H, W, 3]`` (no gradient) at ``RENDER_DOWNSAMPLE`` x lower resolution,
+    upsampled bilinearly to the APR input size."""
+    k = data.intrinsics
+    small = k.scaled(RENDER_DOWNSAMPLE)
+    s = _settings(cfg, data)
+    out = []
+    for i in range(c2w.shape[0]):
+        out.append(nerf.render_image(c2w[i], small, hist[i:i + 1], s,
+                                     chunk=cfg.render.chunk).rgb)
+    x = torch.stack(out).permute(0, 3, 1, 2)
+    x = F.interpolate(x, size=(k.height, k.width), mode="bilinear", align_corners=False)
+    return x.permute(0, 2, 3, 1).clamp(0, 1).contiguous()
+
+
+def _render_grad(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,
+                 hist: torch.Tensor) -> torch.Tensor:
+    """One render ``[1, H, W, 3]`` differentiable with respect to ``c2w`` ``[1, 3, 4]``."""
+    k = data.intrinsics
+    small = k.scaled(RENDER_DOWNSAMPLE)
+    rays = image_rays(c2w, small)
+    out = nerf.render_rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), hist,
+                           _settings(cfg, data))
+    x = out.rgb.reshape(1, small.height, small.width, 3).permute(0, 3, 1, 2)
+    x = F.interpolate(x, size=(k.height, k.width), mode="bilinear", align_corners=False)
+    return x.permute(0, 2, 3, 1).clamp(0, 1)
+
+
+def _posemap(nerf, cfg, data, c2w, hist, *, grad: bool) -> torch.Tensor:
+    s = _settings(cfg, data, detach_weights=not grad)
+    return nerf.render_posemap(c2w, data.intrinsics, hist, s, stride=cfg.render.posemap_stride)
+
+
+@torch.no_grad()
+def predict(apr: AprNet, images_u8: torch.Tensor, batch: int = 16) -> torch.Tensor:
+    """Predicted ``c2w`` ``[B, 3, 4]`` (rotation projected onto SO(3)) of uint8 images."""
+    out = []
+    for i in range(0, images_u8.shape[0], batch):
+        x = _f32(images_u8[i:i + batch]).to(apr.device)
+        out.append(pose12_to_c2w(apr(x).pose.double()).cpu())
+    return torch.cat(out, 0) if out else torch.zeros(0, 3, 4, dtype=torch.float64)
+
+
+def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: float
+             ) -> dict[str, Any]:
+    """Median / mean errors (``t_err_m`` in dataset units, ``r_err_deg``) and recalls."""
+    pred = predict(apr, images_u8)
+    t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
+    s = pm_metrics.summarize(t_err / scale, r_err)
+    return {"median_t_err_m": s.t_err_median_m, "median_r_err_deg": s.r_err_median_deg,
+            "mean_t_err_m": s.t_err_mean_m, "mean_r_err_deg": s.r_err_mean_deg,
+            "recalls": dict(s.recalls), "n": s.n}
+
+
+def mean_pose_baseline(data: AprData) -> dict[str, Any]:
+    """Errors on the test part of always predicting the mean training pose (mean position,
+    rotation = the SO(3) projection of the mean rotation matrix)."""
+    c = data.train_c2w.double()
+    mean = c[:, :3, :4].mean(0, keepdim=True)
+    pred = pose12_to_c2w(mean.reshape(1, 12)).expand(data.test_c2w.shape[0], 3, 4)
+    t_err, r_err = pm_metrics.pose_errors(pred, data.test_c2w.double())
+    return {"median_t_err_m": float((t_err / data.scale).median()),
+            "median_r_err_deg": float(r_err.median())}
+
+
+def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
+    """Model selection: medians normalised by the mean-pose baseline's on the same split."""
+    return (e["median_t_err_m"] / max(ref["median_t_err_m"], 1e-9)
+            + e["median_r_err_deg"] / max(ref["median_r_err_deg"], 1e-9))
+
+
+class _RvsPool:
+    """``apr.rvs_pool`` RVS views (perturbed training poses, NeRF renders, PoseMaps), drawn
+    afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps."""
+
+    def __init__(self) -> None:
+        self.index = -1
+        self.images = self.c2w = self.posemaps = self.hist = None
+
+    def get(self, nerf, cfg, data, step, device):
+        a = cfg.apr
+        index = step // a.rvs_refresh_every
+        if index != self.index:
+            gen = torch.Generator().manual_seed(_seed(cfg, 11, index))
+            idx = torch.randint(data.train_c2w.shape[0], (a.rvs_pool,), generator=gen)
+            trans = a.rvs_trans_m if a.rvs_trans_m is not None else cfg.stage2.perturb_trans_m
+            rot = a.rvs_rot_deg if a.rvs_rot_deg is not None else cfg.stage2.perturb_rot_deg
+            c2w = pm_rvs.perturb_poses(data.train_c2w[idx], trans * data.scale, rot,
+                                       seed=_seed(cfg, 12, index),
+                                       clamp_positions=data.train_c2w)
+            hist = data.train_hist[idx]
+            with torch.no_grad():
+                self.images = _u8(_render_small(nerf, cfg, data, c2w.to(device),
+                                                hist.to(device)).cpu())
+                self.posemaps = _posemap(nerf, cfg, data, c2w.to(device), hist.to(device),
+                                         grad=False).cpu()
+            self.c2w, self.hist, self.index = c2w, hist, index
+        return self
+
+
+class _RenderCache:
+    """NeRF renders at the true training poses, made on first use (the NeRF is frozen). One
+    cache per NeRF checkpoint and data configuration is shared by the runs of a process (e.g.
+    the demo's experiments)."""
+
+    _shared: dict[str, "_RenderCache"] = {}
+
+    def __init__(self) -> None:
+        self.images: dict[int, torch.Tensor] = {}
+        self.posemaps: dict[int, torch.Tensor] = {}
+
+    @classmethod
+    def for_run(cls, cfg: TrainConfig) -> "_RenderCache":
+        d = config_to_dict(cfg)
+        key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
+                          d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"]],
+                         sort_keys=True)
+        return cls._shared.setdefault(key, cls())
+
+    def renders(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
+        todo = [i for i in idx if i not in self.images]
+        if todo:
+            with torch.no_grad():
+                r = _render_small(nerf, cfg, data, data.train_c2w[todo].to(device),
+                                  data.train_hist[todo].to(device)).cpu()
+            for j, i in enumerate(todo):
+                self.images[i] = _u8(r[j])
+        return torch.stack([_f32(self.images[i]) for i in idx]).to(device)
+
+    def posemap(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
+        todo = [i for i in idx if i not in self.posemaps]
+        if todo:
+            with torch.no_grad():
+                pm = _posemap(nerf, cfg, data, data.train_c2w[todo].to(device),
+                              data.train_hist[todo].to(device), grad=False).cpu()
+            for j, i in enumerate(todo):
+                self.posemaps[i] = pm[j]
+        return torch.stack([self.posemaps[i] for i in idx]).to(device)
+
+
+def _weights(cfg: TrainConfig) -> dict[str, float]:
+    a = cfg.apr
+    e = a.experiment
+    return {"pose": a.w_pose, "image": a.w_image,
+            "posemap": a.w_posemap if e in (2, 4) else 0.0,
+            "rvs": a.w_rvs if a.rvs_batch > 0 else 0.0,
+            "rvs_posemap": a.w_rvs_posemap if (e in (3, 4) and a.rvs_batch > 0) else 0.0}
+
+
+def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
+    a = cfg.apr
+    w = _weights(cfg)
+    for g in opt.param_groups:
+        g["lr"] = _lr(a.lr, a.lr_final, step, a.steps)
+    gen = torch.Generator().manual_seed(_seed(cfg, 10, step))
+    n = data.train_images.shape[0]
+    idx = torch.randperm(n, generator=gen)[:a.batch_size].tolist()
+    images = _f32(data.train_images[idx]).to(device)
+    gt = data.train_c2w[idx].to(device)
+    out = apr(images, train=True, features=w["image"] > 0)
+    terms: dict[str, torch.Tensor] = {"pose": pose_loss(out.pose, gt)}
+    if w["image"] > 0:
+        k = a.image_pairs if a.image_pairs else len(idx)
+        rendered = cache.renders(nerf, cfg, data, idx[:k], device)
+        f_r = apr(rendered, train=True, features=True).features
+        terms["image"] = triplet_loss(out.features[:k], f_r, a.triplet_margin)
+    if w["posemap"] > 0:
+        pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(out.pose), data.train_hist[idx].to(
+            device), grad=True)
+        terms["posemap"] = posemap_loss(pm_pred, cache.posemap(nerf, cfg, data, idx, device))
+    if w["rvs"] > 0 or w["rvs_posemap"] > 0:
+        p = pool.get(nerf, cfg, data, step, device)
+        j = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
+        r_out = apr(_f32(p.images[j]).to(device), train=True)
+        terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
+        if w["rvs_posemap"] > 0:
+            pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), p.hist[j].to(device),
+                            grad=True)
+            terms["rvs_posemap"] = posemap_l2_loss(pm_r, p.posemaps[j].to(device))
+    loss = sum(w[k] * v for k, v in terms.items() if w[k] > 0)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    stats = {"loss": float(loss.detach())}
+    stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
+    return stats
+
+
+def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
+    f = cfg.finetune
+    gen = torch.Generator().manual_seed(_seed(cfg, 20, step))
+    u = data.unlabelled_images.shape[0]
+    idx = torch.randint(u, (f.batch_size,), generator=gen).tolist()
+    images = _f32(data.unlabelled_images[idx]).to(device)
+    hist = data.unlabelled_hist[idx].to(device)
+    out = apr(images, train=False, features=True)
+    c2w = pose12_to_c2w(out.pose)
+    renders = torch.cat([_render_grad(nerf, cfg, data, c2w[i:i + 1], hist[i:i + 1])
+                         for i in range(len(idx))], 0)
+    r_out = apr(renders, train=False, features=True)
+    terms = {"image": feature_loss(out.features, r_out.features)}
+    if f.experiment == 6 and f.w_posemap > 0:
+        pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
+        pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
+        terms["posemap"] = posemap_loss(pm_a, pm_b)
+    ws = {"image": f.w_image, "posemap": f.w_posemap}
+    loss = sum(ws[k] * v for k, v in terms.items())
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    stats = {"loss": float(loss.detach())}
+    stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
+    return stats
+
+
+def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
+    """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``)."""
+    k = data.intrinsics
+    return {"format": APR_FORMAT, "kind": kind,
+            "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride},
+            "world": data.world, "image_size": [k.width, k.height],
+            "intrinsics": [k.fx, k.fy, k.cx, k.cy],
+            "data": config_to_dict(cfg)["data"], "pose_format": "c2w 3x4 row-major, NeRF world, "
+            "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose"}
+
+
+def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
+         stop_after: int | None) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    is_ud = kind == "pmnet_ud"
+    sect = cfg.finetune if is_ud else cfg.apr
+    run_dir = Path(cfg.run_dir) / sect.run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device_name = resolve_device(cfg.device)
+    device = torch.device(device_name)
+    t0 = time.perf_counter()
+    nerf = load_nerf(cfg, device_name)
+    data = load_apr_data(cfg)
+    if is_ud and data.unlabelled_images.shape[0] == 0:
+        raise ConfigError("apr.unlabelled_fraction: PMNet_ud needs unlabelled images, got none")
+    apr = build_apr(cfg, device_name, announce=not is_ud)
+    if is_ud:
+        init = Path(cfg.run_dir) / cfg.finetune.init / "best.safetensors"
+        if not init.is_file():
+            raise CheckpointError(f"{init}: no APR model to fine-tune; run `pmrs apr train` "
+                                  "first")
+        apr.load_state_dict(ckpt.read_tensors(init))
+    else:
+        # The pose head starts at the mean training pose (its weights start near zero): the
+        # regressor begins where the mean-pose baseline is and learns the deviations.
+        with torch.no_grad():
+            mean12 = data.train_c2w[:, :3, :4].reshape(-1, 12).mean(0)
+            apr.named_parameters()["pose_head.bias"].copy_(mean12)
+    opt = torch.optim.Adam(apr.parameters(), lr=sect.lr)
+    tensors = apr.named_parameters()
+    val_ref = {"median_t_err_m": 1.0, "median_r_err_deg": 1.0}
+    if data.val_images.shape[0]:
+        c = data.train_c2w.double()[:, :3, :4].mean(0, keepdim=True)
+        pred = pose12_to_c2w(c.reshape(1, 12)).expand(data.val_c2w.shape[0], 3, 4)
+        t, r = pm_metrics.pose_errors(pred, data.val_c2w.double())
+        val_ref = {"median_t_err_m": float((t / data.scale).median()),
+                   "median_r_err_deg": float(r.median())}
+    done, history, best = 0, [], None
+    if resume:
+        path = ckpt.latest_checkpoint(run_dir)
+        if path is None:
+            raise ConfigError(f"resume: no checkpoint in {run_dir / 'checkpoints'}")
+        state = ckpt.load_checkpoint(path, tensors, {"apr": opt})
+        done, history, best = int(state["step"]), list(state["history"]), state["best"]
+    save_config(cfg, run_dir / "config.toml")
+    log = _Log(run_dir, purge_step=done if resume else None)
+    cache, pool = _RenderCache.for_run(cfg), _RvsPool()
+    losses: list[float] = []
+    steps = sect.steps
+    step_fn = _ud_step if is_ud else _apr_step
+    state_extra = _model_state(cfg, data, kind)
+
+    def save(n: int) -> None:
+        ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, n), tensors, {"apr": opt},
+                             {"step": n, "history": history, "best": best,
+                              "config": config_to_dict(cfg), **state_extra})
+
+    def validate(n: int) -> None:
+        nonlocal best
+        e = evaluate(apr, data.val_images, data.val_c2w, data.scale) \
+            if data.val_images.shape[0] else evaluate(apr, data.train_images, data.train_c2w,
+                                                     data.scale)
+        e["step"], e["score"] = n, _score(e, val_ref)
+        history.append(e)
+        log.record({"split": "val", **e})
+        log.scalars(n, {f"val/{k}": v for k, v in e.items() if k.startswith("median")})
+        if best is None or e["score"] < best["score"]:
+            best = e
+            ckpt.save_checkpoint(run_dir / "best.safetensors", tensors, None,
+                                 {"step": n, "val": e, **state_extra})
+
+    if is_ud and not resume:
+        # Fine-tuning keeps the starting model unless a later one validates better.
+        validate(0)
+    stop = _StopRequest()
+    interrupted = False
+    bar = tqdm(total=steps, initial=done, disable=not progress, dynamic_ncols=True, desc=kind)
+    t_train = time.perf_counter()
+    try:
+        for step in range(done, steps):
+            stats = step_fn(apr, nerf, cfg, data, opt, step, device, cache, pool)
+            losses.append(stats["loss"])
+            n = step + 1
+            bar.update(1)
+            if n % sect.log_every == 0 or n == steps:
+                bar.set_postfix(**{k: f"{v:.4g}" for k, v in stats.items()})
+                log.scalars(n, {f"train/{k}": v for k, v in stats.items()})
+            if n % sect.eval_every == 0 or n == steps:
+                validate(n)
+            if n % sect.checkpoint_every == 0 or n == steps:
+                save(n)
+            if stop.requested or (stop_after is not None and n >= stop_after):
+                save(n)
+                interrupted = n < steps
+                break
+    finally:
+        stop.restore()
+        bar.close()
+        log.close()
+    train_s = time.perf_counter() - t_train
+    summary: dict[str, Any] = {"kind": kind, "experiment": sect.experiment,
+                               "run_dir": str(run_dir), "device": device_name,
+                               "interrupted": interrupted, "steps": steps,
+                               "train_s": train_s, "load_s": t_train - t0,
+                               "train_images": int(data.train_images.shape[0]),
+                               "val_images": int(data.val_images.shape[0]),
+                               "test_images": int(data.test_images.shape[0]),
+                               "unlabelled_images": int(data.unlabelled_images.shape[0]),
+                               "losses": {"first": _mean(losses[:5]), "last": _mean(losses[-5:]),
+                                          "steps": len(losses)},
+                               "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
+    if not interrupted and (run_dir / "best.safetensors").is_file():
+        apr.load_state_dict(ckpt.read_tensors(run_dir / "best.safetensors"))
+        summary["test"] = evaluate(apr, data.test_images, data.test_c2w, data.scale)
+        tmp = run_dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, run_dir / "summary.json")
+    summary["model"] = apr
+    return summary
+
+
+def train_apr(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
+              stop_after: int | None = None) -> dict[str, Any]:
+    """Train the APR of ``cfg.apr`` (experiment 1-4) into ``<run_dir>/<apr.run_name>``; returns
+    the summary (best validation errors, test errors of the best model, the mean-pose
+    baseline, wall times)."""
+    return _run(cfg, "pmnet", resume=resume, progress=progress, stop_after=stop_after)
+
+
+def finetune_apr(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
+                 stop_after: int | None = None) -> dict[str, Any]:
+    """PMNet_ud: fine-tune the best model of ``<run_dir>/<finetune.init>`` on the unlabelled
+    split (experiment 5 or 6) into ``<run_dir>/<finetune.run_name>``."""
+    return _run(cfg, "pmnet_ud", resume=resume, progress=progress, stop_after=stop_after)

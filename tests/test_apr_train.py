@@ -1,0 +1,208 @@
+"""APRNet / PMNet losses and training (pmrs.apr): gradients of every loss, L_posemap against
+finite differences, an end-to-end run on the built-in scene, resume, the CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import pmrs
+from pmrs import apr as A
+from pmrs import nerf
+from pmrs.apr import train as T
+from pmrs.nerf import checkpoint as ckpt
+from pmrs.nerf import config as cfgmod
+
+SMALL_NERF = dict(width=16, depth=2, skip=1, pos_freqs=3, dir_freqs=2, appearance_dim=4,
+                  transient=False, pose_feature_dim=8)
+
+
+def tiny_apr(dtype="float32") -> A.AprNet:
+    torch.manual_seed(0)
+    return A.AprNet(feature_dim=8, adapt_hidden=4, feature_stride=4, dtype=dtype)
+
+
+def grads(net: A.AprNet) -> dict[str, torch.Tensor | None]:
+    return {k: v.grad for k, v in net.named_parameters().items() if v.requires_grad}
+
+
+def nonzero(g) -> bool:
+    return g is not None and bool(g.abs().sum() > 0)
+
+
+@pytest.fixture
+def setup():
+    torch.manual_seed(1)
+    field = nerf.NerfModel(**SMALL_NERF)
+    field.set_trainable("color", False)
+    field.set_trainable("pose", False)
+    net = tiny_apr()
+    k = pmrs.camera.Intrinsics(40.0, 40.0, 32.0, 24.0, 64, 48)
+    s = nerf.RenderSettings(near=0.3, far=2.5, n_coarse=8, n_fine=4)
+    images = torch.rand(2, 48, 64, 3)
+    c2w = torch.eye(4)[:3].repeat(2, 1, 1)
+    c2w[1, :, 3] = torch.tensor([0.1, 0.0, 0.2])
+    hist = torch.full((2, 10), 0.1)
+    return field, net, k, s, images, c2w, hist
+
+
+def test_each_loss_reaches_the_apr(setup):
+    field, net, k, s, images, c2w, hist = setup
+    backbone, head, adapt = "features.0.weight", "pose_head.weight", "adapt1.conv2.weight"
+
+    out = net(images, train=True)
+    A.pose_loss(out.pose, c2w).backward()
+    g = grads(net)
+    assert nonzero(g[head]) and nonzero(g[backbone]) and g[adapt] is None
+
+    for p in net.parameters():
+        p.grad = None
+    real = net(images, train=True, features=True).features
+    rendered = net(images.flip(2), train=True, features=True).features
+    A.triplet_loss(real, rendered, margin=1.0).backward()
+    g = grads(net)
+    assert nonzero(g[adapt]) and nonzero(g[backbone]) and g[head] is None
+
+    # L_posemap: through the frozen NeRF-P into the predicted pose and the APR.
+    for p in net.parameters():
+        p.grad = None
+    pred = net(images, train=True).pose
+    target = field.render_posemap(c2w, k, hist, s, stride=16)
+    pm = field.render_posemap(A.pose12_to_c2w(pred + c2w[:, :3, :4].reshape(2, 12)), k, hist,
+                              s.replace(detach_weights=False), stride=16)
+    A.posemap_loss(pm, target).backward()
+    g = grads(net)
+    assert nonzero(g[head]) and nonzero(g[backbone])
+    assert all(p.grad is None for p in field.parameters())
+
+    # L_rvs: pose and PoseMap terms on rendered views.
+    for p in net.parameters():
+        p.grad = None
+    with torch.no_grad():
+        views = torch.stack([field.render_image(c, k.scaled(2), hist[:1], s).rgb for c in c2w])
+    views = torch.nn.functional.interpolate(views.permute(0, 3, 1, 2), size=(48, 64)).permute(
+        0, 2, 3, 1).contiguous()
+    r = net(views, train=True).pose
+    pm_r = field.render_posemap(A.pose12_to_c2w(r + c2w[:, :3, :4].reshape(2, 12)), k, hist,
+                                s.replace(detach_weights=False), stride=16)
+    (A.pose_loss(r, c2w) + A.posemap_l2_loss(pm_r, target)).backward()
+    g = grads(net)
+    assert nonzero(g[head]) and nonzero(g[backbone])
+
+
+def test_self_supervised_image_loss_reaches_the_pose_head(setup):
+    """PMNet_ud's L_image: the render at the predicted pose is differentiable, so the pose head
+    learns from unlabelled images."""
+    field, net, k, s, images, c2w, hist = setup
+
+    class D:  # the fields of AprData that the renderer reads
+        intrinsics, near, far = k, s.near, s.far
+
+    cfg = cfgmod.load_config(overrides=["render.n_coarse=8", "render.n_fine=4"])
+    out = net(images[:1], features=True)
+    c = A.pose12_to_c2w(out.pose + c2w[:1, :3, :4].reshape(1, 12))
+    rendered = T._render_grad(field, cfg, D, c, hist[:1])
+    A.feature_loss(out.features, net(rendered, features=True).features).backward()
+    assert nonzero(grads(net)["pose_head.weight"])
+
+
+def test_posemap_loss_gradient_matches_finite_differences():
+    torch.manual_seed(2)
+    field = nerf.NerfModel(**SMALL_NERF, dtype="float64")
+    field.set_trainable("color", False)
+    field.set_trainable("pose", False)
+    k = pmrs.camera.Intrinsics(20.0, 20.0, 12.0, 8.0, 24, 16)
+    hist = torch.full((1, 10), 0.1, dtype=torch.float64)
+    s = nerf.RenderSettings(near=0.5, far=2.0, n_coarse=6, n_fine=0, detach_weights=False)
+    true = torch.eye(4, dtype=torch.float64)[:3][None]
+    target = field.render_posemap(true, k, hist, s, stride=8)
+    pose12 = (true.reshape(1, 12) + 0.05 * torch.randn(1, 12, dtype=torch.float64))
+    pose12.requires_grad_(True)
+    f = lambda p: A.posemap_loss(field.render_posemap(A.pose12_to_c2w(p), k, hist, s, stride=8),
+                                 target)
+    assert torch.autograd.gradcheck(f, (pose12,), eps=1e-6, atol=1e-7, rtol=1e-4)
+
+
+def test_triplet_loss_matches_definition():
+    a = torch.randn(3, 2, 4, 2, 2)
+    b = torch.randn(3, 2, 4, 2, 2)
+    d = lambda x, y: (x - y).pow(2).flatten(1).mean(1)
+    want = torch.maximum(torch.relu(1 + d(a, b) - d(a, b.roll(-1, 0))),
+                         torch.relu(1 + d(a, b) - d(b, a.roll(-1, 0)))).mean()
+    torch.testing.assert_close(A.triplet_loss(a, b, 1.0), want)
+    assert A.triplet_loss(a, a * 0 + a, 1.0) <= 1.0 + 1e-6
+    with pytest.raises(ValueError, match="batch"):
+        A.triplet_loss(a[:1], b[:1])
+
+
+# -- end to end on the built-in scene --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained_nerf(tmp_path_factory) -> cfgmod.TrainConfig:
+    """A tiny NeRF-P on a small built-in scene (64x48), trained in seconds."""
+    from pmrs.nerf.train import train
+
+    base = tmp_path_factory.mktemp("apr")
+    root = base / "dataset"
+    pmrs.synthetic.write_dataset(root, seed=0, width=64, height=48, train_sequences=2,
+                                 test_sequences=1, frames_per_sequence=30)
+    cfg = cfgmod.load_config(preset="quick", overrides=[
+        f"data.root={root}", f"run_dir={base / 'run'}", "data.downsample=1",
+        "data.max_eval_images=2", "model.width=32", "model.depth=2", "model.skip=1",
+        "model.pos_freqs=4", "model.pose_feature_dim=16", "render.n_coarse=16",
+        "render.n_fine=8", "stage1.steps=60", "stage1.batch_rays=256", "stage1.lr=1e-2",
+        "stage1.eval_every=60", "stage2.steps=10", "stage2.eval_every=10",
+        "apr.steps=150", "apr.batch_size=8", "apr.lr=1e-3", "apr.lr_final=1e-4",
+        "apr.image_pairs=2", "apr.rvs_batch=1",
+        "apr.feature_dim=16", "apr.feature_stride=4", "apr.rvs_pool=4", "apr.rvs_batch=2",
+        "apr.rvs_refresh_every=50", "apr.eval_every=50", "apr.checkpoint_every=50",
+        "apr.val_stride=8", "apr.unlabelled_fraction=0.2", "finetune.steps=4",
+        "finetune.eval_every=2", "finetune.checkpoint_every=2", "device=cpu"])
+    train(cfg, progress=False)
+    return cfg
+
+
+def test_end_to_end_beats_the_mean_pose(trained_nerf):
+    s = T.train_apr(trained_nerf, progress=False)
+    base, test = s["mean_pose_baseline"], s["test"]
+    assert test["n"] == s["test_images"] > 0
+    assert test["median_r_err_deg"] < base["median_r_err_deg"], (test, base)
+    assert test["median_t_err_m"] < base["median_t_err_m"], (test, base)
+    assert s["losses"]["last"] < s["losses"]["first"]
+    run = Path(trained_nerf.run_dir) / "apr"
+    state = ckpt.read_state(run / "best.safetensors")
+    assert state["format"] == T.APR_FORMAT and state["image_size"] == [64, 48]
+    # PMNet_ud starts from it and keeps the better of start and fine-tuned on validation.
+    u = T.finetune_apr(trained_nerf, progress=False)
+    assert u["unlabelled_images"] > 0 and u["steps"] == 4
+    assert u["best_val"]["score"] <= s["best_val"]["score"] + 1e-9  # never worse on validation
+    assert "median_t_err_m" in u["test"]
+
+
+def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path):
+    over = {"apr.steps": 6, "apr.eval_every": 3, "apr.checkpoint_every": 3,
+            "apr.rvs_refresh_every": 2}
+    a = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": "full"})
+    b = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": "part"})
+    full = T.train_apr(a, progress=False)["model"]
+    s = T.train_apr(b, progress=False, stop_after=4)
+    assert s["interrupted"]
+    part = T.train_apr(b, progress=False, resume=True)["model"]
+    for k, v in full.named_parameters().items():
+        assert torch.equal(v, part.named_parameters()[k]), k
+
+
+def test_cli_errors(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pmrs", "weights", "import-vgg16",
+                        str(tmp_path / "nope.pth"), str(tmp_path / "out.safetensors")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "nope.pth" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "pmrs", "apr", "train", "--run-dir",
+                        str(tmp_path / "none"), "--no-progress"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "no NeRF checkpoint" in r.stderr
