@@ -17,6 +17,8 @@ from pmrs.apr import train as T
 from pmrs.nerf import checkpoint as ckpt
 from pmrs.nerf import config as cfgmod
 
+_f32 = T._f32
+
 SMALL_NERF = dict(width=16, depth=2, skip=1, pos_freqs=3, dir_freqs=2, appearance_dim=4,
                   transient=False, pose_feature_dim=8)
 
@@ -177,6 +179,29 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
     run = Path(trained_nerf.run_dir) / "apr"
     state = ckpt.read_state(run / "best.safetensors")
     assert state["format"] == T.APR_FORMAT and state["image_size"] == [64, 48]
+    # The Localizer gives the same poses as the trainer's evaluation, in dataset units.
+    data = T.load_apr_data(trained_nerf)
+    loc = pmrs.Localizer.load(run / "best.safetensors")
+    poses = loc.localize_batch(data.test_images[:3])
+    want = T.predict(s["model"], data.test_images[:3])
+    scene_world = state["world"]
+    want_ds = pmrs._core.data_world_map(want, scene_world["average_c2w"], scene_world["scale"],
+                                        to_dataset=True)
+    for p, w in zip(poses, want_ds):
+        torch.testing.assert_close(p.c2w, w, rtol=1e-5, atol=1e-5)
+        assert p.quaternion_wxyz.shape == (4,) and p.translation.shape == (3,)
+    t_err, r_err = pmrs.metrics.pose_errors(torch.stack([p.c2w for p in poses]),
+                                            pmrs._core.data_world_map(
+                                                data.test_c2w[:3].double(),
+                                                scene_world["average_c2w"],
+                                                scene_world["scale"], to_dataset=True))
+    assert t_err.shape == (3,)
+    img = pmrs.Localizer.load(run / "best.safetensors").localize(_f32(data.test_images[0]))
+    torch.testing.assert_close(img.c2w, poses[0].c2w, rtol=1e-5, atol=1e-5)
+    with pytest.raises(FileNotFoundError):
+        pmrs.Localizer.load(run / "nope.safetensors")
+    with pytest.raises(pmrs.CheckpointError, match="not an APR"):
+        pmrs.Localizer.load(ckpt.latest_checkpoint(trained_nerf.run_dir))
     # PMNet_ud starts from it and keeps the better of start and fine-tuned on validation.
     u = T.finetune_apr(trained_nerf, progress=False)
     assert u["unlabelled_images"] > 0 and u["steps"] == 4

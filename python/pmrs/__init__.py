@@ -28,6 +28,8 @@ from .errors import (
     TorchError,
 )
 from . import camera, data, metrics, rvs, sampling, se3, synthetic
+from . import apr, nerf
+from .localize import Localizer, Pose
 from .render import Composited, composite
 
 __all__ = [
@@ -40,6 +42,10 @@ __all__ = [
     "metrics",
     "rvs",
     "synthetic",
+    "nerf",
+    "apr",
+    "Localizer",
+    "Pose",
     "composite",
     "Composited",
     "positional_encoding",

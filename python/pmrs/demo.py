@@ -1,147 +1,191 @@
-"""``make demo``: the main job on the built-in default scene.
+"""``make demo``: the whole PoseMap pipeline on the built-in synthetic scene, on CPU in minutes.
 
-The full pipeline (built-in scene -> NeRF-H -> NeRF-P -> PMNet -> PMNet_ud -> pm-eval) does
-not exist yet. Until it does, this demo runs the largest real pieces that exist:
+1. the built-in room (``pmrs.synthetic``) written as a 7-Scenes-layout dataset (300 training
+   frames on loops, 100 test frames on a separate path, 80x60 after downsampling);
+2. NeRF-H (stage 1, colour) and NeRF-P (stage 2, pose branch + PoseMap decoder), the
+   ``quick`` preset of :mod:`pmrs.nerf.config`;
+3. the APR trained as Exp. 1 (L_pose + L_image + L_rvs, no PoseMap) and Exp. 4 (PMNet: every
+   term, L_posemap through the frozen NeRF-P), then Exp. 6 (PMNet_ud: Exp. 4 fine-tuned on the
+   unlabelled 10 % of the test path with L_image + L_posemap);
+4. ``pm-eval`` (the Rust binary) on each best-validation checkpoint over the labelled test
+   frames: errors, recalls, throughput, the outlier table;
+5. reports: trajectory plots (ground truth green, predictions red, rotation-error colour bar)
+   and a PoseMap panel (input, render at the predicted pose, PoseMap PCA, APR features);
+6. the table of the three models against the mean-pose baseline.
 
-0. the built-in synthetic room: a dataset in the 7-Scenes layout (training loops and a separate
-   test path), loaded back with its automatic world set-up (``pmrs.synthetic``, ``pmrs.data``),
-   and the error of always predicting the mean training pose (the floor an APR must beat);
-
-then the rendering core ``pm-render`` end to end on an analytic volumetric scene:
-
-1. cameras on a ring around the scene, rays through every pixel (``pmrs.camera``);
-2. box bounds, stratified coarse samples, hierarchical fine samples (``pmrs.sampling``);
-3. an analytic density/colour field, composited with the fused Rust kernel and checked
-   against the libtorch backend (``pmrs.composite``);
-4. a PoseMap-sized feature map (30 x 53 x 256 at 480x854) rendered on the PoseMap grid, with
-   gradients flowing back into the camera pose (what L_posemap needs);
-5. random view synthesis perturbations of the poses and the pose metrics between them
-   (``pmrs.rvs``, ``pmrs.metrics``).
+Everything goes under ``$PMRS_OUT`` (default ``out/demo``). A second run reuses finished
+stages (checkpoints are resumed); delete the folder to start over. No GPU needed; a visible
+GPU is used.
 """
 
 from __future__ import annotations
 
-import math
+import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-import pmrs
-from pmrs import camera, data, metrics, rvs, sampling, synthetic
+from . import report
+from .apr import train as apr_train
+from .nerf import checkpoint as ckpt
+from .nerf import config as cfgmod
+from .nerf import train as nerf_train
 
-OUT = Path(os.environ.get("PMRS_OUT", "out"))
-
-
-def look_at_ring(n: int, radius: float, height: float) -> torch.Tensor:
-    """``n`` c2w poses (OpenGL axes) on a ring, looking at the origin: ``[n, 3, 4]``."""
-    poses = []
-    for k in range(n):
-        a = 2 * math.pi * k / n
-        eye = torch.tensor([radius * math.cos(a), height, radius * math.sin(a)])
-        back = eye / eye.norm()  # camera +z points away from the target
-        right = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0]), back)
-        right = right / right.norm()
-        up = torch.linalg.cross(back, right)
-        poses.append(torch.cat([torch.stack([right, up, back], 1), eye[:, None]], 1))
-    return torch.stack(poses)
+OUT = Path(os.environ.get("PMRS_OUT", "out/demo"))
+REPO = Path(__file__).resolve().parents[2]
 
 
-def field(points: torch.Tensor, pose_dependent: torch.Tensor | None = None):
-    """Analytic scene: a soft sphere of radius 1 with a colour gradient, and a floor slab."""
-    r = points.norm(dim=-1)
-    sphere = 30.0 * torch.sigmoid((1.0 - r) * 40.0)
-    floor = 30.0 * torch.sigmoid((-1.2 - points[..., 1]) * 40.0)
-    sigma = sphere + floor
-    colour = torch.stack(
-        [0.5 + 0.5 * torch.tanh(points[..., 0]), 0.5 + 0.5 * torch.tanh(points[..., 1]),
-         0.5 + 0.5 * torch.tanh(points[..., 2])], -1)
-    colour = torch.where((floor > sphere)[..., None], torch.full_like(colour, 0.6), colour)
-    return sigma, colour
+def _pm_eval_binary() -> Path | None:
+    env = os.environ.get("PMRS_EVAL")
+    for p in ([Path(env)] if env else []) + [REPO / "target" / "release" / "pm-eval"]:
+        if p.is_file():
+            return p
+    return None
 
 
-def render(c2w: torch.Tensor, k: camera.Intrinsics, backend: str, seed: int = 0):
-    rays = camera.image_rays(c2w, k)
-    o = rays.origins.reshape(-1, 3)
-    d = rays.directions.reshape(-1, 3)
-    near, far = sampling.near_far_aabb(o, d, [-2.0, -1.6, -2.0], [2.0, 1.6, 2.0], min_near=0.1)
-    t = sampling.stratified(near, far + 1e-3, 32, seed=seed)
-    sigma, rgb = field(sampling.points(o, d, t))
-    coarse = pmrs.composite(sigma, sampling.deltas(t), rgb, t=t, background=1.0, backend=backend)
-    t_fine = sampling.importance(t, coarse.weights, 32, seed=seed + 1)
-    sigma, rgb = field(sampling.points(o, d, t_fine))
-    fine = pmrs.composite(sigma, sampling.deltas(t_fine), rgb, t=t_fine, background=1.0,
-                          backend=backend)
-    return fine, rays.origins.shape[:3]
+def _step(text: str) -> None:
+    print(f"\n== {text}", flush=True)
 
 
-def main() -> None:
-    torch.manual_seed(0)
-    print(f"pmrs {pmrs.__version__} (torch {torch.__version__}, {torch.get_num_threads()} threads)")
-    print("The full PoseMap pipeline (NeRF-P, APR training, pm-eval) is not built yet; this demo")
-    print("runs the largest real pieces that exist: the built-in scene and its dataset, then the")
-    print("rendering core pm-render end to end on an analytic volumetric scene.\n")
+def _resume(run_dir: Path) -> bool:
+    return ckpt.latest_checkpoint(run_dir) is not None
 
-    start = time.perf_counter()
-    ds = synthetic.write_dataset(OUT / "demo" / "room", seed=0)
-    scene = data.load_scene("synthetic", ds.root, train_every=1)
-    took = time.perf_counter() - start
-    test_gt = scene.test.poses(world=False)
-    mean_pose = scene.train.poses(world=False).mean(0, keepdim=True).expand_as(test_gt)
-    t_err, r_err = metrics.pose_errors(mean_pose, test_gt)
-    base = metrics.summarize(t_err, r_err)
-    print(f"0.   built-in scene: {len(scene.train)} training + {len(scene.test)} test frames "
-          f"({ds.intrinsics.width}x{ds.intrinsics.height}) written and loaded in {took:.2f} s -> {ds.root}")
-    print(f"     world set-up: scale {scene.world['scale']:.3f}, near {scene.world['near']:.2f}, "
-          f"far {scene.world['far']:.2f} (file {scene.world_file})")
-    print(f"     mean-training-pose baseline on the test path: median {base.t_err_median_m:.3f} m, "
-          f"{base.r_err_median_deg:.1f} deg")
-    print(f"     a test image: {scene.test.paths[0]}\n")
 
-    c2w = look_at_ring(8, radius=4.0, height=1.0)
-    k = camera.Intrinsics.from_fov_x(160, 120, fov_x_rad=0.9)
-    start = time.perf_counter()
-    fused, shape = render(c2w, k, "fused")
-    t_fused = time.perf_counter() - start
-    start = time.perf_counter()
-    ref, _ = render(c2w, k, "torch")
-    t_torch = time.perf_counter() - start
-    img = fused.values.reshape(*shape, 3)
-    diff = (fused.values - ref.values).abs().max().item()
-    print(f"1-3. rendered {shape[0]} views of {shape[2]}x{shape[1]} px, 32 coarse + 32 fine samples/ray:")
-    print(f"     fused kernel {t_fused:.2f} s, libtorch backend {t_torch:.2f} s, max |diff| {diff:.1e}")
-    print(f"     opacity: mean {fused.opacity.mean():.3f}; centre pixel depth "
-          f"{fused.depth.reshape(*shape)[0, shape[1] // 2, shape[2] // 2]:.3f} m "
-          f"(camera 4.12 m from the centre of a unit sphere: expect ~3.12)")
-    print("     mean colour (RGB) " + ", ".join(f"{c:.3f}" for c in img.mean(dim=(0, 1, 2)).tolist()))
+def _names_file(data: apr_train.AprData, path: Path) -> Path:
+    path.write_text("".join(n + "\n" for n in data.test_names), encoding="utf-8")
+    return path
 
-    # 4. PoseMap: 256-d features per sample, composited on the 30x53 grid of a 480x854 image.
-    k_full = camera.Intrinsics.from_fov_x(854, 480, fov_x_rad=1.0)
-    pose = c2w[:1].clone().requires_grad_()
-    grid = camera.posemap_rays(pose, k_full)
-    o, d = grid.origins.reshape(-1, 3), grid.directions.reshape(-1, 3)
-    t = sampling.stratified(torch.full((o.shape[0],), 2.0), torch.full((o.shape[0],), 6.0), 64)
-    pts = sampling.points(o, d, t)
-    sigma, _ = field(pts)
-    proj = torch.randn(pmrs.positional_encoding(pts[:1, :1], 4).shape[-1], 256) / 8
-    feats = torch.relu(pmrs.positional_encoding(pts, 4) @ proj)
-    start = time.perf_counter()
-    posemap = pmrs.composite(sigma, sampling.deltas(t), feats).values.reshape(1, *grid.origins.shape[1:3], 256)
-    target = posemap.detach() + 0.1 * torch.randn_like(posemap)
-    loss = 1 - torch.nn.functional.cosine_similarity(posemap.flatten(), target.flatten(), dim=0)
-    loss.backward()
-    print(f"\n4.   PoseMap {tuple(posemap.shape)} rendered and back-propagated in "
-          f"{time.perf_counter() - start:.2f} s; |d loss / d c2w| = {pose.grad.norm():.3e}")
 
-    # 5. RVS perturbations and pose metrics.
-    perturbed = rvs.perturb_poses(c2w, trans_m=0.2, rot_deg=10.0, seed=0)
-    t_err, r_err = metrics.pose_errors(perturbed, c2w)
-    summary = metrics.summarize(t_err, r_err)
-    print(f"\n5.   RVS (0.2 m / 10 deg) on {len(c2w)} poses: median {summary.t_err_median_m:.3f} m, "
-          f"{summary.r_err_median_deg:.2f} deg; recall {summary.recalls}")
-    print("\ndemo finished: built-in scene and rendering core only (the PoseMap pipeline is pending).")
+def main() -> int:
+    t_start = time.perf_counter()
+    OUT.mkdir(parents=True, exist_ok=True)
+    cfg = cfgmod.load_config(preset="quick", overrides=[
+        f"run_dir={OUT / 'run'}", f"data.root={OUT / 'dataset'}"])
+    run = Path(cfg.run_dir)
+    cfgmod.save_config(cfg, OUT / "demo.toml")
+    device = nerf_train.resolve_device(cfg.device)
+    print(f"pmrs demo: built-in scene, preset 'quick', device {device}, output {OUT}")
+
+    _step("1-2. NeRF-H (stage 1) and NeRF-P (stage 2)")
+    t = time.perf_counter()
+    s = nerf_train.train(cfg, resume=_resume(run))
+    s.pop("model", None)
+    final = s.get("final") or {}
+    nerf_s = time.perf_counter() - t
+    print(f"NeRF: held-out PSNR {final.get('psnr', float('nan')):.2f} dB at "
+          f"{s['resolution'][0]}x{s['resolution'][1]}; pose decoder on held-out PoseMaps: "
+          f"{final.get('median_t_err_m', float('nan')):.3f} m, "
+          f"{final.get('median_r_err_deg', float('nan')):.2f} deg ({nerf_s:.0f} s)")
+
+    runs = {}
+    exps = [("Exp. 1 (APR, no PoseMap)", "exp1", cfgmod.replace(
+                cfg, **{"apr.experiment": 1, "apr.run_name": "exp1"}), apr_train.train_apr),
+            ("Exp. 4 (PMNet)", "exp4", cfgmod.replace(
+                cfg, **{"apr.experiment": 4, "apr.run_name": "exp4"}), apr_train.train_apr),
+            ("Exp. 6 (PMNet_ud)", "exp6", cfgmod.replace(
+                cfg, **{"finetune.experiment": 6, "finetune.init": "exp4",
+                        "finetune.run_name": "exp6"}), apr_train.finetune_apr)]
+    for i, (label, name, c, fn) in enumerate(exps):
+        _step(f"3.{i + 1} {label}")
+        t = time.perf_counter()
+        r = fn(c, resume=_resume(run / name))
+        r.pop("model", None)
+        r["wall_s"] = time.perf_counter() - t
+        runs[name] = (label, r)
+        test = r.get("test") or {}
+        print(f"{label}: test median {test.get('median_t_err_m', float('nan')):.3f} m, "
+              f"{test.get('median_r_err_deg', float('nan')):.2f} deg ({r['wall_s']:.0f} s)")
+
+    data = apr_train.load_apr_data(cfg)
+    names = _names_file(data, OUT / "test_frames.txt")
+    _step("4. pm-eval (Rust) on the labelled test frames")
+    binary = _pm_eval_binary()
+    evals = {}
+    if binary is None:
+        print("pm-eval was not built (make build builds it); skipping")
+    else:
+        for name, (label, _) in runs.items():
+            out_json = OUT / f"pm-eval-{name}.json"
+            cmd = [str(binary), "--checkpoint", str(run / name / "best.safetensors"),
+                   "--frames", str(names), "--json", str(out_json),
+                   "--poses", str(OUT / f"poses-{name}.txt")]
+            if name != "exp6":
+                cmd.append("--quiet")
+            print("$ " + " ".join(cmd), flush=True)
+            rc = subprocess.run(cmd).returncode
+            if rc != 0:
+                print(f"pm-eval failed ({rc})", file=sys.stderr)
+                return rc
+            evals[name] = json.loads(out_json.read_text())
+
+    _step("5. reports")
+    from .apr import AprNet  # noqa: F401  (the networks are loaded by the Localizer)
+    from . import Localizer
+
+    plots = []
+    world = data.world
+    import pmrs
+
+    gt = pmrs._core.data_world_map(data.test_c2w.double(), world["average_c2w"],
+                                   world["scale"], to_dataset=True)
+    train_ds = pmrs._core.data_world_map(data.train_c2w.double(), world["average_c2w"],
+                                         world["scale"], to_dataset=True)
+    for name, (label, _) in runs.items():
+        loc = Localizer.load(run / name / "best.safetensors", device=device)
+        poses = loc.localize_batch(data.test_images)
+        pred = torch.stack([p.c2w for p in poses])
+        _, r_err = pmrs.metrics.pose_errors(pred, gt)
+        plots.append(report.plot_trajectory(gt, pred, r_err, OUT / f"trajectory-{name}.png",
+                                            title=label, train_c2w=train_ds))
+    # PoseMap panel of one test frame with PMNet.
+    nerf = apr_train.load_nerf(cfg, device)
+    loc = Localizer.load(run / "exp4" / "best.safetensors", device=device)
+    i = 0
+    img = data.test_images[i:i + 1]
+    with torch.no_grad():
+        out = loc.apr(apr_train._f32(img).to(device), features=True)
+        c2w_pred = apr_train.pose12_to_c2w(out.pose)
+        hist = pmrs.nerf.luminance_histogram(apr_train._f32(img))
+        settings = apr_train._settings(cfg, data)
+        rendered = nerf.render_image(c2w_pred[0], data.intrinsics, hist, settings,
+                                     chunk=cfg.render.chunk).rgb
+        pm_pred = nerf.render_posemap(c2w_pred, data.intrinsics, hist, settings,
+                                      stride=cfg.render.posemap_stride)[0]
+        pm_gt = nerf.render_posemap(data.test_c2w[i:i + 1].to(device), data.intrinsics, hist,
+                                    settings, stride=cfg.render.posemap_stride)[0]
+    plots.append(report.plot_posemap_panel(
+        apr_train._f32(img[0]), rendered.cpu(), pm_pred.cpu(), out.features[0].cpu(),
+        OUT / "posemap-panel.png", posemap_gt=pm_gt.cpu()))
+
+    _step("6. results on the labelled test frames of the built-in scene")
+    rows = []
+    base = runs["exp1"][1]["mean_pose_baseline"]
+    rows.append({"name": "mean training pose", **base, "note": "the floor to beat"})
+    for name, (label, r) in runs.items():
+        e = evals.get(name, {}).get("summary") or r.get("test") or {}
+        row = {"name": label, "median_t_err_m": e.get("median_t_err_m"),
+               "median_r_err_deg": e.get("median_r_err_deg"),
+               "mean_t_err_m": e.get("mean_t_err_m"), "mean_r_err_deg": e.get("mean_r_err_deg"),
+               "note": f"{r['steps']} steps, {r['wall_s']:.0f} s"}
+        timing = evals.get(name, {}).get("timing")
+        if timing:
+            row["note"] += f", pm-eval {timing.get('ms_per_image', float('nan')):.1f} ms/image"
+        rows.append(row)
+    text = report.write_table(rows, OUT / "results.md")
+    print(text)
+    total = time.perf_counter() - t_start
+    print("plots:\n" + "\n".join(f"  {p}" for p in plots))
+    print(f"table: {OUT / 'results.md'}\ntotal wall time: {total:.0f} s")
+    (OUT / "demo-summary.json").write_text(json.dumps({
+        "total_s": total, "nerf": {"s": nerf_s, "final": final},
+        "runs": {k: v[1] for k, v in runs.items()}, "pm_eval": evals,
+        "plots": [str(p) for p in plots]}, indent=2, default=str) + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

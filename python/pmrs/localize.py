@@ -1,0 +1,149 @@
+"""One-call localization with a trained APR: ``pmrs.Localizer``.
+
+Example::
+
+    loc = pmrs.Localizer.load("runs/quick/exp4/best.safetensors")
+    pose = loc.localize("photo.png")          # a path, or an image tensor [H, W, 3]
+    pose.c2w                                  # [4, 4] float64, camera-to-world
+    pose.quaternion_wxyz, pose.translation    # [4], [3]
+    poses = loc.localize_batch(images)        # [B, H, W, 3] -> list of Pose
+
+Poses are camera-to-world in the **dataset's frame and units** (metres for 7-Scenes and
+Cambridge), with pmrs's **OpenGL** camera axes (x right, y up, looking along -z); use
+:func:`pmrs.camera.opengl_to_opencv` for OpenCV axes. The APR's 3x4 output is projected onto
+SO(3) (SVD) and mapped out of the NeRF world with the set-up stored in the checkpoint.
+Images of another size than the checkpoint's are resized (bilinear, antialiased) first, which
+is only right if the field of view matches.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from . import _core
+from . import se3 as _se3
+from .errors import CheckpointError, PmFileNotFoundError, ShapeError
+
+__all__ = ["Pose", "Localizer"]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A camera pose: ``c2w`` ``[4, 4]`` float64 (dataset frame, OpenGL camera axes)."""
+
+    c2w: torch.Tensor
+
+    @property
+    def rotation(self) -> torch.Tensor:
+        """``[3, 3]`` camera-to-world rotation."""
+        return self.c2w[:3, :3]
+
+    @property
+    def translation(self) -> torch.Tensor:
+        """``[3]`` camera centre in the world (dataset units)."""
+        return self.c2w[:3, 3]
+
+    @property
+    def quaternion_wxyz(self) -> torch.Tensor:
+        """``[4]`` unit quaternion ``(w, x, y, z)`` of the rotation, ``w >= 0``."""
+        return _se3.matrix_to_quat(self.rotation[None])[0]
+
+    def __repr__(self) -> str:
+        q = ", ".join(f"{v:.4f}" for v in self.quaternion_wxyz.tolist())
+        t = ", ".join(f"{v:.4f}" for v in self.translation.tolist())
+        return f"Pose(quaternion_wxyz=[{q}], translation=[{t}])"
+
+
+def _read_image(x) -> torch.Tensor:
+    if isinstance(x, (str, os.PathLike)):
+        from PIL import Image
+
+        p = Path(x)
+        if not p.is_file():
+            raise PmFileNotFoundError(2, f"image not found: {p}", str(p))
+        with Image.open(p) as im:
+            rgb = im.convert("RGB")
+            t = torch.frombuffer(bytearray(rgb.tobytes()), dtype=torch.uint8)
+            return t.reshape(rgb.height, rgb.width, 3).float() / 255.0
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"image: expected a path or a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != 3 or x.shape[-1] != 3:
+        raise ShapeError(f"image: expected shape [H, W, 3], got {list(x.shape)}")
+    return x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+
+
+class Localizer:
+    """A trained APR with its world set-up; build it with :meth:`load`."""
+
+    def __init__(self, apr, state: dict, device: str) -> None:
+        from .apr import pose12_to_c2w
+
+        self.apr = apr
+        self.state = state
+        self.device = device
+        self._pose12_to_c2w = pose12_to_c2w
+        w, h = state["image_size"]
+        self.image_size = (int(w), int(h))
+        """``(width, height)`` the APR was trained at."""
+
+    @classmethod
+    def load(cls, checkpoint: str | os.PathLike, *, device: str = "cpu") -> "Localizer":
+        """Load an APR checkpoint (``best.safetensors`` of ``pmrs apr train|finetune``).
+
+        Raises:
+            pmrs.PmFileNotFoundError: no such file.
+            pmrs.CheckpointError: not an APR checkpoint, or it does not match the network.
+        """
+        from .apr import AprNet
+        from .nerf import checkpoint as ckpt
+
+        state = ckpt.read_state(checkpoint)
+        if state.get("format") != "pmrs-apr-1":
+            raise CheckpointError(f"{checkpoint}: not an APR checkpoint (format "
+                                  f"{state.get('format')!r}, expected 'pmrs-apr-1')")
+        a = state["apr"]
+        apr = AprNet(feature_dim=a["feature_dim"], feature_stride=a["feature_stride"],
+                     device=device)
+        try:
+            apr.load_state_dict(ckpt.read_tensors(checkpoint))
+        except Exception as e:  # a ConfigError naming the tensor
+            raise CheckpointError(f"{checkpoint}: {e}") from e
+        return cls(apr, state, device)
+
+    def _prepare(self, images: torch.Tensor) -> torch.Tensor:
+        w, h = self.image_size
+        if images.shape[1:3] != (h, w):
+            x = images.permute(0, 3, 1, 2)
+            x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False,
+                              antialias=True)
+            images = x.permute(0, 2, 3, 1).clamp(0, 1).contiguous()
+        return images.to(self.device)
+
+    @torch.no_grad()
+    def localize_batch(self, images: torch.Tensor | Sequence) -> list[Pose]:
+        """Poses of a batch: a tensor ``[B, H, W, 3]`` (float in [0, 1] or uint8) or a sequence
+        of paths / ``[H, W, 3]`` tensors (any sizes)."""
+        if isinstance(images, torch.Tensor):
+            if images.dim() != 4 or images.shape[-1] != 3:
+                raise ShapeError(f"images: expected shape [B, H, W, 3], got "
+                                 f"{list(images.shape)}")
+            batch = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+            batch = self._prepare(batch)
+        else:
+            batch = torch.cat([self._prepare(_read_image(x)[None]) for x in images], 0)
+        pose12 = self.apr(batch).pose.double().cpu()
+        c2w = self._pose12_to_c2w(pose12)
+        world = self.state["world"]
+        dataset = _core.data_world_map(c2w, world["average_c2w"], world["scale"],
+                                       to_dataset=True)
+        return [Pose(p) for p in dataset]
+
+    def localize(self, image) -> Pose:
+        """The pose of one image: a path or a tensor ``[H, W, 3]``."""
+        return self.localize_batch([image])[0]
