@@ -10,6 +10,8 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 DEPS_STAMP := $(VENV)/.pmrs-deps
 EXT_STAMP := $(VENV)/.pmrs-ext
+# The standalone evaluation binary (pm-eval, crates/pm-apr/src/bin/pm-eval.rs).
+EVAL_BIN := target/release/pm-eval
 CARGO ?= cargo
 PYTEST_ARGS ?=
 CARGO_ARGS ?= --workspace
@@ -44,7 +46,7 @@ $(DEPS_STAMP): requirements.lock
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
 	@touch $@
 
-build: $(EXT_STAMP)
+build: $(EXT_STAMP) $(EVAL_BIN)
 
 # maturin builds the extension in place (python/pmrs/_core.*.so); a .pth file puts python/ on
 # the venv's path (an editable install without re-resolving the dependencies each time).
@@ -53,6 +55,12 @@ $(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
 	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
 	printf '#!/bin/sh\nexec "%s" -m pmrs "$$@"\n' "$(abspath $(PY))" > $(VENV)/bin/pmrs && chmod +x $(VENV)/bin/pmrs
+	@touch $@
+
+# pm-eval: a plain binary (no Python at run time), built with the same libtorch.
+$(EVAL_BIN): $(DEPS_STAMP) $(RUST_SOURCES)
+	@test -n "$$LIBTORCH" || { echo "error: no torch package found in $(VENV); remove $(DEPS_STAMP) and retry" >&2; exit 1; }
+	$(CARGO) build --release --locked -p pm-apr --bin pm-eval
 	@touch $@
 
 # Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"

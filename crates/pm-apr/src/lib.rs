@@ -8,6 +8,7 @@
 
 pub mod apr;
 pub mod encoding;
+pub mod eval;
 pub mod model;
 pub mod nerf;
 pub mod render;

@@ -1,0 +1,188 @@
+"""pm-eval, the standalone evaluation binary (crates/pm-apr/src/bin/pm-eval.rs): on a tiny APR
+trained in seconds, its per-frame errors and medians equal those computed in Python
+(pmrs.apr.train.predict, Scene.to_dataset, pmrs.metrics.pose_errors); its files follow the
+documented layout; bad input gives a clear message and a non-zero exit."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+import pmrs
+from pmrs import data as pm_data
+from pmrs import metrics as pm_metrics
+from pmrs.apr import train as T
+from pmrs.nerf import checkpoint as ckpt
+from pmrs.nerf import config as cfgmod
+
+BINARY = Path(__file__).resolve().parents[1] / "target" / "release" / "pm-eval"
+
+
+@pytest.fixture(scope="module")
+def binary() -> Path:
+    if not BINARY.is_file():
+        pytest.skip(f"{BINARY} is not built (run `make build`)")
+    return BINARY
+
+
+def run(binary: Path, *args, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([str(binary), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def apr_run(tmp_path_factory):
+    """A tiny NeRF (2 + 2 steps) and an APR trained on the pose loss alone (3 steps) on a small
+    built-in scene (64x48): the checkpoint is what matters, not its accuracy."""
+    from pmrs.nerf.train import train
+
+    base = tmp_path_factory.mktemp("pm_eval")
+    root = base / "dataset"
+    pmrs.synthetic.write_dataset(root, seed=0, width=64, height=48, train_sequences=2,
+                                 test_sequences=1, frames_per_sequence=12)
+    cfg = cfgmod.load_config(preset="quick", overrides=[
+        f"data.root={root}", f"run_dir={base / 'run'}", "data.downsample=1",
+        "data.max_eval_images=1", "model.width=16", "model.depth=2", "model.skip=1",
+        "model.pos_freqs=3", "model.pose_feature_dim=8", "render.n_coarse=8",
+        "render.n_fine=4", "stage1.steps=2", "stage1.batch_rays=64", "stage1.eval_every=2",
+        "stage2.steps=2", "stage2.eval_every=2", "apr.steps=3", "apr.batch_size=4",
+        "apr.lr=1e-5", "apr.experiment=1", "apr.w_image=0", "apr.rvs_batch=0",
+        "apr.feature_dim=8", "apr.feature_stride=4", "apr.eval_every=3",
+        "apr.checkpoint_every=3", "apr.val_stride=6", "apr.unlabelled_fraction=0",
+        "device=cpu"])
+    train(cfg, progress=False)
+    summary = T.train_apr(cfg, progress=False)
+    path = Path(cfg.run_dir) / cfg.apr.run_name / "best.safetensors"
+    assert path.is_file()
+    return cfg, summary["model"], path
+
+
+@pytest.fixture(scope="module")
+def evaluated(apr_run, binary, tmp_path_factory):
+    cfg, model, path = apr_run
+    out = tmp_path_factory.mktemp("pm_eval_out")
+    r = run(binary, "--checkpoint", path, "--json", out / "r.json", "--poses", out / "p.txt",
+            "--thresholds", "0.25,2", "--thresholds", "1,30", "--batch", 4)
+    assert r.returncode == 0, r.stderr
+    return r, json.loads((out / "r.json").read_text()), (out / "p.txt").read_text()
+
+
+def python_errors(cfg, model):
+    """The test split's errors computed in Python, as the trainer's `evaluate` does but over
+    the whole split and in dataset units through Scene.to_dataset."""
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
+                               world_dir=cfg.run_dir, train_every=1, test_every=1)
+    images = T._u8(scene.test.images(list(range(len(scene.test)))))
+    pred = T.predict(model, images, batch=4)                  # [N, 3, 4], NeRF world
+    pred_ds = scene.to_dataset(pred)                           # [N, 4, 4], dataset units
+    gt = scene.test.poses(world=False)
+    t_err, r_err = pm_metrics.pose_errors(pred_ds, gt)
+    return scene, pred_ds, t_err, r_err
+
+
+def test_errors_match_python(apr_run, evaluated):
+    cfg, model, path = apr_run
+    r, report, _ = evaluated
+    scene, pred_ds, t_err, r_err = python_errors(cfg, model)
+    state = ckpt.read_state(path)
+    torch.testing.assert_close(torch.tensor(scene.world["average_c2w"], dtype=torch.float64),
+                               torch.tensor(state["world"]["average_c2w"], dtype=torch.float64))
+    frames = report["frames"]
+    assert [f["name"] for f in frames] == list(scene.test.names)
+    t_bin = torch.tensor([f["t_err_m"] for f in frames], dtype=torch.float64)
+    r_bin = torch.tensor([f["r_err_deg"] for f in frames], dtype=torch.float64)
+    torch.testing.assert_close(t_bin, t_err, atol=1e-4, rtol=0)
+    torch.testing.assert_close(r_bin, r_err, atol=1e-3, rtol=0)
+    c2w = torch.tensor([f["pred_c2w"] for f in frames], dtype=torch.float64)
+    torch.testing.assert_close(c2w, pred_ds[:, :3, :4], atol=1e-4, rtol=0)
+    s = report["summary"]
+    assert s["n"] == len(scene.test) == report["data"]["n_frames"]
+    want = pm_metrics.summarize(t_err, r_err)
+    assert s["median_t_err_m"] == pytest.approx(want.t_err_median_m, abs=1e-4)
+    assert s["median_r_err_deg"] == pytest.approx(want.r_err_median_deg, abs=1e-3)
+    assert s["mean_t_err_m"] == pytest.approx(want.t_err_mean_m, abs=1e-4)
+    assert s["mean_r_err_deg"] == pytest.approx(want.r_err_mean_deg, abs=1e-3)
+    # Recalls: the three defaults, then the extra thresholds, in order.
+    keys = [x["key"] for x in s["recalls"]]
+    assert keys == ["5cm_5deg", "2cm_2deg", "10cm_5deg", "25cm_2deg", "100cm_30deg"]
+    for x in s["recalls"]:
+        n = int(((t_bin <= x["t_m"]) & (r_bin <= x["r_deg"])).sum())
+        assert x["count"] == n and x["fraction"] == pytest.approx(n / s["n"])
+
+
+def test_report_layout(apr_run, evaluated):
+    cfg, _, path = apr_run
+    r, report, _ = evaluated
+    assert set(report) == {"tool", "version", "checkpoint", "data", "summary", "outliers",
+                           "timing", "frames"}
+    ck = report["checkpoint"]
+    assert ck["format"] == "pmrs-apr-1" and ck["image_size"] == [64, 48]
+    assert (ck["feature_dim"], ck["feature_stride"], ck["adapt_hidden"]) == (8, 4, 64)
+    d = report["data"]
+    assert d["scene"] == "dataset" and d["kind"] == "synthetic" and d["split"] == "test"
+    t = report["timing"]
+    assert t["images"] == d["n_frames"] and (t["width"], t["height"]) == (64, 48)
+    assert t["images_per_s"] > 0 and t["ms_per_image"] > 0 and t["decode_s"] >= 0
+    assert t["batch"] == 4 and t["device"] == "cpu"
+    o = report["outliers"]
+    n = min(30, d["n_frames"])
+    assert len(o["indices"]) == len(o["names"]) == len(o["distance_m"]) == n
+    errs = [report["frames"][i]["t_err_m"] for i in o["indices"]]
+    assert o["mean_t_err_m"] == pytest.approx(sum(errs) / n)
+    assert o["distance_m"] == sorted(o["distance_m"], reverse=True)
+    # The table: the scene, recalls, timing and the outlier table.
+    assert "scene dataset" in r.stdout and "recall 25cm_2deg" in r.stdout
+    assert "images/s" in r.stdout and "outliers" in r.stdout
+
+
+def test_pose_file(evaluated):
+    _, report, text = evaluated
+    lines = text.splitlines()
+    assert lines[0].startswith("#")
+    for word in ("qw qx qy qz tx ty tz t_err_m r_err_deg", "wxyz", "OpenGL", "camera-to-world"):
+        assert word in lines[0]
+    rows = [line.split() for line in lines[1:]]
+    assert len(rows) == len(report["frames"])
+    for row, f in zip(rows, report["frames"]):
+        assert len(row) == 10 and row[0] == f["name"]
+        q = torch.tensor([float(v) for v in row[1:5]], dtype=torch.float64)
+        assert q[0] >= 0 and float(q.norm()) == pytest.approx(1.0, abs=1e-9)
+        rot = pmrs.se3.quat_to_matrix(q[None])[0]
+        torch.testing.assert_close(rot, torch.tensor(f["pred_c2w"], dtype=torch.float64)[:, :3],
+                                   atol=1e-9, rtol=0)
+        assert [float(v) for v in row[5:8]] == pytest.approx([r[3] for r in f["pred_c2w"]])
+        assert float(row[8]) == pytest.approx(f["t_err_m"]) and float(row[9]) == pytest.approx(
+            f["r_err_deg"])
+    assert all(math.isfinite(float(v)) for row in rows for v in row[1:])
+
+
+def test_bad_input(apr_run, binary, tmp_path):
+    cfg, _, path = apr_run
+    missing = tmp_path / "missing.safetensors"
+    r = run(binary, "--checkpoint", missing, "--quiet")
+    assert r.returncode == 2 and str(missing) in r.stderr and "pm-eval: error" in r.stderr
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!" + bytes(range(40)))
+    r = run(binary, "--checkpoint", garbage)
+    assert r.returncode == 2 and str(garbage) in r.stderr
+    # A NeRF checkpoint is not an APR checkpoint.
+    nerf = ckpt.latest_checkpoint(cfg.run_dir)
+    r = run(binary, "--checkpoint", nerf)
+    assert r.returncode == 2 and "not an APR checkpoint" in r.stderr and str(nerf) in r.stderr
+    nodata = tmp_path / "no-such-scene"
+    r = run(binary, "--checkpoint", path, "--data", nodata)
+    assert r.returncode == 2 and str(nodata) in r.stderr
+    # Another resolution than the network's: a clear message, no crash.
+    r = run(binary, "--checkpoint", path, "--downsample", 2)
+    assert r.returncode == 2 and "image size mismatch" in r.stderr and "64x48" in r.stderr
+    # Usage errors keep clap's status.
+    r = run(binary, "--checkpoint", path, "--thresholds", "nope")
+    assert r.returncode == 2 and "thresholds" in r.stderr
+    r = run(binary)
+    assert r.returncode == 2 and "--checkpoint" in r.stderr
