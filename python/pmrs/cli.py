@@ -35,7 +35,14 @@ def _parser() -> argparse.ArgumentParser:
     asub = apr.add_subparsers(dest="apr_command", required=True)
     for name, text in [("train", "train the APR (apr.experiment 1-4)"),
                        ("finetune", "PMNet_ud: fine-tune on the unlabelled split")]:
-        _run_options(asub.add_parser(name, help=text))
+        a = asub.add_parser(name, help=text)
+        _run_options(a)
+        a.add_argument("--experiment", type=int,
+                       help="apr.experiment (train: 1-4) or finetune.experiment (5-6)")
+        if name == "train":
+            a.add_argument("--train-fraction", type=float, metavar="F",
+                           help="train on this share of the training images (the paper's "
+                                "100/50/25 %% study: 1, 0.5, 0.25); sets apr.train_fraction")
     w = sub.add_parser("weights", help="pretrained weights")
     wsub = w.add_subparsers(dest="weights_command", required=True)
     imp = wsub.add_parser("import-vgg16", help="convert a torchvision VGG-16 state dict")
@@ -121,6 +128,11 @@ def main(argv: list[str] | None = None) -> int:
             from .apr.train import finetune_apr, train_apr
 
             fn = train_apr if args.apr_command == "train" else finetune_apr
+            section = "apr" if args.apr_command == "train" else "finetune"
+            if args.experiment is not None:
+                args.overrides.append(f"{section}.experiment={args.experiment}")
+            if getattr(args, "train_fraction", None) is not None:
+                args.overrides.append(f"apr.train_fraction={args.train_fraction}")
             return _print_apr(fn(_load_cfg(args), resume=args.resume,
                                  progress=not args.no_progress))
         if args.command == "weights":

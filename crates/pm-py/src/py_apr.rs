@@ -2,24 +2,12 @@
 
 use crate::convert::{tensor_arg, to_py};
 use crate::errors::{raise, run_released, BindError};
-use crate::py_nerf::device_arg;
+use crate::py_nerf::{device_arg, device_name, dtype_arg, dtype_name};
 use pm_apr::{AprConfig, AprNet};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::sync::{Mutex, MutexGuard};
-use tch::{Device, Kind, Tensor};
-
-fn dtype_arg(py: Python<'_>, dtype: &str) -> PyResult<Kind> {
-    match dtype {
-        "float32" => Ok(Kind::Float),
-        "float64" => Ok(Kind::Double),
-        other => Err(raise(
-            py,
-            "DTypeError",
-            format!("dtype: expected \"float32\" or \"float64\", got {other:?}"),
-        )),
-    }
-}
+use tch::Tensor;
 
 /// APRNet (`pm_apr::AprNet`): images `[B, H, W, 3]` in `[0, 1]` -> pose `[B, 12]` and DFNet
 /// features `[B, 3, feature_dim, h, w]`.
@@ -88,22 +76,17 @@ impl PyAprNet {
     /// `"float32"` or `"float64"`.
     #[getter]
     fn dtype(&self, py: Python<'_>) -> PyResult<&'static str> {
-        let m = self.lock().map_err(|e| e.into_py_err(py))?;
-        Ok(if m.kind() == Kind::Double {
-            "float64"
-        } else {
-            "float32"
-        })
+        Ok(dtype_name(
+            self.lock().map_err(|e| e.into_py_err(py))?.kind(),
+        ))
     }
 
     /// `"cpu"` or `"cuda:N"`.
     #[getter]
     fn device(&self, py: Python<'_>) -> PyResult<String> {
-        let m = self.lock().map_err(|e| e.into_py_err(py))?;
-        Ok(match m.device() {
-            Device::Cuda(i) => format!("cuda:{i}"),
-            _ => "cpu".to_owned(),
-        })
+        Ok(device_name(
+            self.lock().map_err(|e| e.into_py_err(py))?.device(),
+        ))
     }
 
     /// Every variable (running statistics included) by name, sorted; the tensors alias the
@@ -185,11 +168,7 @@ impl PyAprNet {
                     c.feature_dim,
                     c.adapt_hidden,
                     c.feature_stride,
-                    if m.kind() == Kind::Double {
-                        "float64"
-                    } else {
-                        "float32"
-                    },
+                    dtype_name(m.kind()),
                     m.parameter_count()
                 )
             }

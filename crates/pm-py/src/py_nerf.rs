@@ -52,7 +52,8 @@ pub fn device_arg(py: Python<'_>, device: &str) -> PyResult<Device> {
     Ok(dev)
 }
 
-fn dtype_arg(py: Python<'_>, dtype: &str) -> PyResult<Kind> {
+/// `"float32"` / `"float64"` -> the tch kind.
+pub fn dtype_arg(py: Python<'_>, dtype: &str) -> PyResult<Kind> {
     match dtype {
         "float32" => Ok(Kind::Float),
         "float64" => Ok(Kind::Double),
@@ -61,6 +62,23 @@ fn dtype_arg(py: Python<'_>, dtype: &str) -> PyResult<Kind> {
             "DTypeError",
             format!("dtype: expected \"float32\" or \"float64\", got {other:?}"),
         )),
+    }
+}
+
+/// The dtype name of a model's variables: `"float64"` or `"float32"`.
+pub fn dtype_name(kind: Kind) -> &'static str {
+    if kind == Kind::Double {
+        "float64"
+    } else {
+        "float32"
+    }
+}
+
+/// The device name as torch writes it: `"cpu"` or `"cuda:N"`.
+pub fn device_name(device: Device) -> String {
+    match device {
+        Device::Cuda(i) => format!("cuda:{i}"),
+        _ => "cpu".to_owned(),
     }
 }
 
@@ -189,22 +207,17 @@ impl PyNerfModel {
     /// `"float32"` or `"float64"`.
     #[getter]
     fn dtype(&self, py: Python<'_>) -> PyResult<&'static str> {
-        let m = self.lock().map_err(|e| e.into_py_err(py))?;
-        Ok(if m.kind() == Kind::Double {
-            "float64"
-        } else {
-            "float32"
-        })
+        Ok(dtype_name(
+            self.lock().map_err(|e| e.into_py_err(py))?.kind(),
+        ))
     }
 
     /// `"cpu"` or `"cuda:N"`.
     #[getter]
     fn device(&self, py: Python<'_>) -> PyResult<String> {
-        let m = self.lock().map_err(|e| e.into_py_err(py))?;
-        Ok(match m.device() {
-            Device::Cuda(i) => format!("cuda:{i}"),
-            _ => "cpu".to_owned(),
-        })
+        Ok(device_name(
+            self.lock().map_err(|e| e.into_py_err(py))?.device(),
+        ))
     }
 
     /// The variables of `group` ("color" or "pose") by name; the tensors alias the model's.

@@ -20,6 +20,11 @@ poses ``P``::
        + w_rvs         * |APR(NeRF(P')) - P'|^2                          (L_rvs, P' = RVS(P))
        + w_rvs_posemap * |PoseMap(APR(NeRF(P'))) - PoseMap(P')|^2
 
+The PoseMap terms switch on after ``apr.posemap_start`` of the steps (25 %): from scratch,
+early predicted rotations are near-singular 3x3 matrices whose SO(3) projection (SVD) makes
+the PoseMap gradients explode, and PoseMaps far from every view carry no signal. Every step
+clips the global gradient norm to ``apr.grad_clip``.
+
 Renders at the true training poses are cached (the NeRF is frozen); the RVS views are a pool of
 ``apr.rvs_pool`` renders refreshed every ``apr.rvs_refresh_every`` steps. NeRF renders are made
 at the APR resolution divided by ``render_downsample`` (2) and upsampled, to keep CPU runs
@@ -326,18 +331,20 @@ class _RenderCache:
         return torch.stack([self.posemaps[i] for i in idx]).to(device)
 
 
-def _weights(cfg: TrainConfig) -> dict[str, float]:
+def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
     a = cfg.apr
     e = a.experiment
+    on = step >= int(a.posemap_start * a.steps)
     return {"pose": a.w_pose, "image": a.w_image,
-            "posemap": a.w_posemap if e in (2, 4) else 0.0,
+            "posemap": a.w_posemap if (e in (2, 4) and on) else 0.0,
             "rvs": a.w_rvs if a.rvs_batch > 0 else 0.0,
-            "rvs_posemap": a.w_rvs_posemap if (e in (3, 4) and a.rvs_batch > 0) else 0.0}
+            "rvs_posemap": a.w_rvs_posemap if (e in (3, 4) and a.rvs_batch > 0 and on)
+            else 0.0}
 
 
 def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     a = cfg.apr
-    w = _weights(cfg)
+    w = _weights(cfg, step)
     for g in opt.param_groups:
         g["lr"] = _lr(a.lr, a.lr_final, step, a.steps)
     gen = torch.Generator().manual_seed(_seed(cfg, 10, step))
@@ -365,13 +372,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
             pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), p.hist[j].to(device),
                             grad=True)
             terms["rvs_posemap"] = posemap_l2_loss(pm_r, p.posemaps[j].to(device))
-    loss = sum(w[k] * v for k, v in terms.items() if w[k] > 0)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    stats = {"loss": float(loss.detach())}
-    stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
-    return stats
+    return _optimise(opt, terms, w, a.grad_clip)
 
 
 def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
@@ -391,12 +392,21 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    ws = {"image": f.w_image, "posemap": f.w_posemap}
-    loss = sum(ws[k] * v for k, v in terms.items())
+    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap},
+                     cfg.apr.grad_clip)
+
+
+def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
+              clip: float) -> dict[str, float]:
+    """One optimiser step on ``sum_k weights[k] * terms[k]`` (global gradient norm clipped to
+    ``clip`` unless 0); returns the loss, each term and the gradient norm before clipping."""
+    loss = sum(weights[k] * v for k, v in terms.items() if weights[k] > 0)
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
     opt.step()
-    stats = {"loss": float(loss.detach())}
+    stats = {"loss": float(loss.detach()), "grad_norm": float(norm)}
     stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
     return stats
 

@@ -463,6 +463,13 @@ class AprConfig(_Section):
     image_pairs: int = 0
     """Real/rendered pairs of each batch that L_image uses (0: the whole batch; else the
     first ``k >= 2``: cheaper on CPU)."""
+    posemap_start: float = 0.25
+    """Share of the steps (in [0, 1)) before the PoseMap terms (L_posemap, L_rvs's PoseMap
+    term) switch on. PoseMaps at poses far from every view of the scene carry no signal, and
+    the SO(3) projection of an early, near-singular predicted rotation makes their gradients
+    explode; 0 uses them from the first step (sensible with a pretrained backbone)."""
+    grad_clip: float = 10.0
+    """Clip the global gradient norm of each step to this (> 0), or 0 for no clipping."""
     rvs_pool: int = 32
     """Rendered RVS views kept (>= 1), re-rendered every ``rvs_refresh_every`` steps."""
     rvs_refresh_every: int = 200
@@ -578,6 +585,8 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "w_rvs_posemap": _ge(0, "a number"),
         "triplet_margin": _gt(0),
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
+        "posemap_start": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
+        "grad_clip": _ge(0, "a number"),
         "rvs_pool": _ge(1),
         "rvs_refresh_every": _ge(1),
         "rvs_batch": _ge(0),
