@@ -92,9 +92,11 @@ def main() -> int:
     for i, (label, name, c, fn) in enumerate(exps):
         _step(f"3.{i + 1} {label}")
         t = time.perf_counter()
-        r = fn(c, resume=_resume(run / name))
+        reused = _resume(run / name)
+        r = fn(c, resume=reused)
         r.pop("model", None)
         r["wall_s"] = time.perf_counter() - t
+        r["reused"] = reused
         runs[name] = (label, r)
         test = r.get("test") or {}
         print(f"{label}: test median {test.get('median_t_err_m', float('nan')):.3f} m, "
@@ -170,7 +172,8 @@ def main() -> int:
         row = {"name": label, "median_t_err_m": e.get("median_t_err_m"),
                "median_r_err_deg": e.get("median_r_err_deg"),
                "mean_t_err_m": e.get("mean_t_err_m"), "mean_r_err_deg": e.get("mean_r_err_deg"),
-               "note": f"{r['steps']} steps, {r['wall_s']:.0f} s"}
+               "note": f"{r['steps']} steps, " + ("reused from an earlier run" if r["reused"]
+                                                   else f"{r['wall_s']:.0f} s")}
         timing = evals.get(name, {}).get("timing")
         if timing:
             row["note"] += f", pm-eval {timing.get('ms_per_image', float('nan')):.1f} ms/image"
