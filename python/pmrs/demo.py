@@ -92,11 +92,10 @@ def main() -> int:
     for i, (label, name, c, fn) in enumerate(exps):
         _step(f"3.{i + 1} {label}")
         t = time.perf_counter()
-        reused = _resume(run / name)
-        r = fn(c, resume=reused)
+        r = fn(c, resume=_resume(run / name))
         r.pop("model", None)
         r["wall_s"] = time.perf_counter() - t
-        r["reused"] = reused
+        r["reused"] = r["losses"]["steps"] == 0  # resumed a finished run: no step taken
         runs[name] = (label, r)
         test = r.get("test") or {}
         print(f"{label}: test median {test.get('median_t_err_m', float('nan')):.3f} m, "
