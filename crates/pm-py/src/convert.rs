@@ -4,6 +4,7 @@
 
 use crate::errors::raise;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 use pyo3_tch::PyTensor;
 use tch::Tensor;
 
@@ -61,4 +62,35 @@ pub fn to_py(py: Python<'_>, t: Tensor) -> PyResult<PyObject> {
         .map_err(|e| raise(py, "TorchError", format!("could not wrap a tensor: {e}")))?;
     // SAFETY: pyobject_wrap returns a new (owned) reference to a torch.Tensor.
     Ok(unsafe { PyObject::from_owned_ptr(py, ptr as *mut pyo3::ffi::PyObject) })
+}
+
+/// Named tensors to Python: a dict `name -> torch.Tensor` (zero-copy, aliasing).
+pub fn named_dict<'py>(
+    py: Python<'py>,
+    named: Vec<(String, Tensor)>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (name, t) in named {
+        d.set_item(name, to_py(py, t)?)?;
+    }
+    Ok(d)
+}
+
+/// A dict `str -> torch.Tensor` argument `arg` as named tensors (each checked by
+/// [`tensor_arg`] under its own name).
+pub fn named_tensors_arg(arg: &str, dict: &Bound<'_, PyDict>) -> PyResult<Vec<(String, Tensor)>> {
+    let py = dict.py();
+    let mut named = Vec::with_capacity(dict.len());
+    for (k, v) in dict.iter() {
+        let name: String = k.extract().map_err(|_| {
+            raise(
+                py,
+                "ArgumentTypeError",
+                format!("{arg}: expected a dict with str keys"),
+            )
+        })?;
+        let t = tensor_arg(&name, &v)?;
+        named.push((name, t));
+    }
+    Ok(named)
 }

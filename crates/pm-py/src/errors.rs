@@ -120,3 +120,17 @@ pub fn run_released<T: Send>(
 ) -> PyResult<T> {
     py.allow_threads(|| guard(f)).map_err(|e| e.into_py_err(py))
 }
+
+/// Lock a model held by a pyclass; a lock poisoned by an earlier panic becomes
+/// `pmrs.InternalError` naming `what`.
+pub fn lock<'a, T>(
+    m: &'a std::sync::Mutex<T>,
+    what: &str,
+) -> Result<std::sync::MutexGuard<'a, T>, BindError> {
+    m.lock().map_err(|_| {
+        BindError::Raise(
+            "InternalError",
+            format!("the {what}'s lock is poisoned (an earlier call panicked)"),
+        )
+    })
+}

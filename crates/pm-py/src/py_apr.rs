@@ -1,13 +1,12 @@
 //! Bindings of `pm_apr::apr` (APRNet: VGG-16 pose regressor and DFNet feature extractor).
 
-use crate::convert::{tensor_arg, to_py};
-use crate::errors::{raise, run_released, BindError};
+use crate::convert::{named_dict, named_tensors_arg, tensor_arg, to_py};
+use crate::errors::{lock, run_released, BindError};
 use crate::py_nerf::{device_arg, device_name, dtype_arg, dtype_name};
 use pm_apr::{AprConfig, AprNet};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::sync::{Mutex, MutexGuard};
-use tch::Tensor;
 
 /// APRNet (`pm_apr::AprNet`): images `[B, H, W, 3]` in `[0, 1]` -> pose `[B, 12]` and DFNet
 /// features `[B, 3, feature_dim, h, w]`.
@@ -19,21 +18,8 @@ pub struct PyAprNet {
 
 impl PyAprNet {
     fn lock(&self) -> Result<MutexGuard<'_, AprNet>, BindError> {
-        self.inner.lock().map_err(|_| {
-            BindError::Raise(
-                "InternalError",
-                "the network's lock is poisoned (an earlier call panicked)".into(),
-            )
-        })
+        lock(&self.inner, "network")
     }
-}
-
-fn named_dict<'py>(py: Python<'py>, vars: Vec<(String, Tensor)>) -> PyResult<Bound<'py, PyDict>> {
-    let d = PyDict::new(py);
-    for (name, t) in vars {
-        d.set_item(name, to_py(py, t)?)?;
-    }
-    Ok(d)
 }
 
 #[pymethods]
@@ -124,18 +110,7 @@ impl PyAprNet {
     /// Copy named tensors (every variable, running statistics included) into the network, in
     /// place.
     fn load_variables(&self, py: Python<'_>, tensors: &Bound<'_, PyDict>) -> PyResult<()> {
-        let mut named = Vec::with_capacity(tensors.len());
-        for (k, v) in tensors.iter() {
-            let name: String = k.extract().map_err(|_| {
-                raise(
-                    py,
-                    "ArgumentTypeError",
-                    "tensors: expected a dict with str keys",
-                )
-            })?;
-            let t = tensor_arg(&name, &v)?;
-            named.push((name, t));
-        }
+        let named = named_tensors_arg("tensors", tensors)?;
         run_released(py, move || Ok(self.lock()?.load_variables(&named)?))
     }
 

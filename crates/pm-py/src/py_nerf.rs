@@ -1,8 +1,8 @@
 //! Bindings of `pm_apr::model` (NeRF-P models), `pm_apr::render` settings and the NeRF-H
 //! helpers (luminance histogram, NeRF-W loss). Documentation: `pmrs.nerf`.
 
-use crate::convert::{opt_tensor_arg, tensor_arg, to_py};
-use crate::errors::{raise, run_released, BindError};
+use crate::convert::{named_dict, named_tensors_arg, opt_tensor_arg, tensor_arg, to_py};
+use crate::errors::{lock, raise, run_released, BindError};
 use crate::py_render::PyIntrinsics;
 use pm_apr::{Group, NerfHConfig, NerfModel, RenderSettings};
 use pyo3::prelude::*;
@@ -128,12 +128,7 @@ pub struct PyNerfModel {
 
 impl PyNerfModel {
     fn lock(&self) -> Result<MutexGuard<'_, NerfModel>, BindError> {
-        self.inner.lock().map_err(|_| {
-            BindError::Raise(
-                "InternalError",
-                "the model's lock is poisoned (an earlier call panicked)".into(),
-            )
-        })
+        lock(&self.inner, "model")
     }
 }
 
@@ -224,11 +219,7 @@ impl PyNerfModel {
     fn variables<'py>(&self, py: Python<'py>, group: &str) -> PyResult<Bound<'py, PyDict>> {
         let g = group_arg(py, group)?;
         let vars = self.lock().map_err(|e| e.into_py_err(py))?.variables(g);
-        let d = PyDict::new(py);
-        for (name, t) in vars {
-            d.set_item(name, to_py(py, t)?)?;
-        }
-        Ok(d)
+        named_dict(py, vars)
     }
 
     /// Number of scalar parameters of `group`.
@@ -251,12 +242,7 @@ impl PyNerfModel {
 
     /// Copy named tensors (every variable of both groups) into the model, in place.
     fn load_variables(&self, py: Python<'_>, tensors: &Bound<'_, PyDict>) -> PyResult<()> {
-        let mut named = Vec::with_capacity(tensors.len());
-        for (k, v) in tensors.iter() {
-            let name: String = k.extract()?;
-            let t = tensor_arg(&name, &v)?;
-            named.push((name, t));
-        }
+        let named = named_tensors_arg("tensors", tensors)?;
         run_released(py, move || Ok(self.lock()?.load_variables(&named)?))
     }
 

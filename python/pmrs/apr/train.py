@@ -245,15 +245,23 @@ def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: flo
             "recalls": dict(s.recalls), "n": s.n}
 
 
-def mean_pose_baseline(data: AprData) -> dict[str, Any]:
-    """Errors on the test part of always predicting the mean training pose (mean position,
-    rotation = the SO(3) projection of the mean rotation matrix)."""
-    c = data.train_c2w.double()
-    mean = c[:, :3, :4].mean(0, keepdim=True)
-    pred = pose12_to_c2w(mean.reshape(1, 12)).expand(data.test_c2w.shape[0], 3, 4)
-    t_err, r_err = pm_metrics.pose_errors(pred, data.test_c2w.double())
+def _mean_pose12(data: AprData) -> torch.Tensor:
+    """The mean of the training poses' 12 numbers ``[12]`` float64 (not a rotation)."""
+    return data.train_c2w.double()[:, :3, :4].reshape(-1, 12).mean(0)
+
+
+def _mean_pose_errors(data: AprData, c2w: torch.Tensor) -> dict[str, Any]:
+    """Median errors of always predicting the mean training pose (mean position, rotation =
+    the SO(3) projection of the mean rotation matrix) against poses ``c2w``."""
+    pred = pose12_to_c2w(_mean_pose12(data)[None]).expand(c2w.shape[0], 3, 4)
+    t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
     return {"median_t_err_m": float((t_err / data.scale).median()),
             "median_r_err_deg": float(r_err.median())}
+
+
+def mean_pose_baseline(data: AprData) -> dict[str, Any]:
+    """Errors on the test part of always predicting the mean training pose."""
+    return _mean_pose_errors(data, data.test_c2w)
 
 
 def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
@@ -448,17 +456,13 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         # The pose head starts at the mean training pose (its weights start near zero): the
         # regressor begins where the mean-pose baseline is and learns the deviations.
         with torch.no_grad():
-            mean12 = data.train_c2w[:, :3, :4].reshape(-1, 12).mean(0)
+            mean12 = data.train_c2w[:, :3, :4].reshape(-1, 12).mean(0)  # float32, as trained
             apr.named_parameters()["pose_head.bias"].copy_(mean12)
     opt = torch.optim.Adam(apr.parameters(), lr=sect.lr)
     tensors = apr.named_parameters()
     val_ref = {"median_t_err_m": 1.0, "median_r_err_deg": 1.0}
     if data.val_images.shape[0]:
-        c = data.train_c2w.double()[:, :3, :4].mean(0, keepdim=True)
-        pred = pose12_to_c2w(c.reshape(1, 12)).expand(data.val_c2w.shape[0], 3, 4)
-        t, r = pm_metrics.pose_errors(pred, data.val_c2w.double())
-        val_ref = {"median_t_err_m": float((t / data.scale).median()),
-                   "median_r_err_deg": float(r.median())}
+        val_ref = _mean_pose_errors(data, data.val_c2w)
     done, history, best = 0, [], None
     if resume:
         path = ckpt.latest_checkpoint(run_dir)
