@@ -9,13 +9,15 @@
 pub mod apr;
 pub mod encoding;
 pub mod eval;
+pub mod hashgrid;
 pub mod model;
 pub mod nerf;
 pub mod render;
 
 pub use apr::{AprConfig, AprNet, AprOutput};
 pub use encoding::positional_encoding;
-pub use model::{Group, ImageRender, NerfModel};
+pub use hashgrid::{HashConfig, HashEncoding, HashField, OccupancyGrid, OccupancyUpdate};
+pub use model::{FieldConfig, Group, ImageRender, NerfModel};
 pub use nerf::{
     luminance_histogram, nerfw_loss, FieldOutput, NerfH, NerfHConfig, NerfP, NerfPOutput,
     PoseBranch, PoseDecoder, TransientOutput,

@@ -16,8 +16,9 @@
 //! `pose.pose_{1,2}.*` and `decoder.decoder_{1,2,3}.*` (pose group). The coarse field has no
 //! transient branch (NeRF-W's coarse model is static only).
 
+use crate::hashgrid::{HashConfig, HashField, OccupancyGrid, OccupancyUpdate};
 use crate::nerf::{NerfH, NerfHConfig, PoseBranch, PoseDecoder};
-use crate::render::{render_rays, RenderSettings, RenderedRays};
+use crate::render::{render_rays, render_rays_hash, RenderSettings, RenderedRays};
 use crate::{AprError, Result};
 use pm_render::camera::{check_c2w, image_rays, posemap_rays, Intrinsics};
 use pm_render::{check, RenderError};
@@ -30,17 +31,41 @@ pub enum Group {
     Color,
     /// Pose branch and pose decoder (stage 2).
     Pose,
+    /// Untrained state: the hash field's occupancy grid (empty for the MLP field).
+    State,
+}
+
+/// Which field a [`NerfModel`] renders with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FieldConfig {
+    /// DFNet's NeRF-H MLPs, coarse + fine (the default).
+    Mlp,
+    /// One hash-grid field with an occupancy grid ([`crate::hashgrid`]).
+    Hash(HashConfig),
+}
+
+#[derive(Debug)]
+enum Fields {
+    Mlp {
+        coarse: NerfH,
+        fine: NerfH,
+    },
+    Hash {
+        field: HashField,
+        grid: OccupancyGrid,
+    },
 }
 
 /// Coarse + fine NeRF-H fields, the NeRF-P pose branch and the pose decoder.
 #[derive(Debug)]
 pub struct NerfModel {
     config: NerfHConfig,
+    field_config: FieldConfig,
     kind: Kind,
     color_vs: nn::VarStore,
     pose_vs: nn::VarStore,
-    coarse: NerfH,
-    fine: NerfH,
+    state_vs: nn::VarStore,
+    fields: Fields,
     pose: PoseBranch,
     decoder: PoseDecoder,
 }
@@ -61,6 +86,19 @@ impl NerfModel {
     /// generator: seed it with `tch::manual_seed` for reproducible weights) with variables of
     /// `kind` (float32 or float64) on `device`.
     pub fn new(config: NerfHConfig, kind: Kind, device: Device) -> Result<Self> {
+        Self::with_field(config, FieldConfig::Mlp, kind, device)
+    }
+
+    /// [`new`](Self::new) with the field chosen by `field`: for [`FieldConfig::Hash`] the
+    /// colour group is `field.*` (the hash field) and the state group holds the occupancy grid
+    /// (`occupancy.density`, `occupancy.occupied`), every cell occupied until
+    /// [`update_occupancy`](Self::update_occupancy) runs.
+    pub fn with_field(
+        config: NerfHConfig,
+        field: FieldConfig,
+        kind: Kind,
+        device: Device,
+    ) -> Result<Self> {
         config.validate()?;
         if !matches!(kind, Kind::Float | Kind::Double) {
             return Err(AprError::Config {
@@ -70,12 +108,27 @@ impl NerfModel {
         }
         let mut color_vs = nn::VarStore::new(device);
         let mut pose_vs = nn::VarStore::new(device);
-        let coarse_config = NerfHConfig {
-            transient: false,
-            ..config
+        let mut state_vs = nn::VarStore::new(device);
+        let fields = match field {
+            FieldConfig::Mlp => {
+                let coarse_config = NerfHConfig {
+                    transient: false,
+                    ..config
+                };
+                Fields::Mlp {
+                    coarse: NerfH::new(&(color_vs.root() / "coarse"), coarse_config)?,
+                    fine: NerfH::new(&(color_vs.root() / "fine"), config)?,
+                }
+            }
+            FieldConfig::Hash(h) => Fields::Hash {
+                field: HashField::new(&(color_vs.root() / "field"), config, h)?,
+                grid: OccupancyGrid::new(
+                    &(state_vs.root() / "occupancy"),
+                    h.occupancy_resolution,
+                    h.bound,
+                )?,
+            },
         };
-        let coarse = NerfH::new(&(color_vs.root() / "coarse"), coarse_config)?;
-        let fine = NerfH::new(&(color_vs.root() / "fine"), config)?;
         let pose = PoseBranch::new(
             &(pose_vs.root() / "pose"),
             config.width,
@@ -85,17 +138,48 @@ impl NerfModel {
         if kind == Kind::Double {
             color_vs.double();
             pose_vs.double();
+            state_vs.double();
         }
+        state_vs.freeze();
         Ok(Self {
             config,
+            field_config: field,
             kind,
             color_vs,
             pose_vs,
-            coarse,
-            fine,
+            state_vs,
+            fields,
             pose,
             decoder,
         })
+    }
+
+    /// Which field the model renders with.
+    pub fn field_config(&self) -> &FieldConfig {
+        &self.field_config
+    }
+
+    /// Refresh the hash field's occupancy grid (see [`OccupancyGrid::update`]); an error for
+    /// the MLP field. Returns the fraction of occupied cells.
+    pub fn update_occupancy(&self, update: &OccupancyUpdate) -> Result<f64> {
+        match &self.fields {
+            Fields::Hash { field, grid } => {
+                grid.update(|p| field.density(p), update)?;
+                grid.occupied_fraction()
+            }
+            Fields::Mlp { .. } => Err(config(
+                "field",
+                "the MLP field has no occupancy grid (build the model with the hash field)".into(),
+            )),
+        }
+    }
+
+    /// The hash field and its occupancy grid, when the model has them.
+    pub fn hash_field(&self) -> Option<(&HashField, &OccupancyGrid)> {
+        match &self.fields {
+            Fields::Hash { field, grid } => Some((field, grid)),
+            Fields::Mlp { .. } => None,
+        }
     }
 
     /// The field configuration (of the fine field; the coarse one has no transient branch).
@@ -117,6 +201,7 @@ impl NerfModel {
         match group {
             Group::Color => &self.color_vs,
             Group::Pose => &self.pose_vs,
+            Group::State => &self.state_vs,
         }
     }
 
@@ -141,6 +226,8 @@ impl NerfModel {
         let vs = match group {
             Group::Color => &mut self.color_vs,
             Group::Pose => &mut self.pose_vs,
+            // The state is never trained.
+            Group::State => return,
         };
         if trainable {
             vs.unfreeze();
@@ -155,6 +242,7 @@ impl NerfModel {
     pub fn load_variables(&mut self, named: &[(String, Tensor)]) -> Result<()> {
         let mut all: Vec<(String, Tensor)> = self.variables(Group::Color);
         all.extend(self.variables(Group::Pose));
+        all.extend(self.variables(Group::State));
         let mut given = std::collections::HashMap::new();
         for (name, t) in named {
             if given.insert(name.as_str(), t).is_some() {
@@ -201,15 +289,15 @@ impl NerfModel {
         with_pose: bool,
     ) -> Result<RenderedRays> {
         self.check_input("origins", origins)?;
-        render_rays(
-            &self.coarse,
-            &self.fine,
-            with_pose.then_some(&self.pose),
-            origins,
-            directions,
-            histogram,
-            settings,
-        )
+        let pose = with_pose.then_some(&self.pose);
+        match &self.fields {
+            Fields::Mlp { coarse, fine } => {
+                render_rays(coarse, fine, pose, origins, directions, histogram, settings)
+            }
+            Fields::Hash { field, grid } => {
+                render_rays_hash(field, grid, pose, origins, directions, histogram, settings)
+            }
+        }
     }
 
     /// Render the image of `intr` seen from `c2w` (`[3, 4]`, `[4, 4]` or a batch of one; NeRF

@@ -156,13 +156,13 @@ impl NerfHConfig {
 /// A fully connected layer `y = x W^T + b` built without panics (`torch.nn.Linear` layout,
 /// tch's default Kaiming-uniform weights and `U(-1/sqrt(in), 1/sqrt(in))` bias).
 #[derive(Debug)]
-struct Dense {
-    ws: Tensor,
-    bs: Tensor,
+pub(crate) struct Dense {
+    pub(crate) ws: Tensor,
+    pub(crate) bs: Tensor,
 }
 
 impl Dense {
-    fn new(path: &nn::Path<'_>, name: &str, in_dim: i64, out_dim: i64) -> Result<Self> {
+    pub(crate) fn new(path: &nn::Path<'_>, name: &str, in_dim: i64, out_dim: i64) -> Result<Self> {
         let p = path.sub(name);
         let bound = 1.0 / (in_dim as f64).sqrt();
         let bs = p.f_var(
@@ -181,11 +181,11 @@ impl Dense {
         Ok(Self { ws, bs })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         Ok(x.f_linear(&self.ws, Some(&self.bs))?)
     }
 
-    fn relu(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn relu(&self, x: &Tensor) -> Result<Tensor> {
         Ok(self.forward(x)?.f_relu()?)
     }
 }
@@ -553,6 +553,31 @@ impl PoseBranch {
             .f_matmul(&hidden)?
             .f_squeeze_dim(1)?; // [R, 256]
         let opacity = weights.f_sum_dim_intlist(-1, true, None)?; // [R, 1]
+        Ok(pooled
+            .f_linear(&self.out.ws, None::<&Tensor>)?
+            .f_add(&opacity.f_mul(&self.out.bs)?)?)
+    }
+
+    /// [`composite`](Self::composite) for packed samples: features `[M, width]` and weights
+    /// `[M]` of samples on rays `ray` `[M]` (int64 in `0..rays`) give `[rays, C]`.
+    pub fn composite_packed(
+        &self,
+        features: &Tensor,
+        weights: &Tensor,
+        ray: &Tensor,
+        rays: i64,
+    ) -> Result<Tensor> {
+        let hidden = self.hidden.relu(features)?; // [M, 256]
+        let kind = hidden.f_kind()?;
+        let dev = hidden.device();
+        let pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?.f_index_add(
+            0,
+            ray,
+            &hidden.f_mul(&weights.f_unsqueeze(-1)?)?,
+        )?;
+        let opacity = Tensor::f_zeros([rays], (kind, dev))?
+            .f_index_add(0, ray, weights)?
+            .f_unsqueeze(-1)?;
         Ok(pooled
             .f_linear(&self.out.ws, None::<&Tensor>)?
             .f_add(&opacity.f_mul(&self.out.bs)?)?)

@@ -9,6 +9,7 @@
 //! Everything is tch ops, so gradients flow to the field's parameters and, through the rays, to
 //! the camera pose (L_posemap).
 
+use crate::hashgrid::{HashField, OccupancyGrid};
 use crate::nerf::{NerfH, PoseBranch, TransientOutput, BETA_MIN};
 use crate::{AprError, Result};
 use pm_render::composite::{composite, CompositeOptions};
@@ -38,6 +39,12 @@ pub struct RenderSettings {
     /// Also composite the fine field's transient branch (NeRF-W training renders; the field
     /// must have one).
     pub transient: bool,
+    /// Hash field only: uniform ray-marching steps between near and far (0: `n_coarse +
+    /// n_fine`); only steps in occupied cells are evaluated.
+    pub march_steps: i64,
+    /// Hash field only: early ray termination, a ray stops once its transmittance falls below
+    /// this (0: never).
+    pub min_transmittance: f64,
 }
 
 impl Default for RenderSettings {
@@ -52,6 +59,8 @@ impl Default for RenderSettings {
             last_delta: NERFW_LAST_DELTA,
             detach_weights: true,
             transient: false,
+            march_steps: 0,
+            min_transmittance: 1e-4,
         }
     }
 }
@@ -98,6 +107,24 @@ impl RenderSettings {
                 ));
             }
         }
+        if self.march_steps < 0 {
+            return Err(bad(
+                "march_steps",
+                format!(
+                    "expected >= 0 steps (0: n_coarse + n_fine), got {}",
+                    self.march_steps
+                ),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.min_transmittance) {
+            return Err(bad(
+                "min_transmittance",
+                format!(
+                    "expected a number in [0, 1), got {}",
+                    self.min_transmittance
+                ),
+            ));
+        }
         if !(self.last_delta.is_finite() && self.last_delta > 0.0) {
             return Err(bad(
                 "last_delta",
@@ -105,6 +132,15 @@ impl RenderSettings {
             ));
         }
         Ok(())
+    }
+
+    /// Ray-marching steps of the hash field: `march_steps`, or `n_coarse + n_fine` when 0.
+    pub fn steps(&self) -> i64 {
+        if self.march_steps > 0 {
+            self.march_steps
+        } else {
+            self.n_coarse + self.n_fine
+        }
     }
 }
 
@@ -238,6 +274,184 @@ pub fn render_rays(
         rgb_coarse: comp_c.values,
         depth: comp_f.depth,
         opacity: comp_f.opacity,
+        pose_features,
+        transient,
+    })
+}
+
+/// Steps marched per pass of [`render_rays_hash`] before early termination is re-checked.
+pub const MARCH_SEGMENT: i64 = 32;
+
+/// Render rays through the hash field: `settings.steps()` uniform steps between near and far
+/// (stratified jitter with `seed`), of which only those in occupied cells of `grid` are
+/// evaluated, packed, in segments of [`MARCH_SEGMENT`] steps; rays whose transmittance has
+/// fallen below `min_transmittance` stop. Compositing is exact over the evaluated samples
+/// (skipped samples have zero density). `rgb_coarse` is the same render as `rgb` (the hash
+/// field has no coarse pass). With `pose`, the PoseMap features; with `settings.transient`,
+/// the NeRF-W training composite (its `sigma` are the packed transient densities `[M]`).
+pub fn render_rays_hash(
+    field: &HashField,
+    grid: &OccupancyGrid,
+    pose: Option<&PoseBranch>,
+    origins: &Tensor,
+    directions: &Tensor,
+    histogram: &Tensor,
+    s: &RenderSettings,
+) -> Result<RenderedRays> {
+    s.validate()?;
+    if s.transient && !field.config().transient {
+        return Err(AprError::Config {
+            arg: "transient".into(),
+            message: "the field has no transient branch (config.transient = false)".into(),
+        });
+    }
+    let rays = pm_render::check::ndim("origins", origins, 2, "[R, 3]")?[0];
+    let kind = origins.f_kind()?;
+    let dev = origins.device();
+    let hs = histogram.size();
+    let per_ray = hs.len() == 2 && hs[0] == rays && rays != 1;
+    let steps = s.steps();
+    let (near, far) = sampling::near_far_constant(rays, s.near, s.far, origins)?;
+    let t = sampling::stratified(&near, &far, steps, false, s.seed)?;
+    let dt = (s.far - s.near) / steps as f64;
+    let deltas = sampling::deltas(&t, dt)?;
+    let zeros = |shape: &[i64]| Tensor::f_zeros(shape, (kind, dev));
+    let mut trans = Tensor::f_ones([rays], (kind, dev))?;
+    let mut trans_all = trans.shallow_clone();
+    let mut rgb = zeros(&[rays, 3])?;
+    let mut depth = zeros(&[rays])?;
+    let mut opacity = zeros(&[rays])?;
+    let mut rgb_tr = zeros(&[rays, 3])?;
+    let mut beta = zeros(&[rays])?;
+    let (mut sig_t, mut feats, mut wts, mut ids) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut s0 = 0;
+    while s0 < steps {
+        let len = MARCH_SEGMENT.min(steps - s0);
+        let t_seg = t.f_narrow(1, s0, len)?;
+        let d_seg = deltas.f_narrow(1, s0, len)?;
+        s0 += len;
+        let pts = sampling::points(origins, directions, &t_seg)?; // [R, len, 3]
+        let mut mask = grid.mask(&pts)?;
+        if s.min_transmittance > 0.0 {
+            let alive = trans.f_detach()?.f_gt(s.min_transmittance)?;
+            mask = mask.f_logical_and(&alive.f_unsqueeze(1)?)?;
+        }
+        let nz = mask.f_nonzero()?;
+        let m = nz.size()[0];
+        if m == 0 {
+            continue;
+        }
+        let ray = nz.f_select(1, 0)?;
+        let flat = ray.f_mul_scalar(len)?.f_add(&nz.f_select(1, 1)?)?;
+        let p = pts.f_reshape([-1, 3])?.f_index_select(0, &flat)?;
+        let d = directions.f_index_select(0, &ray)?;
+        let hist = if per_ray {
+            histogram.f_index_select(0, &ray)?
+        } else {
+            histogram.shallow_clone()
+        };
+        let out = field.forward(&p, &d, &hist)?;
+        let dl = d_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
+        let tl = t_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
+        let dense = |v: &Tensor| -> Result<Tensor> {
+            Ok(zeros(&[rays * len])?
+                .f_index_add(0, &flat, v)?
+                .f_reshape([rays, len])?)
+        };
+        let packed =
+            |v: &Tensor| -> Result<Tensor> { Ok(v.f_reshape([-1])?.f_index_select(0, &flat)?) };
+        let alpha = |tau: &Tensor| -> Result<Tensor> {
+            Ok(tau.f_neg()?.f_exp()?.f_neg()?.f_add_scalar(1.0)?)
+        };
+        let tau_s = dense(&out.sigma.f_mul(&dl)?)?;
+        let excl = tau_s.f_cumsum(-1, None::<Kind>)?.f_sub(&tau_s)?;
+        let w = trans
+            .f_unsqueeze(1)?
+            .f_mul(&excl.f_neg()?.f_exp()?)?
+            .f_mul(&alpha(&tau_s)?)?;
+        let wp = packed(&w)?;
+        rgb = rgb.f_index_add(0, &ray, &out.rgb.f_mul(&wp.f_unsqueeze(-1)?)?)?;
+        depth = depth.f_index_add(0, &ray, &wp.f_mul(&tl)?)?;
+        opacity = opacity.f_index_add(0, &ray, &wp)?;
+        trans = trans.f_mul(
+            &tau_s
+                .f_sum_dim_intlist(-1, false, None::<Kind>)?
+                .f_neg()?
+                .f_exp()?,
+        )?;
+        if s.transient {
+            let tr = out.transient.as_ref().ok_or_else(|| AprError::Config {
+                arg: "transient".into(),
+                message: "the field returned no transient outputs".into(),
+            })?;
+            let tau_t = dense(&tr.sigma.f_mul(&dl)?)?;
+            let tau = tau_s.f_add(&tau_t)?;
+            let excl = tau.f_cumsum(-1, None::<Kind>)?.f_sub(&tau)?;
+            let ta = trans_all.f_unsqueeze(1)?.f_mul(&excl.f_neg()?.f_exp()?)?;
+            let ws = packed(&ta.f_mul(&alpha(&tau_s)?)?)?;
+            let wt = packed(&ta.f_mul(&alpha(&tau_t)?)?)?;
+            rgb_tr = rgb_tr.f_index_add(
+                0,
+                &ray,
+                &out.rgb
+                    .f_mul(&ws.f_unsqueeze(-1)?)?
+                    .f_add(&tr.rgb.f_mul(&wt.f_unsqueeze(-1)?)?)?,
+            )?;
+            beta = beta.f_index_add(0, &ray, &wt.f_mul(&tr.beta.f_sub_scalar(BETA_MIN)?)?)?;
+            trans_all = trans_all.f_mul(
+                &tau.f_sum_dim_intlist(-1, false, None::<Kind>)?
+                    .f_neg()?
+                    .f_exp()?,
+            )?;
+            sig_t.push(tr.sigma.shallow_clone());
+        }
+        if pose.is_some() {
+            feats.push(out.features);
+            wts.push(if s.detach_weights { wp.f_detach()? } else { wp });
+            ids.push(ray);
+        }
+    }
+    if let Some(bg) = s.background {
+        rgb = rgb.f_add(&trans.f_unsqueeze(1)?.f_mul_scalar(bg)?)?;
+        rgb_tr = rgb_tr.f_add(&trans_all.f_unsqueeze(1)?.f_mul_scalar(bg)?)?;
+    }
+    let pose_features = match pose {
+        Some(p) => {
+            let width = field.config().width;
+            let cat = |v: &[Tensor], empty: Tensor| -> Result<Tensor> {
+                Ok(if v.is_empty() {
+                    empty
+                } else {
+                    Tensor::f_cat(v, 0)?
+                })
+            };
+            Some(p.composite_packed(
+                &cat(&feats, zeros(&[0, width])?)?,
+                &cat(&wts, zeros(&[0])?)?,
+                &cat(&ids, Tensor::f_zeros([0], (Kind::Int64, dev))?)?,
+                rays,
+            )?)
+        }
+        None => None,
+    };
+    let transient = if s.transient {
+        Some(TransientRender {
+            rgb: rgb_tr,
+            beta: beta.f_add_scalar(BETA_MIN)?,
+            sigma: if sig_t.is_empty() {
+                zeros(&[0])?
+            } else {
+                Tensor::f_cat(&sig_t, 0)?
+            },
+        })
+    } else {
+        None
+    };
+    Ok(RenderedRays {
+        rgb_coarse: rgb.shallow_clone(),
+        rgb,
+        depth,
+        opacity,
         pose_features,
         transient,
     })

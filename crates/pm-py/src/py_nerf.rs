@@ -116,7 +116,27 @@ fn settings_arg(obj: &Bound<'_, PyAny>) -> PyResult<RenderSettings> {
         last_delta: field!("last_delta", f64),
         detach_weights: field!("detach_weights", bool),
         transient: field!("transient", bool),
+        march_steps: opt_field(obj, "march_steps", 0i64)?,
+        min_transmittance: opt_field(obj, "min_transmittance", 1e-4f64)?,
     })
+}
+
+/// An optional attribute of a settings object (absent: `default`).
+fn opt_field<'py, T: FromPyObject<'py>>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    default: T,
+) -> PyResult<T> {
+    match obj.getattr(name) {
+        Ok(v) => v.extract::<T>().map_err(|e| {
+            raise(
+                obj.py(),
+                "ArgumentTypeError",
+                format!("settings.{name}: wrong type: {e}"),
+            )
+        }),
+        Err(_) => Ok(default),
+    }
 }
 
 /// A NeRF-P model (see `pmrs.nerf.NerfModel`).
