@@ -82,7 +82,8 @@ def test_every_preset_validates_and_records_its_name(name):
 
 
 def test_preset_names():
-    assert config.preset_names() == ("builtin", "quick", "7scenes", "cambridge", "nerf_synthetic")
+    assert config.preset_names() == ("builtin", "quick", "7scenes", "cambridge", "nerf_synthetic",
+                                    "quick_hash")
     assert set(config.PRESETS) == set(config.preset_names())
 
 

@@ -177,7 +177,10 @@ class NerfModel:
         self, *, width: int = 128, depth: int = 8, skip: int = 4, pos_freqs: int = 10,
         dir_freqs: int = 4, appearance_dim: int = 48, histogram_bins: int = 10,
         transient: bool = True, transient_dim: int = 16, pose_feature_dim: int = 256,
-        dtype: str = "float32", device: str = "cpu",
+        field: str = "mlp", hash_levels: int = 16, hash_log2_table_size: int = 19,
+        hash_features_per_level: int = 2, hash_base_resolution: int = 16,
+        hash_max_resolution: int = 2048, hash_bound: float = 1.0,
+        occupancy_resolution: int = 64, dtype: str = "float32", device: str = "cpu",
     ) -> None: ...
     @property
     def config(self) -> dict[str, Any]: ...
@@ -201,6 +204,10 @@ class NerfModel:
         self, c2w: Tensor, intrinsics: Intrinsics, histogram: Tensor, settings: Any, *,
         stride: int = 16,
     ) -> Tensor: ...
+    def update_occupancy(
+        self, *, step: float, decay: float = 0.95, alpha_threshold: float = 0.01,
+        fraction: float = 1.0, seed: int = 0,
+    ) -> float: ...
     def decode_pose(self, posemap: Tensor) -> Tensor: ...
 
 def nerf_luminance_histogram(image: Tensor, bins: int = 10) -> Tensor: ...

@@ -651,8 +651,16 @@ mod tests {
             out.features.as_ref().map(Tensor::size),
             Some(vec![2, 3, 128, 32, 48])
         );
-        // The head starts near zero.
-        assert!(out.pose.abs().max().double_value(&[]) < 0.1);
+        // The head starts near zero: weights within the init bound, zero bias. (A bound on the
+        // output itself would depend on the random backbone, drawn from libtorch's global
+        // generator that tests running in parallel share.)
+        for (name, t) in net.variables() {
+            if name == "pose_head.weight" {
+                assert!(t.abs().max().double_value(&[]) <= POSE_HEAD_INIT);
+            } else if name == "pose_head.bias" {
+                assert_eq!(t.abs().max().double_value(&[]), 0.0);
+            }
+        }
         let plain = tch::no_grad(|| net.forward(&x, false, false)).expect("plain");
         assert!(plain.features.is_none());
         assert!(plain.pose.equal(&out.pose));

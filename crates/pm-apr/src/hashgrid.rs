@@ -20,8 +20,8 @@
 //! primes), of a dense level `x + y (res + 1) + z (res + 1)^2`.
 //!
 //! The encoding is written twice: with tch ops ([`HashEncoding::encode`], differentiable with
-//! respect to the table and the positions, CPU and CUDA; the gather and interpolation are one
-//! `embedding_bag` with per-sample weights), and as fused Rust CPU kernels for float32
+//! respect to the table and the positions, CPU and CUDA; a gather of the corner rows and their
+//! weighted sum, whose backward is one `index_add`), and as fused Rust CPU kernels for float32
 //! ([`HashEncoding::encode_fused`] and the backward scatter
 //! [`HashEncoding::table_gradient_fused`]), which the renderer uses when no gradient is
 //! needed (image renders, occupancy updates). tch has no custom autograd functions, so
@@ -300,20 +300,25 @@ impl HashEncoding {
                 (self.table.f_kind()?, x01.device()),
             )?);
         }
-        let (idx, w) = self.indices_weights(x01)?;
-        let flat = idx.f_reshape([-1])?;
-        let offsets = Tensor::f_arange_start_step(0, m * nl * 8, 8, (Kind::Int64, x01.device()))?;
-        let (bags, _, _, _) = Tensor::f_embedding_bag(
-            &self.table,
-            &flat,
-            &offsets,
-            false,
-            0,
-            false,
-            Some(w.f_reshape([-1])?),
-            false,
-        )?;
-        Ok(bags.f_reshape([m, nl * self.cfg.features_per_level])?)
+        let fused_iw = !x01.requires_grad()
+            && x01.device() == Device::Cpu
+            && x01.f_kind()? == Kind::Float;
+        let (idx, w) = if fused_iw {
+            self.indices_weights_fused(x01)?
+        } else {
+            self.indices_weights(x01)?
+        };
+        let f = self.cfg.features_per_level;
+        // Gather + weighted sum: the backward is one index_add (measured ~8x faster on CPU than
+        // embedding_bag's sort-based backward).
+        let rows = self
+            .table
+            .f_index_select(0, &idx.f_reshape([-1])?)?
+            .f_reshape([m, nl, 8, f])?;
+        Ok(rows
+            .f_mul(&w.f_unsqueeze(-1)?)?
+            .f_sum_dim_intlist(2, false, None::<Kind>)?
+            .f_reshape([m, nl * f])?)
     }
 
     fn fused_inputs(&self, x01: &Tensor, arg: &str) -> Result<Tensor> {
@@ -343,6 +348,49 @@ impl HashEncoding {
             .into());
         }
         Ok(x01.f_detach()?.f_contiguous()?)
+    }
+
+    /// [`indices_weights`](Self::indices_weights) as a fused Rust CPU kernel (float32 `x01`
+    /// `[M, 3]`, no gradient; rayon over the positions). [`encode`](Self::encode) uses it when
+    /// the positions need no gradient, keeping the table's gradient in libtorch's autograd.
+    pub fn indices_weights_fused(&self, x01: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = self.fused_inputs(x01, "x01")?;
+        let m = x.size()[0];
+        let nl = self.levels.len() as i64;
+        let idx = Tensor::f_zeros([m, nl, 8], (Kind::Int64, Device::Cpu))?;
+        let w = Tensor::f_zeros([m, nl, 8], (Kind::Float, Device::Cpu))?;
+        {
+            // SAFETY: `x` is a contiguous float32 CPU tensor alive for this block; `idx`, `w`
+            // are fresh contiguous tensors aliased by nothing else.
+            let (xs, is, ws) = unsafe {
+                (
+                    std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
+                    std::slice::from_raw_parts_mut(idx.data_ptr() as *mut i64, idx.numel()),
+                    std::slice::from_raw_parts_mut(w.data_ptr() as *mut f32, w.numel()),
+                )
+            };
+            let mask = (1u32 << self.cfg.log2_table_size).wrapping_sub(1);
+            let levels = self.levels.as_slice();
+            let per = levels.len() * 8;
+            is.par_chunks_mut(per * 256)
+                .zip(ws.par_chunks_mut(per * 256))
+                .enumerate()
+                .for_each(|(chunk, (ib, wb))| {
+                    for (k, (irow, wrow)) in ib.chunks_mut(per).zip(wb.chunks_mut(per)).enumerate()
+                    {
+                        let i = chunk * 256 + k;
+                        let p = [xs[3 * i], xs[3 * i + 1], xs[3 * i + 2]];
+                        for (l, level) in levels.iter().enumerate() {
+                            let (ci, cw) = corners(p, level, mask);
+                            for c in 0..8 {
+                                irow[l * 8 + c] = ci[c] as i64;
+                                wrow[l * 8 + c] = cw[c];
+                            }
+                        }
+                    }
+                });
+        }
+        Ok((idx, w))
     }
 
     /// [`encode`](Self::encode) as one fused Rust CPU kernel (float32, no gradient; rayon over
@@ -1060,7 +1108,13 @@ mod tests {
         let x = Tensor::rand([3000, 3], (Kind::Float, Device::Cpu)) * 1.2 - 0.1;
         let _ = x.get(0).fill_(1.0);
         let _ = x.get(1).fill_(0.0);
-        let a = enc.encode(&x).expect("tch");
+        let (i1, w1) = enc.indices_weights(&x).expect("tch iw");
+        let (i2, w2) = enc.indices_weights_fused(&x).expect("fused iw");
+        assert!(i1.equal(&i2), "corner indices differ");
+        assert!((&w1 - &w2).abs().max().double_value(&[]) < 1e-5);
+        // encode() with positions that require a gradient takes the pure tch path.
+        let xg = x.detach().set_requires_grad(true);
+        let a = enc.encode(&xg).expect("tch").detach();
         let b = enc.encode_fused(&x).expect("fused");
         let diff = (&a - &b).abs().max().double_value(&[]);
         assert!(diff < 1e-5, "forward differs by {diff}");

@@ -288,7 +288,8 @@ pub const MARCH_SEGMENT: i64 = 32;
 /// fallen below `min_transmittance` stop. Compositing is exact over the evaluated samples
 /// (skipped samples have zero density). `rgb_coarse` is the same render as `rgb` (the hash
 /// field has no coarse pass). With `pose`, the PoseMap features; with `settings.transient`,
-/// the NeRF-W training composite (its `sigma` are the packed transient densities `[M]`).
+/// the NeRF-W training composite (its `sigma` `[R, steps]` holds the transient densities of
+/// the evaluated samples and 0 elsewhere).
 pub fn render_rays_hash(
     field: &HashField,
     grid: &OccupancyGrid,
@@ -339,6 +340,9 @@ pub fn render_rays_hash(
         let nz = mask.f_nonzero()?;
         let m = nz.size()[0];
         if m == 0 {
+            if s.transient {
+                sig_t.push(zeros(&[rays, len])?);
+            }
             continue;
         }
         let ray = nz.f_select(1, 0)?;
@@ -403,7 +407,7 @@ pub fn render_rays_hash(
                     .f_neg()?
                     .f_exp()?,
             )?;
-            sig_t.push(tr.sigma.shallow_clone());
+            sig_t.push(dense(&tr.sigma)?);
         }
         if pose.is_some() {
             feats.push(out.features);
@@ -438,11 +442,7 @@ pub fn render_rays_hash(
         Some(TransientRender {
             rgb: rgb_tr,
             beta: beta.f_add_scalar(BETA_MIN)?,
-            sigma: if sig_t.is_empty() {
-                zeros(&[0])?
-            } else {
-                Tensor::f_cat(&sig_t, 0)?
-            },
+            sigma: Tensor::f_cat(&sig_t, 1)?,
         })
     } else {
         None

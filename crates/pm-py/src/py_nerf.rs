@@ -4,7 +4,7 @@
 use crate::convert::{named_dict, named_tensors_arg, opt_tensor_arg, tensor_arg, to_py};
 use crate::errors::{lock, raise, run_released, BindError};
 use crate::py_render::PyIntrinsics;
-use pm_apr::{Group, NerfHConfig, NerfModel, RenderSettings};
+use pm_apr::{FieldConfig, Group, HashConfig, NerfHConfig, NerfModel, OccupancyUpdate, RenderSettings};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::sync::{Mutex, MutexGuard};
@@ -14,10 +14,11 @@ fn group_arg(py: Python<'_>, group: &str) -> PyResult<Group> {
     match group {
         "color" => Ok(Group::Color),
         "pose" => Ok(Group::Pose),
+        "state" => Ok(Group::State),
         other => Err(raise(
             py,
             "ConfigError",
-            format!("group: expected \"color\" or \"pose\", got {other:?}"),
+            format!("group: expected \"color\", \"pose\" or \"state\", got {other:?}"),
         )),
     }
 }
@@ -164,7 +165,9 @@ impl PyNerfModel {
     #[new]
     #[pyo3(signature = (*, width = 128, depth = 8, skip = 4, pos_freqs = 10, dir_freqs = 4,
         appearance_dim = 48, histogram_bins = 10, transient = true, transient_dim = 16,
-        pose_feature_dim = 256, dtype = "float32", device = "cpu"))]
+        pose_feature_dim = 256, field = "mlp", hash_levels = 16, hash_log2_table_size = 19,
+        hash_features_per_level = 2, hash_base_resolution = 16, hash_max_resolution = 2048,
+        hash_bound = 1.0, occupancy_resolution = 64, dtype = "float32", device = "cpu"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -178,9 +181,36 @@ impl PyNerfModel {
         transient: bool,
         transient_dim: i64,
         pose_feature_dim: i64,
+        field: &str,
+        hash_levels: i64,
+        hash_log2_table_size: i64,
+        hash_features_per_level: i64,
+        hash_base_resolution: i64,
+        hash_max_resolution: i64,
+        hash_bound: f64,
+        occupancy_resolution: i64,
         dtype: &str,
         device: &str,
     ) -> PyResult<Self> {
+        let field = match field {
+            "mlp" => FieldConfig::Mlp,
+            "hash" => FieldConfig::Hash(HashConfig {
+                levels: hash_levels,
+                log2_table_size: hash_log2_table_size,
+                features_per_level: hash_features_per_level,
+                base_resolution: hash_base_resolution,
+                max_resolution: hash_max_resolution,
+                bound: hash_bound,
+                occupancy_resolution,
+            }),
+            other => {
+                return Err(raise(
+                    py,
+                    "ConfigError",
+                    format!("field: expected \"mlp\" or \"hash\", got {other:?}"),
+                ))
+            }
+        };
         let config = NerfHConfig {
             width,
             depth,
@@ -195,7 +225,9 @@ impl PyNerfModel {
         };
         let kind = dtype_arg(py, dtype)?;
         let device = device_arg(py, device)?;
-        let model = run_released(py, move || Ok(NerfModel::new(config, kind, device)?))?;
+        let model = run_released(py, move || {
+            Ok(NerfModel::with_field(config, field, kind, device)?)
+        })?;
         Ok(Self {
             inner: Mutex::new(model),
         })
@@ -204,7 +236,10 @@ impl PyNerfModel {
     /// The configuration as a dict (the constructor's keyword arguments but dtype/device).
     #[getter]
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let c = *self.lock().map_err(|e| e.into_py_err(py))?.config();
+        let (c, field) = {
+            let m = self.lock().map_err(|e| e.into_py_err(py))?;
+            (*m.config(), *m.field_config())
+        };
         let d = PyDict::new(py);
         d.set_item("width", c.width)?;
         d.set_item("depth", c.depth)?;
@@ -216,6 +251,19 @@ impl PyNerfModel {
         d.set_item("transient", c.transient)?;
         d.set_item("transient_dim", c.transient_dim)?;
         d.set_item("pose_feature_dim", c.pose_feature_dim)?;
+        match field {
+            FieldConfig::Mlp => d.set_item("field", "mlp")?,
+            FieldConfig::Hash(h) => {
+                d.set_item("field", "hash")?;
+                d.set_item("hash_levels", h.levels)?;
+                d.set_item("hash_log2_table_size", h.log2_table_size)?;
+                d.set_item("hash_features_per_level", h.features_per_level)?;
+                d.set_item("hash_base_resolution", h.base_resolution)?;
+                d.set_item("hash_max_resolution", h.max_resolution)?;
+                d.set_item("hash_bound", h.bound)?;
+                d.set_item("occupancy_resolution", h.occupancy_resolution)?;
+            }
+        }
         Ok(d)
     }
 
@@ -354,6 +402,30 @@ impl PyNerfModel {
     }
 
     /// The 12 pose numbers `[B, 12]` of PoseMaps `[B, h, w, C]`.
+    /// Refresh the hash field's occupancy grid; returns the fraction of occupied cells.
+    #[pyo3(signature = (*, step, decay = 0.95, alpha_threshold = 0.01, fraction = 1.0, seed = 0))]
+    fn update_occupancy(
+        &self,
+        py: Python<'_>,
+        step: f64,
+        decay: f64,
+        alpha_threshold: f64,
+        fraction: f64,
+        seed: u64,
+    ) -> PyResult<f64> {
+        let u = OccupancyUpdate {
+            decay,
+            alpha_threshold,
+            step,
+            fraction,
+            seed,
+        };
+        run_released(py, || {
+            let m = self.lock()?;
+            Ok(m.update_occupancy(&u)?)
+        })
+    }
+
     fn decode_pose(&self, py: Python<'_>, posemap: &Bound<'_, PyAny>) -> PyResult<PyObject> {
         let p = tensor_arg("posemap", posemap)?;
         let out = run_released(py, move || Ok(self.lock()?.decode_pose(&p)?))?;

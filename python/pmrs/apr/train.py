@@ -187,7 +187,8 @@ def build_apr(cfg: TrainConfig, device: str, *, announce: bool = True) -> AprNet
 def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
     r = cfg.render
     return RenderSettings(near=data.near, far=data.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
-                          background=r.background, **changes)
+                          background=r.background, march_steps=r.march_steps,
+                          min_transmittance=r.min_transmittance, **changes)
 
 
 def _render_small(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,

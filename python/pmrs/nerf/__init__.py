@@ -66,6 +66,10 @@ class RenderSettings:
         detach_weights: composite PoseMap features with detached weights (NeRF-P stage 2);
             ``False`` lets the PoseMap's gradient reach the pose through the density (L_posemap).
         transient: also return NeRF-W's training composite with the transient branch.
+        march_steps: hash field only: uniform ray-marching steps between near and far
+            (``0``: ``n_coarse + n_fine``); only steps in occupied cells are evaluated.
+        min_transmittance: hash field only: early ray termination once a ray's transmittance
+            falls below this (``0``: never).
     """
 
     near: float
@@ -77,6 +81,8 @@ class RenderSettings:
     last_delta: float = _core.NERFW_LAST_DELTA
     detach_weights: bool = True
     transient: bool = False
+    march_steps: int = 0
+    min_transmittance: float = 1e-4
 
     def replace(self, **changes) -> "RenderSettings":
         """A copy with some fields changed."""
@@ -116,13 +122,24 @@ class ImageRender(NamedTuple):
 
 
 class NerfModel:
-    """Coarse + fine NeRF-H fields, NeRF-P's pose branch and the PoseMap pose decoder.
+    """Coarse + fine NeRF-H fields (or one hash-grid field), NeRF-P's pose branch and the
+    PoseMap pose decoder.
 
     Keyword arguments (defaults: DFNet's NeRF-H): ``width`` (even), ``depth``, ``skip`` (the
     encoded position re-enters after this many layers; 0: none), ``pos_freqs``, ``dir_freqs``,
     ``appearance_dim``, ``histogram_bins``, ``transient`` (NeRF-W transient branch on the fine
     field), ``transient_dim``, ``pose_feature_dim`` (PoseMap channels, 256), ``dtype``
     (``"float32"`` or ``"float64"``), ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:N"``).
+
+    ``field="hash"`` replaces the two MLP fields by one instant-NGP field: a multiresolution
+    hash encoding (``hash_levels``, ``2**hash_log2_table_size`` entries per level,
+    ``hash_features_per_level``, resolutions ``hash_base_resolution`` to
+    ``hash_max_resolution``) over the box ``[-hash_bound, hash_bound]^3`` with small MLPs of
+    ``width`` units (``depth``, ``skip`` and ``pos_freqs`` are unused), and an occupancy grid
+    of ``occupancy_resolution^3`` cells (the ``"state"`` group) that :meth:`update_occupancy`
+    refreshes during training. Rays are then marched with ``RenderSettings.march_steps``
+    uniform steps, only in occupied cells, with early termination; ``rgb_coarse`` equals
+    ``rgb``.
     Weights are drawn from torch's global generator: call ``torch.manual_seed`` first for
     reproducible initialisation.
 
@@ -150,15 +167,38 @@ class NerfModel:
         return torch.device(self._m.device)
 
     def named_parameters(self, group: str | None = None) -> dict[str, torch.Tensor]:
-        """Variables by name: ``group`` ``"color"`` (coarse and fine fields), ``"pose"`` (pose
-        branch and decoder) or ``None`` (both). The tensors alias the model's."""
+        """Variables by name: ``group`` ``"color"`` (coarse and fine fields, or the hash
+        field), ``"pose"`` (pose branch and decoder), ``"state"`` (the hash field's occupancy
+        grid, never trained; empty for the MLP field) or ``None`` (all). The tensors alias the
+        model's."""
         if group is None:
-            return {**self._m.variables("color"), **self._m.variables("pose")}
+            return {**self._m.variables("color"), **self._m.variables("pose"),
+                    **self._m.variables("state")}
         return self._m.variables(group)
 
     def parameters(self, group: str | None = None) -> list[torch.Tensor]:
-        """The variables of ``group`` as a list (for a ``torch.optim`` optimizer)."""
+        """The trainable variables of ``group`` (``None``: colour and pose) as a list, for a
+        ``torch.optim`` optimizer."""
+        if group is None:
+            return self.parameters("color") + self.parameters("pose")
         return list(self.named_parameters(group).values())
+
+    @property
+    def field(self) -> str:
+        """``"mlp"`` or ``"hash"``."""
+        return self._m.config["field"]
+
+    def update_occupancy(self, *, step: float, decay: float = 0.95,
+                         alpha_threshold: float = 0.01, fraction: float = 1.0,
+                         seed: int = 0) -> float:
+        """Hash field: measure the density at one random point of each chosen cell (a seeded
+        ``fraction`` of them), keep ``max(decay * old, new)`` and mark a cell occupied when
+        that exceeds ``min(mean, -ln(1 - alpha_threshold) / step)``, ``step`` being the
+        ray-marching step ``(far - near) / march_steps``. Returns the occupied fraction.
+        Raises :class:`pmrs.ConfigError` for the MLP field."""
+        return self._m.update_occupancy(step=step, decay=decay,
+                                        alpha_threshold=alpha_threshold, fraction=fraction,
+                                        seed=seed)
 
     def parameter_count(self, group: str | None = None) -> int:
         if group is None:
@@ -170,7 +210,7 @@ class NerfModel:
         self._m.set_trainable(group, trainable)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Detached copies of every variable (both groups)."""
+        """Detached copies of every variable (all groups)."""
         return {k: v.detach().clone() for k, v in self.named_parameters().items()}
 
     def load_state_dict(self, tensors: Mapping[str, torch.Tensor]) -> None:

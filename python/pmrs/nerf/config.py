@@ -335,6 +335,25 @@ class ModelConfig(_Section):
     """Size of the transient embedding (>= 1; unused without ``transient``)."""
     pose_feature_dim: int = 256
     """Channels of NeRF-P's pose features, i.e. of the rendered pose-feature map (>= 1)."""
+    field: str = "mlp"
+    """``"mlp"``: DFNet's NeRF-H MLPs (coarse + fine); ``"hash"``: one instant-NGP field
+    (multiresolution hash encoding, small MLPs of ``width`` units, occupancy grid). The hash
+    field ignores ``depth``, ``skip`` and ``pos_freqs``."""
+    hash_levels: int = 16
+    """Hash field: levels of the encoding (1..32)."""
+    hash_log2_table_size: int = 19
+    """Hash field: at most 2^this entries per level (10..24)."""
+    hash_features_per_level: int = 2
+    """Hash field: features per entry (1..8)."""
+    hash_base_resolution: int = 16
+    """Hash field: resolution of the coarsest level (>= 2)."""
+    hash_max_resolution: int = 2048
+    """Hash field: resolution of the finest level (>= hash_base_resolution)."""
+    hash_bound: float = 1.0
+    """Hash field: the grids cover the box [-hash_bound, hash_bound]^3 of the NeRF world
+    (the field is empty outside)."""
+    occupancy_resolution: int = 64
+    """Hash field: cells per side of the occupancy grid (4..256)."""
 
     def _cross_check(self) -> None:
         if self.skip != 0 and not 1 <= self.skip <= self.depth - 1:
@@ -342,6 +361,10 @@ class ModelConfig(_Section):
                 f"0 (no skip) or an integer in [1, depth - 1] = [1, {self.depth - 1}]"
             )
             raise ConfigError(f"model.skip: expected {allowed}, got {self.skip}")
+        if self.hash_max_resolution < self.hash_base_resolution:
+            raise ConfigError(
+                f"model.hash_max_resolution: expected >= model.hash_base_resolution "
+                f"({self.hash_base_resolution}), got {self.hash_max_resolution}")
 
 
 @dataclass(frozen=True)
@@ -363,6 +386,11 @@ class RenderConfig(_Section):
     """Rays per forward pass when rendering images (>= 1; bounds memory, not results)."""
     posemap_stride: int = 16
     """Pixel stride (>= 1) at which NeRF-P's pose-feature map is rendered."""
+    march_steps: int = 0
+    """Hash field: uniform ray-marching steps between near and far (0: n_coarse + n_fine);
+    only steps in occupied cells are evaluated."""
+    min_transmittance: float = 1e-4
+    """Hash field: early ray termination below this transmittance (in [0, 1); 0: never)."""
 
     def _cross_check(self) -> None:
         if self.near is not None and self.far is not None and not self.far > self.near:
@@ -392,6 +420,13 @@ class Stage1Config(_Section):
     """Steps between evaluations on held-out views (>= 1)."""
     checkpoint_every: int = 2500
     """Steps between checkpoints (>= 1)."""
+    occupancy_every: int = 16
+    """Hash field: steps between occupancy-grid updates (>= 1; the first is at step 0)."""
+    occupancy_decay: float = 0.95
+    """Hash field: decay of the stored cell densities at each update (in (0, 1])."""
+    occupancy_threshold: float = 0.01
+    """Hash field: a cell stays occupied while one march step through it can be this opaque
+    (in (0, 1))."""
 
 
 @dataclass(frozen=True)
@@ -549,6 +584,14 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "histogram_bins": _ge(1),
         "transient_dim": _ge(1),
         "pose_feature_dim": _ge(1),
+        "field": _one_of(("mlp", "hash")),
+        "hash_levels": _within(1, 32, "an integer"),
+        "hash_log2_table_size": _within(10, 24, "an integer"),
+        "hash_features_per_level": _within(1, 8, "an integer"),
+        "hash_base_resolution": _ge(2),
+        "hash_max_resolution": _ge(2),
+        "hash_bound": _gt(0),
+        "occupancy_resolution": _within(4, 256, "an integer"),
     },
     RenderConfig: {
         "near": _ge(0, "a number"),
@@ -558,6 +601,8 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "background": _within(0, 1),
         "chunk": _ge(1),
         "posemap_stride": _ge(1),
+        "march_steps": _ge(0),
+        "min_transmittance": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
     },
     Stage1Config: {
         "steps": _ge(0),
@@ -568,6 +613,9 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "log_every": _ge(1),
         "eval_every": _ge(1),
         "checkpoint_every": _ge(1),
+        "occupancy_every": _ge(1),
+        "occupancy_decay": ((lambda v: 0 < v <= 1), "a number in (0, 1]"),
+        "occupancy_threshold": ((lambda v: 0 < v < 1), "a number in (0, 1)"),
     },
     AprConfig: {
         "experiment": _within(1, 4, "an integer"),
@@ -824,6 +872,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage2": {"perturb_trans_m": 0.3, "perturb_rot_deg": 10.0},
     },
 }
+
+
+def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in changes.items():
+        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+# The quick preset with the hash-grid field (model.field = "hash"): the instant-NGP encoding
+# with a smaller table (2^17 entries per level, finest resolution 1024) for 2 CPU cores, 128
+# march steps, a 64^3 occupancy grid and a higher learning rate (hash tables train fast). See
+# BENCHMARKS.md for its speed and quality against the MLP field.
+PRESETS["quick_hash"] = _merge(PRESETS["quick"], {
+    "run_dir": "runs/quick_hash",
+    "model": {"field": "hash", "hash_log2_table_size": 17, "hash_max_resolution": 1024},
+    "render": {"march_steps": 128},
+    "stage1": {"lr": 1e-2, "lr_final": 1e-3},
+})
 """Named partial overrides of the defaults, as nested tables (see the comments in the source)."""
 
 

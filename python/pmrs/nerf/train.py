@@ -158,7 +158,12 @@ def build_model(cfg: TrainConfig, device: str) -> NerfModel:
                      dir_freqs=m.dir_freqs, appearance_dim=m.appearance_dim,
                      histogram_bins=m.histogram_bins, transient=m.transient,
                      transient_dim=m.transient_dim, pose_feature_dim=m.pose_feature_dim,
-                     device=device)
+                     field=m.field, hash_levels=m.hash_levels,
+                     hash_log2_table_size=m.hash_log2_table_size,
+                     hash_features_per_level=m.hash_features_per_level,
+                     hash_base_resolution=m.hash_base_resolution,
+                     hash_max_resolution=m.hash_max_resolution, hash_bound=m.hash_bound,
+                     occupancy_resolution=m.occupancy_resolution, device=device)
 
 
 def resolve_device(device: str) -> str:
@@ -182,8 +187,15 @@ def _lr(base: float, final: float, step: int, steps: int) -> float:
 def settings_of(cfg: TrainConfig, scene: SceneTensors, **changes: Any) -> RenderSettings:
     r = cfg.render
     s = RenderSettings(near=scene.near, far=scene.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
-                       background=r.background)
+                       background=r.background, march_steps=r.march_steps,
+                       min_transmittance=r.min_transmittance)
     return s.replace(**changes) if changes else s
+
+
+def march_step(settings: RenderSettings) -> float:
+    """The hash field's ray-marching step ``(far - near) / steps`` of ``settings``."""
+    steps = settings.march_steps or settings.n_coarse + settings.n_fine
+    return (settings.far - settings.near) / steps
 
 
 def _ray_batch(scene: SceneTensors, n: int, gen: torch.Generator, device: torch.device):
@@ -304,8 +316,14 @@ def _stage1_step(model, cfg, scene, opt, step, device):
     gen = torch.Generator().manual_seed(_seed(cfg, 1, step))
     o, d, hist, target = _ray_batch(scene, s1.batch_rays, gen, device)
     settings = settings_of(cfg, scene, seed=_seed(cfg, 4, step), transient=cfg.model.transient)
+    hashed = cfg.model.field == "hash"
+    if hashed and step % s1.occupancy_every == 0:
+        model.update_occupancy(step=march_step(settings), decay=s1.occupancy_decay,
+                               alpha_threshold=s1.occupancy_threshold,
+                               seed=_seed(cfg, 6, step))
     out = model.render_rays(o, d, hist, settings)
-    coarse = torch.mean((out.rgb_coarse - target) ** 2)
+    # The hash field has no coarse pass (rgb_coarse is rgb): no coarse term.
+    coarse = torch.zeros(()) if hashed else torch.mean((out.rgb_coarse - target) ** 2)
     if cfg.model.transient:
         fine = nerfw_loss(out.rgb_transient, target, beta=out.beta,
                           transient_sigma=out.transient_sigma, lambda_u=s1.lambda_u)
@@ -388,7 +406,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         return path
 
     def evaluate(stage_: int, step_: int) -> dict[str, Any]:
-        entry: dict[str, Any] = {"stage": stage_, "step": step_, "global_step": global_done}
+        entry: dict[str, Any] = {"stage": stage_, "step": step_, "global_step": global_done,
+                                 "train_s": train_s[stage_]}
         entry.update(evaluate_psnr(model, cfg, scene))
         if stage_ == 2:
             entry.update(evaluate_pose(model, cfg, scene))
@@ -401,6 +420,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         return entry
 
     interrupted = False
+    # Seconds spent in training steps (occupancy updates included; evaluation and
+    # checkpoints excluded) in this call, per stage: the time axis of time-to-PSNR figures.
+    train_s = {1: 0.0, 2: 0.0}
     losses: dict[int, list[float]] = {1: [], 2: []}
     stop = _StopRequest()
     bar = tqdm(total=steps[1] + steps[2], initial=global_done, disable=not progress,
@@ -417,7 +439,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
             opt = opt1 if st == 1 else opt2
             t0 = time.perf_counter()
             for step in range(first, steps[st]):
+                t_step = time.perf_counter()
                 stats = step_fn(model, cfg, scene, opt, step, device)
+                train_s[st] += time.perf_counter() - t_step
                 losses[st].append(stats["loss"])
                 global_done += 1
                 n = step + 1

@@ -1,0 +1,241 @@
+"""NeRF fields against each other, in one run: the MLP field (DFNet's NeRF-H) and the hash-grid
+field (instant-NGP encoding + occupancy grid), trained with the same trainer on the same rays.
+
+For each scene it trains stage 1 with both fields, evaluating held-out PSNR every few steps,
+and reports on the *training-time* axis (seconds inside optimiser steps, occupancy updates
+included, evaluation excluded):
+
+  * time to reach the MLP field's final PSNR and to reach 25 dB, per field, and the ratio;
+  * PSNR of each field at equal wall time (the shorter of the two runs).
+
+With ``--pmnet`` it also trains NeRF-P's stage 2 and a PMNet (Exp. 4) APR on the built-in
+scene from each NeRF-P and reports their median pose errors on the labelled test frames.
+
+    python benchmarks/bench_fields.py [--quick] [--scenes builtin,lego] [--pmnet]
+                                      [--out out/bench_fields] [--json FILE]
+
+Scenes: ``builtin`` (the built-in room at 80x60, the ``quick`` / ``quick_hash`` presets) and
+``lego`` (``../shared/data/lego`` at 100x100, val split; skipped with a message when absent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+from pmrs.nerf.config import load_config, replace
+from pmrs.nerf.train import train
+
+HERE = Path(__file__).resolve().parent
+LEGO = HERE.parent.parent / "shared" / "data" / "lego"
+
+# Shared by both fields on lego (the settings recorded in BENCHMARKS.md for the MLP field).
+LEGO_COMMON = [
+    "data.kind=transforms", "data.downsample=8", "data.eval_split=val",
+    "data.max_eval_images=4", "model.width=64", "model.depth=4", "model.skip=2",
+    "model.pos_freqs=8", "model.dir_freqs=4", "model.appearance_dim=8",
+    "model.pose_feature_dim=64", "model.transient=false", "render.n_coarse=48",
+    "render.n_fine=48", "render.chunk=4096", "stage1.batch_rays=1024",
+]
+HASH = ["model.field=hash", "model.hash_log2_table_size=17", "model.hash_max_resolution=1024",
+        "render.march_steps=128", "stage1.lr=0.01", "stage1.lr_final=0.001"]
+
+
+def scene_configs(scene: str, steps: dict[str, int], eval_every: int, out: Path,
+                  stage2: bool = False) -> dict:
+    """The two configurations (mlp, hash) of ``scene`` (``stage2``: keep the preset's stage 2,
+    for PMNet)."""
+    cfgs = {}
+    for field in ("mlp", "hash"):
+        run_dir = out / f"{scene}_{field}"
+        common = [f"run_dir={run_dir}", f"stage1.steps={steps[field]}",
+                  f"stage1.eval_every={eval_every}", "stage1.checkpoint_every=100000"]
+        if not stage2:
+            common.append("stage2.steps=0")
+        if scene == "builtin":
+            preset = "quick" if field == "mlp" else "quick_hash"
+            cfgs[field] = load_config(None, preset=preset, overrides=common)
+        else:
+            world = out / "lego_world"
+            over = [f"data.root={LEGO}", f"data.world_dir={world}", *LEGO_COMMON,
+                    "stage1.lr=0.005", "stage1.lr_final=0.0005", *common]
+            if field == "hash":
+                over += HASH
+            cfgs[field] = load_config(None, preset="nerf_synthetic", overrides=over)
+    return cfgs
+
+
+def curve(run_dir: Path) -> list[tuple[float, float, int]]:
+    """(train_s, psnr, step) of each stage-1 evaluation."""
+    pts = []
+    with open(run_dir / "metrics.jsonl", encoding="utf-8") as f:
+        for line in f:
+            e = json.loads(line)
+            if e.get("stage") == 1 and "psnr" in e:
+                pts.append((float(e["train_s"]), float(e["psnr"]), int(e["step"])))
+    return pts
+
+
+def time_to(pts, target: float) -> float | None:
+    for t, p, _ in pts:
+        if p >= target:
+            return t
+    return None
+
+
+def psnr_at(pts, t_max: float) -> float | None:
+    best = None
+    for t, p, _ in pts:
+        if t <= t_max + 1e-9:
+            best = p
+    return best
+
+
+def fmt_s(v: float | None, limit: float) -> str:
+    return f"{v:.0f} s" if v is not None else f"not reached in {limit:.0f} s"
+
+
+def ratio(mlp: float | None, hsh: float | None, mlp_limit: float) -> str:
+    if hsh is None:
+        return "n/a (hash field did not reach it)"
+    if mlp is None:
+        return f"> {mlp_limit / hsh:.1f}x"
+    return f"{mlp / hsh:.1f}x"
+
+
+def run_scene(scene: str, steps: dict[str, int], eval_every: int, out: Path,
+              stage2: bool = False) -> dict:
+    cfgs = scene_configs(scene, steps, eval_every, out, stage2)
+    res: dict = {"scene": scene, "fields": {}, "configs": cfgs}
+    for field, cfg in cfgs.items():
+        if Path(cfg.run_dir).exists():
+            shutil.rmtree(cfg.run_dir)
+        t0 = time.perf_counter()
+        s = train(cfg, progress=False)
+        pts = curve(Path(cfg.run_dir))
+        res["fields"][field] = {
+            "steps": cfg.stage1.steps, "wall_s": time.perf_counter() - t0,
+            "train_s": pts[-1][0], "final_psnr": pts[-1][1], "curve": pts,
+            "parameters": s["parameters"]["color"], "resolution": s["resolution"],
+        }
+        print(f"  {scene} {field}: {cfg.stage1.steps} steps, {pts[-1][0]:.0f} s of training, "
+              f"final PSNR {pts[-1][1]:.2f} dB", flush=True)
+    m, h = res["fields"]["mlp"], res["fields"]["hash"]
+    targets = {"mlp_final": m["final_psnr"], "25dB": 25.0}
+    res["time_to"] = {}
+    for name, target in targets.items():
+        tm, th = time_to(m["curve"], target), time_to(h["curve"], target)
+        res["time_to"][name] = {"target_db": target, "mlp_s": tm, "hash_s": th,
+                                "ratio": ratio(tm, th, m["train_s"])}
+    t_eq = min(m["train_s"], h["train_s"])
+    res["equal_time"] = {"t_s": t_eq, "mlp_db": psnr_at(m["curve"], t_eq),
+                         "hash_db": psnr_at(h["curve"], t_eq)}
+    return res
+
+
+def run_pmnet(cfgs: dict, quick: bool) -> dict:
+    """PMNet (Exp. 4) on the built-in scene from each field's NeRF-P (the runs of
+    :func:`run_scene` with stage 2)."""
+    from pmrs.apr.train import train_apr
+
+    res = {}
+    for field, cfg in cfgs.items():
+        changes = {"apr.experiment": 4, "apr.run_name": "exp4"}
+        if quick:
+            changes["apr.steps"] = 40
+        t0 = time.perf_counter()
+        s = train_apr(replace(cfg, **changes), progress=False)
+        test = s["test"]
+        res[field] = {"apr_s": time.perf_counter() - t0,
+                      "median_t_err_m": test["median_t_err_m"],
+                      "median_r_err_deg": test["median_r_err_deg"]}
+        print(f"  pmnet from {field}: {test['median_t_err_m']:.3f} m, "
+              f"{test['median_r_err_deg']:.2f} deg", flush=True)
+    return res
+
+
+def markdown(results: dict) -> str:
+    lines = [f"Machine: {results['machine']}; {results['date']}; command: "
+             f"`{results['command']}`.", ""]
+    for r in results["scenes"]:
+        m, h = r["fields"]["mlp"], r["fields"]["hash"]
+        lines += [f"**{r['scene']}** ({m['resolution'][0]}x{m['resolution'][1]}; MLP "
+                  f"{m['parameters']:,} parameters, hash {h['parameters']:,})", "",
+                  "| | MLP field | hash field | speed-up |", "|---|---:|---:|---:|"]
+        lines.append(f"| steps run (training s) | {m['steps']} ({m['train_s']:.0f} s) | "
+                     f"{h['steps']} ({h['train_s']:.0f} s) | |")
+        lines.append(f"| final held-out PSNR | {m['final_psnr']:.2f} dB | "
+                     f"{h['final_psnr']:.2f} dB | |")
+        for name, v in r["time_to"].items():
+            label = (f"time to the MLP's final {v['target_db']:.2f} dB" if name == "mlp_final"
+                     else "time to 25 dB")
+            lines.append(f"| {label} | {fmt_s(v['mlp_s'], m['train_s'])} | "
+                         f"{fmt_s(v['hash_s'], h['train_s'])} | {v['ratio']} |")
+        e = r["equal_time"]
+        lines.append(f"| PSNR at equal time ({e['t_s']:.0f} s) | {e['mlp_db']:.2f} dB | "
+                     f"{e['hash_db']:.2f} dB | |" if e["mlp_db"] is not None and
+                     e["hash_db"] is not None else f"| PSNR at equal time | n/a | n/a | |")
+        lines.append("")
+    if results.get("pmnet"):
+        lines += ["**PMNet (Exp. 4) on the built-in scene** (labelled test frames, median)", "",
+                  "| NeRF-P field | t (m) | r (deg) | APR s |",
+                  "|---|---:|---:|---:|"]
+        for field, v in results["pmnet"].items():
+            lines.append(f"| {field} | {v['median_t_err_m']:.3f} | {v['median_r_err_deg']:.2f}"
+                         f" | {v['apr_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short runs (a smoke test)")
+    ap.add_argument("--scenes", default="builtin,lego")
+    ap.add_argument("--pmnet", action="store_true", help="also compare PMNet on the built-in scene")
+    ap.add_argument("--out", default="out/bench_fields")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(os.cpu_count() or 1)
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                   f"torch {torch.__version__}",
+        "date": time.strftime("%Y-%m-%d"),
+        "command": "python benchmarks/bench_fields.py " + " ".join(
+            a for a in ("--quick" if args.quick else "", f"--scenes {args.scenes}",
+                        "--pmnet" if args.pmnet else "") if a),
+        "scenes": [],
+    }
+    for scene in args.scenes.split(","):
+        if scene == "lego" and not (LEGO / "transforms_train.json").exists():
+            print(f"lego: skipped ({LEGO} not found)")
+            continue
+        if args.quick:
+            steps, every = {"mlp": 60, "hash": 60}, 20
+        elif scene == "builtin":
+            steps, every = {"mlp": 1000, "hash": 1000}, 50
+        else:
+            steps, every = {"mlp": 1000, "hash": 400}, 50
+        print(f"{scene}:", flush=True)
+        pm = args.pmnet and scene == "builtin"
+        r = run_scene(scene, steps, every, out, stage2=pm)
+        if pm:
+            results["pmnet"] = run_pmnet(r["configs"], args.quick)
+        del r["configs"]
+        results["scenes"].append(r)
+    text = markdown(results)
+    print(text)
+    (out / "results.md").write_text(text, encoding="utf-8")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
