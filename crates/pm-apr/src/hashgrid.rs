@@ -300,9 +300,8 @@ impl HashEncoding {
                 (self.table.f_kind()?, x01.device()),
             )?);
         }
-        let fused_iw = !x01.requires_grad()
-            && x01.device() == Device::Cpu
-            && x01.f_kind()? == Kind::Float;
+        let fused_iw =
+            !x01.requires_grad() && x01.device() == Device::Cpu && x01.f_kind()? == Kind::Float;
         let (idx, w) = if fused_iw {
             self.indices_weights_fused(x01)?
         } else {
@@ -939,7 +938,7 @@ impl OccupancyGrid {
                         let _ = d.f_index_copy_(0, c, &new)?;
                     }
                     None => {
-                        let _ = d.f_copy_(&new)?;
+                        d.f_copy_(&new)?;
                     }
                 }
             }
@@ -966,7 +965,7 @@ impl OccupancyGrid {
             .f_logical_or(&known.f_logical_not()?)?
             .f_to_kind(self.occupied.f_kind()?)?;
         let mut o = self.occupied.shallow_clone();
-        let _ = o.f_copy_(&occ)?;
+        o.f_copy_(&occ)?;
         Ok(())
     }
 }
@@ -1028,7 +1027,7 @@ mod tests {
         let mut vs = nn::VarStore::new(Device::Cpu);
         let enc = HashEncoding::new(&vs.root(), small_hash()).expect("enc");
         vs.double();
-        let _ = tch::no_grad(|| {
+        tch::no_grad(|| {
             enc.table().shallow_clone().copy_(&Tensor::randn(
                 enc.table().size(),
                 (Kind::Double, Device::Cpu),
@@ -1068,11 +1067,11 @@ mod tests {
                         .get(row)
                         .get(col)
                         .fill_(t0.double_value(&[row, col]) + sgn * eps);
-                    let _ = tch::no_grad(|| enc.table().shallow_clone().copy_(&t));
+                    tch::no_grad(|| enc.table().shallow_clone().copy_(&t));
                     loss(&x).double_value(&[])
                 };
                 let fd = (bump(1.0) - bump(-1.0)) / (2.0 * eps);
-                let _ = tch::no_grad(|| enc.table().shallow_clone().copy_(&t0));
+                tch::no_grad(|| enc.table().shallow_clone().copy_(&t0));
                 let an = table_grad.double_value(&[row, col]);
                 assert!(
                     (fd - an).abs() < 1e-6 * (1.0 + fd.abs()),
@@ -1098,7 +1097,7 @@ mod tests {
             ..small_hash()
         };
         let enc = HashEncoding::new(&vs.root(), cfg).expect("enc");
-        let _ = tch::no_grad(|| {
+        tch::no_grad(|| {
             enc.table().shallow_clone().copy_(&Tensor::randn(
                 enc.table().size(),
                 (Kind::Float, Device::Cpu),
@@ -1114,9 +1113,9 @@ mod tests {
         assert!((&w1 - &w2).abs().max().double_value(&[]) < 1e-5);
         // encode() with positions that require a gradient takes the pure tch path.
         let xg = x.detach().set_requires_grad(true);
-        let a = enc.encode(&xg).expect("tch").detach();
+        let a = enc.encode(&xg).expect("tch");
         let b = enc.encode_fused(&x).expect("fused");
-        let diff = (&a - &b).abs().max().double_value(&[]);
+        let diff = (a.detach() - &b).abs().max().double_value(&[]);
         assert!(diff < 1e-5, "forward differs by {diff}");
         let g = Tensor::randn(a.size(), (Kind::Float, Device::Cpu));
         let want =
@@ -1172,7 +1171,7 @@ mod tests {
         let occ_host: Vec<f64> = (0..512)
             .map(|i| ((i * 7919) % 3 != 0) as i64 as f64)
             .collect();
-        let _ = tch::no_grad(|| {
+        tch::no_grad(|| {
             grid.occupied()
                 .shallow_clone()
                 .copy_(&Tensor::from_slice(&occ_host))

@@ -4,7 +4,9 @@
 use crate::convert::{named_dict, named_tensors_arg, opt_tensor_arg, tensor_arg, to_py};
 use crate::errors::{lock, raise, run_released, BindError};
 use crate::py_render::PyIntrinsics;
-use pm_apr::{FieldConfig, Group, HashConfig, NerfHConfig, NerfModel, OccupancyUpdate, RenderSettings};
+use pm_apr::{
+    FieldConfig, Group, HashConfig, NerfHConfig, NerfModel, OccupancyUpdate, RenderSettings,
+};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::sync::{Mutex, MutexGuard};
