@@ -264,3 +264,31 @@ def test_quick_hash_preset():
     quick = cfgmod.load_config(preset="quick")
     # Everything else is the quick preset's.
     assert cfg.data == quick.data and cfg.apr == quick.apr and cfg.stage2 == quick.stage2
+
+
+def test_fused_table_gradient_equals_autograd():
+    # float32 on CPU: the table's gradient comes from the fused scatter through tensor hooks;
+    # it must equal libtorch's own autograd gradient (deferral switched off).
+    m = hash_model("float32")
+    o, d = rays(128, torch.float32)
+    hist = torch.full((1, 10), 0.1)
+    s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=48, background=1.0, seed=2)
+    target = torch.rand(128, 3, generator=torch.Generator().manual_seed(1))
+
+    def grads():
+        for p in m.parameters("color"):
+            p.grad = None
+        out = m.render_rays(o, d, hist, s)
+        ((out.rgb - target) ** 2).mean().backward()
+        # (The transient heads take no part in a static render: no gradient.)
+        return {k: v.grad.clone() for k, v in m.named_parameters("color").items()
+                if v.grad is not None}
+
+    fused = grads()
+    m._m.set_deferred_table_grad(False)
+    plain = grads()
+    assert fused.keys() == plain.keys() and "field.hash.table" in plain
+    for k in plain:
+        scale = float(plain[k].abs().max()) + 1e-12
+        assert float((fused[k] - plain[k]).abs().max()) <= 1e-4 * scale, k
+    assert float(plain["field.hash.table"].abs().max()) > 0

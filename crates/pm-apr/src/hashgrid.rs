@@ -543,6 +543,19 @@ fn corners(p: [f32; 3], level: &Level, mask: u32) -> ([usize; 8], [f32; 8]) {
     (idx, w)
 }
 
+/// A boolean setting readable through `&self`.
+#[derive(Debug, Default)]
+struct Flag(std::sync::atomic::AtomicBool);
+
+impl Flag {
+    fn get(&self) -> bool {
+        self.0.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    fn set(&self, v: bool) {
+        self.0.store(v, std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
 /// The hash-grid field: [`HashEncoding`] plus small MLPs for density, colour (with the
 /// appearance embedding), the NeRF-W transient branch and, through [`FieldOutput::features`],
 /// NeRF-P's pose branch.
@@ -550,6 +563,8 @@ fn corners(p: [f32; 3], level: &Level, mask: u32) -> ([usize; 8], [f32; 8]) {
 pub struct HashField {
     config: NerfHConfig,
     hash: HashConfig,
+    deferred: Flag,
+    pending: std::sync::Mutex<Vec<(Tensor, Tensor)>>,
     encoding: HashEncoding,
     density_1: Dense,
     density_2: Dense,
@@ -622,6 +637,8 @@ impl HashField {
             transient,
             config,
             hash,
+            deferred: Flag::default(),
+            pending: std::sync::Mutex::new(Vec::new()),
         })
     }
 
@@ -656,10 +673,49 @@ impl HashField {
             && (!grad_recording()?
                 || !(points.requires_grad() || self.encoding.table.requires_grad()));
         if fused {
-            self.encoding.encode_fused(&x01)
-        } else {
-            self.encoding.encode(&x01)
+            return self.encoding.encode_fused(&x01);
         }
+        let deferred = cpu_f32
+            && self.deferred.get()
+            && self.encoding.table.requires_grad()
+            && !points.requires_grad();
+        if deferred {
+            // The fused forward, and a leaf in place of the table: the caller's backward
+            // fills the leaf's gradient, which `table_gradient_fused` scatters into the table
+            // (see `set_deferred_table_grad`).
+            let leaf = self
+                .encoding
+                .encode_fused(&x01)?
+                .set_requires_grad(true);
+            self.pending
+                .lock()
+                .map_err(|_| config_err("field", "the pending-gradient list is poisoned".into()))?
+                .push((x01.f_detach()?, leaf.shallow_clone()));
+            return Ok(leaf);
+        }
+        self.encoding.encode(&x01)
+    }
+
+    /// Opt in to the fused backward scatter of the table gradient (CPU, float32): while on,
+    /// renders that need the table's gradient but not the positions' encode with the fused
+    /// kernel into fresh leaf tensors and record `(x01, leaf)` pairs, which
+    /// [`take_pending`](Self::take_pending) hands out. The caller must then, after its
+    /// backward pass, add `encoding().table_gradient_fused(x01, leaf.grad)` to the table's
+    /// gradient (the Python `NerfModel` does it with tensor hooks). Off by default: libtorch's
+    /// autograd alone then computes every gradient.
+    pub fn set_deferred_table_grad(&self, on: bool) {
+        self.deferred.set(on);
+    }
+
+    /// The `(x01, leaf)` pairs recorded since the last call (see
+    /// [`set_deferred_table_grad`](Self::set_deferred_table_grad)).
+    pub fn take_pending(&self) -> Result<Vec<(Tensor, Tensor)>> {
+        Ok(std::mem::take(
+            &mut *self
+                .pending
+                .lock()
+                .map_err(|_| config_err("field", "the pending-gradient list is poisoned".into()))?,
+        ))
     }
 
     fn trunk(&self, points: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {

@@ -170,6 +170,9 @@ pub struct RenderedRays {
     pub opacity: Tensor,
     /// Composited pose features `[R, C]` when a pose branch was given.
     pub pose_features: Option<Tensor>,
+    /// Field evaluations made for these rays (all rays, coarse and fine passes; for the hash
+    /// field only the samples in occupied cells before termination).
+    pub samples: i64,
     /// The NeRF-W training composite, with [`RenderSettings::transient`].
     pub transient: Option<TransientRender>,
 }
@@ -276,6 +279,7 @@ pub fn render_rays(
         opacity: comp_f.opacity,
         pose_features,
         transient,
+        samples: rays * (2 * s.n_coarse + s.n_fine),
     })
 }
 
@@ -325,6 +329,7 @@ pub fn render_rays_hash(
     let mut rgb_tr = zeros(&[rays, 3])?;
     let mut beta = zeros(&[rays])?;
     let (mut sig_t, mut feats, mut wts, mut ids) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut evaluated = 0i64;
     let mut s0 = 0;
     while s0 < steps {
         let len = MARCH_SEGMENT.min(steps - s0);
@@ -345,6 +350,7 @@ pub fn render_rays_hash(
             }
             continue;
         }
+        evaluated += m;
         let ray = nz.f_select(1, 0)?;
         let flat = ray.f_mul_scalar(len)?.f_add(&nz.f_select(1, 1)?)?;
         let p = pts.f_reshape([-1, 3])?.f_index_select(0, &flat)?;
@@ -454,6 +460,7 @@ pub fn render_rays_hash(
         opacity,
         pose_features,
         transient,
+        samples: evaluated,
     })
 }
 

@@ -340,6 +340,7 @@ impl PyNerfModel {
         dict.set_item("depth", to_py(py, out.depth)?)?;
         dict.set_item("opacity", to_py(py, out.opacity)?)?;
         dict.set_item("pose_features", opt_py(py, out.pose_features)?)?;
+        dict.set_item("samples", out.samples)?;
         match out.transient {
             Some(t) => {
                 dict.set_item("rgb_transient", to_py(py, t.rgb)?)?;
@@ -404,6 +405,57 @@ impl PyNerfModel {
     }
 
     /// The 12 pose numbers `[B, 12]` of PoseMaps `[B, h, w, C]`.
+    /// Hash field: switch the fused backward scatter of the table gradient on or off (see
+    /// `HashField::set_deferred_table_grad`); an error for the MLP field.
+    fn set_deferred_table_grad(&self, py: Python<'_>, on: bool) -> PyResult<()> {
+        let m = self.lock().map_err(|e| e.into_py_err(py))?;
+        match m.hash_field() {
+            Some((f, _)) => {
+                f.set_deferred_table_grad(on);
+                Ok(())
+            }
+            None => Err(raise(py, "ConfigError", "field: the MLP field has no hash table")),
+        }
+    }
+
+    /// Hash field: the `(x01, leaf)` pairs of the renders since the last call.
+    fn take_pending<'py>(&self, py: Python<'py>) -> PyResult<Vec<(PyObject, PyObject)>> {
+        let pending = {
+            let m = self.lock().map_err(|e| e.into_py_err(py))?;
+            match m.hash_field() {
+                Some((f, _)) => f.take_pending().map_err(|e| BindError::from(e).into_py_err(py))?,
+                None => Vec::new(),
+            }
+        };
+        pending
+            .into_iter()
+            .map(|(x, leaf)| Ok((to_py(py, x)?, to_py(py, leaf)?)))
+            .collect()
+    }
+
+    /// Hash field: the table gradient `[entries, F]` of `sum(encode(x01) * grad)` (the fused
+    /// backward scatter).
+    fn table_gradient(
+        &self,
+        py: Python<'_>,
+        x01: &Bound<'_, PyAny>,
+        grad: &Bound<'_, PyAny>,
+    ) -> PyResult<PyObject> {
+        let x = tensor_arg("x01", x01)?;
+        let g = tensor_arg("grad", grad)?;
+        let out = run_released(py, move || {
+            let m = self.lock()?;
+            match m.hash_field() {
+                Some((f, _)) => Ok(f.encoding().table_gradient_fused(&x, &g)?),
+                None => Err(BindError::from(pm_apr::AprError::Config {
+                    arg: "field".into(),
+                    message: "the MLP field has no hash table".into(),
+                })),
+            }
+        })?;
+        to_py(py, out)
+    }
+
     /// Refresh the hash field's occupancy grid; returns the fraction of occupied cells.
     #[pyo3(signature = (*, step, decay = 0.95, alpha_threshold = 0.01, fraction = 1.0, seed = 0))]
     fn update_occupancy(

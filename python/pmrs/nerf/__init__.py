@@ -26,6 +26,7 @@ Training: :mod:`pmrs.nerf.train` (``pmrs nerf train --config FILE``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Mapping, NamedTuple
 
@@ -108,6 +109,9 @@ class RayRender(NamedTuple):
     """Composited uncertainty ``[R]`` (``settings.transient``)."""
     transient_sigma: torch.Tensor | None
     """Per-sample transient densities ``[R, N]`` (``settings.transient``)."""
+    samples: int = 0
+    """Field evaluations made for these rays (MLP: coarse + fine passes; hash field: only the
+    samples in occupied cells before early termination)."""
 
 
 class ImageRender(NamedTuple):
@@ -150,6 +154,28 @@ class NerfModel:
 
     def __init__(self, **config) -> None:
         self._m = _core.NerfModel(**config)
+        self._table = None
+        if self._m.config["field"] == "hash" and self._m.device == "cpu" \
+                and self._m.dtype == "float32":
+            # The table gradient comes from the fused Rust scatter (much faster than
+            # libtorch's index_add on CPU): renders that train the table hand back leaves
+            # whose gradient hooks scatter into ``table.grad`` during ``backward()``.
+            self._m.set_deferred_table_grad(True)
+            self._table = self._m.variables("color")["field.hash.table"]
+
+    def _attach_pending(self) -> None:
+        if self._table is None:
+            return
+        for x01, leaf in self._m.take_pending():
+            leaf.register_hook(functools.partial(self._scatter_table_grad, x01))
+
+    def _scatter_table_grad(self, x01: torch.Tensor, grad: torch.Tensor) -> None:
+        g = self._m.table_gradient(x01, grad.contiguous())
+        table = self._table
+        if table.grad is None:
+            table.grad = g
+        else:
+            table.grad.add_(g)
 
     # -- variables ----------------------------------------------------------------------
 
@@ -234,6 +260,7 @@ class NerfModel:
         ``[1, bins]`` or ``[R, bins]``. Differentiable with respect to the variables and the
         rays. ``pose=True`` adds the PoseMap features."""
         d = self._m.render_rays(origins, directions, histogram, settings, pose=pose)
+        self._attach_pending()
         return RayRender(**d)
 
     def render_image(
@@ -265,7 +292,9 @@ class NerfModel:
         image of ``intrinsics``), with histograms ``[1, bins]`` or ``[B, bins]``.
         Differentiable with respect to ``c2w`` and the pose variables (with
         ``settings.detach_weights=False`` also through the density)."""
-        return self._m.render_posemap(c2w, intrinsics, histogram, settings, stride=stride)
+        out = self._m.render_posemap(c2w, intrinsics, histogram, settings, stride=stride)
+        self._attach_pending()
+        return out
 
     def decode_pose(self, posemap: torch.Tensor) -> torch.Tensor:
         """The 12 numbers ``[B, 12]`` (row-major 3x4 ``c2w`` ``[R | t]``, NeRF world, not
