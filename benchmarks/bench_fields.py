@@ -49,7 +49,7 @@ HASH = ["model.field=hash", "model.hash_log2_table_size=17", "model.hash_max_res
 
 
 def scene_configs(scene: str, steps: dict[str, int], eval_every: int, out: Path,
-                  stage2: bool = False) -> dict:
+                  stage2: bool = False, quick: bool = False) -> dict:
     """The two configurations (mlp, hash) of ``scene`` (``stage2``: keep the preset's stage 2,
     for PMNet)."""
     cfgs = {}
@@ -59,6 +59,8 @@ def scene_configs(scene: str, steps: dict[str, int], eval_every: int, out: Path,
                   f"stage1.eval_every={eval_every}", "stage1.checkpoint_every=100000"]
         if not stage2:
             common.append("stage2.steps=0")
+        elif quick:
+            common.append("stage2.steps=40")
         if scene == "builtin":
             preset = "quick" if field == "mlp" else "quick_hash"
             cfgs[field] = load_config(None, preset=preset, overrides=common)
@@ -111,8 +113,8 @@ def ratio(mlp: float | None, hsh: float | None, mlp_limit: float) -> str:
 
 
 def run_scene(scene: str, steps: dict[str, int], eval_every: int, out: Path,
-              stage2: bool = False) -> dict:
-    cfgs = scene_configs(scene, steps, eval_every, out, stage2)
+              stage2: bool = False, quick: bool = False) -> dict:
+    cfgs = scene_configs(scene, steps, eval_every, out, stage2, quick)
     res: dict = {"scene": scene, "fields": {}, "configs": cfgs}
     for field, cfg in cfgs.items():
         if Path(cfg.run_dir).exists():
@@ -149,7 +151,8 @@ def run_pmnet(cfgs: dict, quick: bool) -> dict:
     for field, cfg in cfgs.items():
         changes = {"apr.experiment": 4, "apr.run_name": "exp4"}
         if quick:
-            changes["apr.steps"] = 40
+            changes.update({"apr.steps": 20, "apr.eval_every": 10,
+                            "apr.checkpoint_every": 20})
         t0 = time.perf_counter()
         s = train_apr(replace(cfg, **changes), progress=False)
         test = s["test"]
@@ -220,12 +223,12 @@ def main() -> None:
         if args.quick:
             steps, every = {"mlp": 60, "hash": 60}, 20
         elif scene == "builtin":
-            steps, every = {"mlp": 1000, "hash": 1000}, 50
+            steps, every = {"mlp": 3000, "hash": 1000}, 50
         else:
-            steps, every = {"mlp": 1000, "hash": 400}, 50
+            steps, every = {"mlp": 1500, "hash": 600}, 50
         print(f"{scene}:", flush=True)
         pm = args.pmnet and scene == "builtin"
-        r = run_scene(scene, steps, every, out, stage2=pm)
+        r = run_scene(scene, steps, every, out, stage2=pm, quick=args.quick)
         if pm:
             results["pmnet"] = run_pmnet(r["configs"], args.quick)
         del r["configs"]
