@@ -165,8 +165,7 @@ def run_pmnet(cfgs: dict, quick: bool) -> dict:
 
 
 def markdown(results: dict) -> str:
-    lines = [f"Machine: {results['machine']}; {results['date']}; command: "
-             f"`{results['command']}`.", ""]
+    lines = []
     for r in results["scenes"]:
         m, h = r["fields"]["mlp"], r["fields"]["hash"]
         lines += [f"**{r['scene']}** ({m['resolution'][0]}x{m['resolution'][1]}; MLP "
@@ -233,7 +232,8 @@ def main() -> None:
             results["pmnet"] = run_pmnet(r["configs"], args.quick)
         del r["configs"]
         results["scenes"].append(r)
-    text = markdown(results)
+    text = (f"Machine: {results['machine']}; {results['date']}; command: "
+            f"`{results['command']}`.\n\n" + markdown(results))
     print(text)
     (out / "results.md").write_text(text, encoding="utf-8")
     if args.json:

@@ -1,12 +1,12 @@
 """``make bench``: every benchmark in one run, written into BENCHMARKS.md.
 
-Sections (each run as its own script, in this process's environment):
+Sections, in this order (each run as its own script, in this process's environment):
 
-  composite  compositing throughput against plain PyTorch   (bench_composite.py)
-  render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
-  apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
   fields     NeRF training: MLP vs hash field, time to PSNR  (bench_fields.py, with PMNet)
   accuracy   Exp. 1 / 4 / 6 on lego and fox                  (bench_accuracy.py)
+  render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
+  apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
+  composite  compositing throughput against plain PyTorch   (bench_composite.py)
 
 Each section's results replace the block between ``<!-- bench:NAME -->`` and
 ``<!-- /bench:NAME -->`` in BENCHMARKS.md (appended when missing), headed by the machine, the
@@ -33,11 +33,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 TITLES = {
-    "composite": "Compositing throughput (pm-render) against plain PyTorch",
-    "render": "Full PoseMap rendering against plain PyTorch",
-    "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
     "fields": "NeRF training: MLP field against hash field (time to PSNR), PMNet from each",
     "accuracy": "Localisation accuracy on real data (lego, fox): Exp. 1, 4, 6",
+    "render": "Full PoseMap rendering against plain PyTorch",
+    "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
+    "composite": "Compositing throughput (pm-render) against plain PyTorch",
 }
 
 
