@@ -7,6 +7,7 @@ Sections, in this order (each run as its own script, in this process's environme
   render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
   apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
   composite  compositing throughput against plain PyTorch   (bench_composite.py)
+  criterion  the criterion benches of pm-render              (cargo bench -p pm-render)
 
 Each section's results replace the block between ``<!-- bench:NAME -->`` and
 ``<!-- /bench:NAME -->`` in BENCHMARKS.md (appended when missing), headed by the machine, the
@@ -38,6 +39,7 @@ TITLES = {
     "render": "Full PoseMap rendering against plain PyTorch",
     "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
     "composite": "Compositing throughput (pm-render) against plain PyTorch",
+    "criterion": "Compositing and rays in Rust (criterion, pm-render)",
 }
 
 
@@ -69,6 +71,14 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
     elif name == "fields":
         cmd = ["benchmarks/bench_fields.py", *q, "--scenes", "builtin,lego", "--pmnet",
                "--json", str(js)]
+    elif name == "criterion":
+        times = ["--warm-up-time", "0.5", "--measurement-time", "1"] if quick else \
+            ["--warm-up-time", "1", "--measurement-time", "3"]
+        cmd = ["cargo", "bench", "--locked", "-p", "pm-render", "--", *times]
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr[-3000:]}")
+        return " ".join(cmd), criterion_table(r.stdout)
     else:
         cmd = ["benchmarks/bench_accuracy.py", *q, "--json", str(js)]
     r = subprocess.run([sys.executable, *cmd], cwd=ROOT, capture_output=True, text=True)
@@ -94,6 +104,35 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
 
         body = bench_accuracy.markdown(json.loads(js.read_text()))
     return "python " + " ".join(c for c in cmd if not c.endswith(".json") and c != "--json"), body
+
+
+def criterion_table(stdout: str) -> str:
+    """Median time and throughput of each benchmark in criterion's text output."""
+    rows, name = [], None
+    for line in stdout.splitlines():
+        m = re.match(r"^(\S+/\S+)\s+time:\s+\[\S+ \S+ (\S+ \S+) \S+ \S+\]", line)
+        if m:
+            name = m.group(1)
+            rows.append([name, m.group(2), ""])
+            continue
+        m = re.match(r"^(\S+/\S+)\s*$", line)
+        if m:
+            name = m.group(1)
+            continue
+        m = re.match(r"^\s+time:\s+\[\S+ \S+ (\S+ \S+) \S+ \S+\]", line)
+        if m and name:
+            rows.append([name, m.group(1), ""])
+            continue
+        m = re.match(r"^\s+thrpt:\s+\[\S+ \S+ (\S+ \S+) \S+ \S+\]", line)
+        if m and rows:
+            rows[-1][2] = m.group(1)
+    lines = ["Median time and throughput (samples = rays x samples per ray) of "
+             "`crates/pm-render/benches/composite.rs`: `naive_reduce` / `einsum_reduce` are the "
+             "PyTorch reductions through tch with the weights given, `tch` the libtorch backend, "
+             "`fused` the Rust kernel.", "", "| benchmark | median time | median throughput |",
+             "|---|---:|---:|"]
+    lines += [f"| `{n}` | {t} | {th} |" for n, t, th in rows]
+    return "\n".join(lines) + "\n"
 
 
 def replace_block(text: str, name: str, block: str) -> str:

@@ -683,10 +683,7 @@ impl HashField {
             // The fused forward, and a leaf in place of the table: the caller's backward
             // fills the leaf's gradient, which `table_gradient_fused` scatters into the table
             // (see `set_deferred_table_grad`).
-            let leaf = self
-                .encoding
-                .encode_fused(&x01)?
-                .set_requires_grad(true);
+            let leaf = self.encoding.encode_fused(&x01)?.set_requires_grad(true);
             self.pending
                 .lock()
                 .map_err(|_| config_err("field", "the pending-gradient list is poisoned".into()))?
@@ -710,12 +707,9 @@ impl HashField {
     /// The `(x01, leaf)` pairs recorded since the last call (see
     /// [`set_deferred_table_grad`](Self::set_deferred_table_grad)).
     pub fn take_pending(&self) -> Result<Vec<(Tensor, Tensor)>> {
-        Ok(std::mem::take(
-            &mut *self
-                .pending
-                .lock()
-                .map_err(|_| config_err("field", "the pending-gradient list is poisoned".into()))?,
-        ))
+        Ok(std::mem::take(&mut *self.pending.lock().map_err(|_| {
+            config_err("field", "the pending-gradient list is poisoned".into())
+        })?))
     }
 
     fn trunk(&self, points: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {

@@ -414,7 +414,11 @@ impl PyNerfModel {
                 f.set_deferred_table_grad(on);
                 Ok(())
             }
-            None => Err(raise(py, "ConfigError", "field: the MLP field has no hash table")),
+            None => Err(raise(
+                py,
+                "ConfigError",
+                "field: the MLP field has no hash table",
+            )),
         }
     }
 
@@ -423,7 +427,9 @@ impl PyNerfModel {
         let pending = {
             let m = self.lock().map_err(|e| e.into_py_err(py))?;
             match m.hash_field() {
-                Some((f, _)) => f.take_pending().map_err(|e| BindError::from(e).into_py_err(py))?,
+                Some((f, _)) => f
+                    .take_pending()
+                    .map_err(|e| BindError::from(e).into_py_err(py))?,
                 None => Vec::new(),
             }
         };
