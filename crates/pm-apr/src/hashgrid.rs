@@ -34,7 +34,7 @@
 //! trained; the model's `state` group).
 
 use crate::encoding::{encoded_dims, positional_encoding};
-use crate::nerf::{Dense, FieldOutput, NerfHConfig, TransientOutput, BETA_MIN};
+use crate::nerf::{Dense, FieldOutput, NerfHConfig, TransientHeads};
 use crate::{AprError, Result};
 use pm_render::{check, sampling, RenderError};
 use rayon::prelude::*;
@@ -572,16 +572,7 @@ pub struct HashField {
     color_2: Dense,
     color_3: Dense,
     appearance: Dense,
-    transient: Option<HashTransient>,
-}
-
-#[derive(Debug)]
-struct HashTransient {
-    embedding: Dense,
-    encoding: Dense,
-    sigma: Dense,
-    rgb: Dense,
-    beta: Dense,
+    transient: Option<TransientHeads>,
 }
 
 impl HashField {
@@ -596,23 +587,7 @@ impl HashField {
         let encoding = HashEncoding::new(&(path / "hash"), hash)?;
         let dir_dims = encoded_dims(3, config.dir_freqs, true);
         let transient = if config.transient {
-            Some(HashTransient {
-                embedding: Dense::new(
-                    path,
-                    "transient_embedding",
-                    config.histogram_bins,
-                    config.transient_dim,
-                )?,
-                encoding: Dense::new(
-                    path,
-                    "transient_encoding",
-                    GEO_FEATURES + config.transient_dim,
-                    w / 2,
-                )?,
-                sigma: Dense::new(path, "transient_sigma", w / 2, 1)?,
-                rgb: Dense::new(path, "transient_rgb", w / 2, 3)?,
-                beta: Dense::new(path, "transient_beta", w / 2, 1)?,
-            })
+            Some(TransientHeads::new(path, &config, GEO_FEATURES, w)?)
         } else {
             None
         };
@@ -777,18 +752,8 @@ impl HashField {
         let transient = match &self.transient {
             None => None,
             Some(t) => {
-                let emb = t.embedding.forward(histogram)?.f_expand([m, -1], false)?;
-                let th = t.encoding.relu(&Tensor::f_cat(&[&geo, &emb], -1)?)?;
-                Some(TransientOutput {
-                    sigma: t.sigma.forward(&th)?.f_softplus()?.f_squeeze_dim(-1)?,
-                    rgb: t.rgb.forward(&th)?.f_sigmoid()?,
-                    beta: t
-                        .beta
-                        .forward(&th)?
-                        .f_softplus()?
-                        .f_add_scalar(BETA_MIN)?
-                        .f_squeeze_dim(-1)?,
-                })
+                let emb = t.embedding(histogram)?.f_expand([m, -1], false)?;
+                Some(t.forward(&geo, &emb)?)
             }
         };
         Ok(FieldOutput {

@@ -285,13 +285,65 @@ pub struct NerfH {
     transient: Option<TransientHeads>,
 }
 
+/// NeRF-W's transient heads, shared by the MLP and the hash field: `transient_embedding`
+/// (linear in the histogram), `transient_encoding` (Linear + ReLU on `[features, embedding]`
+/// -> `width / 2`), and the `transient_sigma` / `transient_rgb` / `transient_beta` heads.
 #[derive(Debug)]
-struct TransientHeads {
+pub(crate) struct TransientHeads {
     embedding: Dense,
     encoding: Dense,
     sigma: Dense,
     rgb: Dense,
     beta: Dense,
+}
+
+impl TransientHeads {
+    /// The heads below `path` for `features_dim` input features and hidden `width`.
+    pub(crate) fn new(
+        path: &nn::Path<'_>,
+        config: &NerfHConfig,
+        features_dim: i64,
+        width: i64,
+    ) -> Result<Self> {
+        Ok(Self {
+            embedding: Dense::new(
+                path,
+                "transient_embedding",
+                config.histogram_bins,
+                config.transient_dim,
+            )?,
+            encoding: Dense::new(
+                path,
+                "transient_encoding",
+                features_dim + config.transient_dim,
+                width / 2,
+            )?,
+            sigma: Dense::new(path, "transient_sigma", width / 2, 1)?,
+            rgb: Dense::new(path, "transient_rgb", width / 2, 3)?,
+            beta: Dense::new(path, "transient_beta", width / 2, 1)?,
+        })
+    }
+
+    /// The transient embedding of histograms `[B, bins]` -> `[B, transient_dim]`.
+    pub(crate) fn embedding(&self, histogram: &Tensor) -> Result<Tensor> {
+        self.embedding.forward(histogram)
+    }
+
+    /// The transient outputs of `features` `[.., F]` with embeddings `emb` `[.., transient_dim]`
+    /// broadcast to the same leading shape.
+    pub(crate) fn forward(&self, features: &Tensor, emb: &Tensor) -> Result<TransientOutput> {
+        let th = self.encoding.relu(&Tensor::f_cat(&[features, emb], -1)?)?;
+        Ok(TransientOutput {
+            sigma: self.sigma.forward(&th)?.f_softplus()?.f_squeeze_dim(-1)?,
+            rgb: self.rgb.forward(&th)?.f_sigmoid()?,
+            beta: self
+                .beta
+                .forward(&th)?
+                .f_softplus()?
+                .f_add_scalar(BETA_MIN)?
+                .f_squeeze_dim(-1)?,
+        })
+    }
 }
 
 impl NerfH {
@@ -317,18 +369,7 @@ impl NerfH {
             )?);
         }
         let transient = if config.transient {
-            Some(TransientHeads {
-                embedding: Dense::new(
-                    path,
-                    "transient_embedding",
-                    config.histogram_bins,
-                    config.transient_dim,
-                )?,
-                encoding: Dense::new(path, "transient_encoding", w + config.transient_dim, w / 2)?,
-                sigma: Dense::new(path, "transient_sigma", w / 2, 1)?,
-                rgb: Dense::new(path, "transient_rgb", w / 2, 3)?,
-                beta: Dense::new(path, "transient_beta", w / 2, 1)?,
-            })
+            Some(TransientHeads::new(path, &config, w, w)?)
         } else {
             None
         };
@@ -416,22 +457,8 @@ impl NerfH {
         let transient = match &self.transient {
             None => None,
             Some(t) => {
-                let emb = expand(
-                    t.embedding
-                        .forward(histogram)?
-                        .f_expand([rays, -1], false)?,
-                )?;
-                let th = t.encoding.relu(&Tensor::f_cat(&[&feature, &emb], -1)?)?;
-                Some(TransientOutput {
-                    sigma: t.sigma.forward(&th)?.f_softplus()?.f_squeeze_dim(-1)?,
-                    rgb: t.rgb.forward(&th)?.f_sigmoid()?,
-                    beta: t
-                        .beta
-                        .forward(&th)?
-                        .f_softplus()?
-                        .f_add_scalar(BETA_MIN)?
-                        .f_squeeze_dim(-1)?,
-                })
+                let emb = expand(t.embedding(histogram)?.f_expand([rays, -1], false)?)?;
+                Some(t.forward(&feature, &emb)?)
             }
         };
         Ok(FieldOutput {
