@@ -18,24 +18,14 @@ import argparse
 import json
 import os
 import platform
-import time
 
 import torch
 
 import pmrs
 
+from timing import timeit
+
 CASES = [(390, 128, 256), (1590, 128, 256), (4096, 64, 3), (65536, 64, 3)]
-
-
-def timeit(fn, min_time: float) -> float:
-    fn()
-    n, start = 0, time.perf_counter()
-    while True:
-        fn()
-        n += 1
-        el = time.perf_counter() - start
-        if el >= min_time and n >= 3:
-            return el / n
 
 
 def copy_bandwidth(min_time: float) -> float:

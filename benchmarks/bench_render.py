@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 from pathlib import Path
 
 import torch
@@ -28,19 +27,9 @@ import pmrs
 from pmrs.nerf import NerfModel, RenderSettings
 
 import plain_nerf
+from timing import timeit
 
 SIZES = [(240, 427), (480, 854)]
-
-
-def timeit(fn, min_time: float) -> float:
-    fn()
-    n, start = 0, time.perf_counter()
-    while True:
-        fn()
-        n += 1
-        el = time.perf_counter() - start
-        if el >= min_time and n >= 2:
-            return el / n
 
 
 def run(quick: bool) -> dict:
@@ -93,12 +82,12 @@ def run(quick: bool) -> dict:
             a = plain_nerf.render_posemap(p, mlp.config, o, d, hist, 0.05, 2.5, n)
             b = mlp.render_posemap(c2w, k, hist, s_mlp, stride=16).reshape(a.shape)
         row["max_abs_diff"] = float((a - b).abs().max())
-        row["torch_ms"] = 1e3 * timeit(plain, min_time)
-        row["pmrs_ms"] = 1e3 * timeit(lambda: ours(mlp, s_mlp), min_time)
-        row["hash_ms"] = 1e3 * timeit(lambda: ours(hsh, s_hash), min_time)
-        row["torch_grad_ms"] = 1e3 * timeit(plain_grad, min_time)
-        row["pmrs_grad_ms"] = 1e3 * timeit(lambda: ours_grad(mlp, s_mlp), min_time)
-        row["hash_grad_ms"] = 1e3 * timeit(lambda: ours_grad(hsh, s_hash), min_time)
+        row["torch_ms"] = 1e3 * timeit(plain, min_time, min_runs=2)
+        row["pmrs_ms"] = 1e3 * timeit(lambda: ours(mlp, s_mlp), min_time, min_runs=2)
+        row["hash_ms"] = 1e3 * timeit(lambda: ours(hsh, s_hash), min_time, min_runs=2)
+        row["torch_grad_ms"] = 1e3 * timeit(plain_grad, min_time, min_runs=2)
+        row["pmrs_grad_ms"] = 1e3 * timeit(lambda: ours_grad(mlp, s_mlp), min_time, min_runs=2)
+        row["hash_grad_ms"] = 1e3 * timeit(lambda: ours_grad(hsh, s_hash), min_time, min_runs=2)
         rows.append(row)
         print(f"{row['size']}: torch {row['torch_ms']:.1f} ms, pmrs {row['pmrs_ms']:.1f} ms "
               f"({row['torch_ms'] / row['pmrs_ms']:.2f}x), hash {row['hash_ms']:.1f} ms; with "
