@@ -9,9 +9,10 @@ included, evaluation excluded):
   * PSNR of each field at equal wall time (the shorter of the two runs).
 
 With ``--pmnet`` it also trains NeRF-P's stage 2 and a PMNet (Exp. 4) APR on the built-in
-scene from each NeRF-P and reports their median pose errors on the labelled test frames.
+scene from each NeRF-P, one per APR seed (``--seeds``, default 3), and reports their median
+pose errors on the labelled test frames and the mean over the seeds.
 
-    python benchmarks/bench_fields.py [--quick] [--scenes builtin,lego] [--pmnet]
+    python benchmarks/bench_fields.py [--quick] [--scenes builtin,lego] [--pmnet] [--seeds N]
                                       [--out out/bench_fields] [--json FILE]
 
 Scenes: ``builtin`` (the built-in room at 80x60, the ``quick`` / ``quick_hash`` presets) and
@@ -142,25 +143,32 @@ def run_scene(scene: str, steps: dict[str, int], eval_every: int, out: Path,
     return res
 
 
-def run_pmnet(cfgs: dict, quick: bool) -> dict:
+def run_pmnet(cfgs: dict, quick: bool, seeds: int) -> dict:
     """PMNet (Exp. 4) on the built-in scene from each field's NeRF-P (the runs of
-    :func:`run_scene` with stage 2)."""
+    :func:`run_scene` with stage 2), one APR per seed ``0 .. seeds-1`` (the APR's seed: its
+    initialisation, batches and RVS draws; the NeRF-P is the same)."""
     from pmrs.apr.train import train_apr
 
     res = {}
     for field, cfg in cfgs.items():
-        changes = {"apr.experiment": 4, "apr.run_name": "exp4"}
-        if quick:
-            changes.update({"apr.steps": 20, "apr.eval_every": 10,
-                            "apr.checkpoint_every": 20})
-        t0 = time.perf_counter()
-        s = train_apr(replace(cfg, **changes), progress=False)
-        test = s["test"]
-        res[field] = {"apr_s": time.perf_counter() - t0,
-                      "median_t_err_m": test["median_t_err_m"],
-                      "median_r_err_deg": test["median_r_err_deg"]}
-        print(f"  pmnet from {field}: {test['median_t_err_m']:.3f} m, "
-              f"{test['median_r_err_deg']:.2f} deg", flush=True)
+        runs = []
+        for seed in range(seeds):
+            changes = {"seed": seed, "apr.experiment": 4, "apr.run_name": f"exp4_seed{seed}"}
+            if quick:
+                changes.update({"apr.steps": 20, "apr.eval_every": 10,
+                                "apr.checkpoint_every": 20})
+            t0 = time.perf_counter()
+            s = train_apr(replace(cfg, **changes), progress=False)
+            test = s["test"]
+            runs.append({"seed": seed, "apr_s": time.perf_counter() - t0,
+                         "median_t_err_m": test["median_t_err_m"],
+                         "median_r_err_deg": test["median_r_err_deg"]})
+            print(f"  pmnet from {field}, seed {seed}: {test['median_t_err_m']:.3f} m, "
+                  f"{test['median_r_err_deg']:.2f} deg", flush=True)
+        res[field] = {"runs": runs,
+                      "mean_t_err_m": sum(r["median_t_err_m"] for r in runs) / len(runs),
+                      "mean_r_err_deg": sum(r["median_r_err_deg"] for r in runs) / len(runs),
+                      "apr_s": sum(r["apr_s"] for r in runs) / len(runs)}
     return res
 
 
@@ -186,12 +194,19 @@ def markdown(results: dict) -> str:
                      e["hash_db"] is not None else f"| PSNR at equal time | n/a | n/a | |")
         lines.append("")
     if results.get("pmnet"):
-        lines += ["**PMNet (Exp. 4) on the built-in scene** (labelled test frames, median)", "",
-                  "| NeRF-P field | t (m) | r (deg) | APR s |",
-                  "|---|---:|---:|---:|"]
-        for field, v in results["pmnet"].items():
-            lines.append(f"| {field} | {v['median_t_err_m']:.3f} | {v['median_r_err_deg']:.2f}"
-                         f" | {v['apr_s']:.0f} |")
+        pm = results["pmnet"]
+        seeds = [r["seed"] for r in next(iter(pm.values()))["runs"]]
+        lines += ["**PMNet (Exp. 4) on the built-in scene** (labelled test frames, median "
+                  "translation (m) / rotation (deg) of each APR seed, and their mean)", "",
+                  "| NeRF-P field | " + " | ".join(f"seed {k}" for k in seeds)
+                  + " | mean | APR s (each) |",
+                  "|---|" + "---:|" * (len(seeds) + 2)]
+        for field, v in pm.items():
+            cells = [f"{r['median_t_err_m']:.3f} / {r['median_r_err_deg']:.2f}"
+                     for r in v["runs"]]
+            lines.append(f"| {field} | " + " | ".join(cells)
+                         + f" | **{v['mean_t_err_m']:.3f} / {v['mean_r_err_deg']:.2f}** | "
+                         f"{v['apr_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -200,6 +215,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test)")
     ap.add_argument("--scenes", default="builtin,lego")
     ap.add_argument("--pmnet", action="store_true", help="also compare PMNet on the built-in scene")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="APR seeds of the PMNet comparison (default 3, --quick 1)")
     ap.add_argument("--out", default="out/bench_fields")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -212,7 +229,8 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
         "command": "python benchmarks/bench_fields.py " + " ".join(
             a for a in ("--quick" if args.quick else "", f"--scenes {args.scenes}",
-                        "--pmnet" if args.pmnet else "") if a),
+                        "--pmnet" if args.pmnet else "",
+                        f"--seeds {args.seeds}" if args.seeds else "") if a),
         "scenes": [],
     }
     for scene in args.scenes.split(","):
@@ -229,7 +247,8 @@ def main() -> None:
         pm = args.pmnet and scene == "builtin"
         r = run_scene(scene, steps, every, out, stage2=pm, quick=args.quick)
         if pm:
-            results["pmnet"] = run_pmnet(r["configs"], args.quick)
+            seeds = args.seeds or (1 if args.quick else 3)
+            results["pmnet"] = run_pmnet(r["configs"], args.quick, seeds)
         del r["configs"]
         results["scenes"].append(r)
     text = (f"Machine: {results['machine']}; {results['date']}; command: "

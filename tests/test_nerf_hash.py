@@ -81,7 +81,10 @@ def ref_field(model: nerf.NerfModel, pts, dirs, hist):
     a = lin("appearance_embedding", hist).expand(pts.shape[0], -1)
     c = torch.relu(lin("color_1", torch.cat([geo, encode(dirs, cfg["dir_freqs"]), a], -1)))
     rgb = torch.sigmoid(lin("color_3", torch.relu(lin("color_2", c))))
-    return sigma, rgb, h
+    # The pose branch's input: the hidden layer, and the position's encoding when asked.
+    feats = torch.cat([h, encode(pts, cfg["hash_pose_freqs"])], -1) \
+        if cfg["hash_pose_freqs"] > 0 else h
+    return sigma, rgb, feats
 
 
 def ref_render(model, o, d, hist, near, far, steps, bg):
@@ -112,8 +115,11 @@ def rays(r: int, dtype=torch.float64):
     return o, d
 
 
-def test_render_matches_plain_pytorch_reference():
-    m = hash_model()
+@pytest.mark.parametrize("pose_freqs", [0, 3])
+def test_render_matches_plain_pytorch_reference(pose_freqs):
+    m = hash_model(hash_pose_freqs=pose_freqs)
+    width = HASH["width"] + (3 + 6 * pose_freqs if pose_freqs else 0)
+    assert m.named_parameters("pose")["pose.pose_1.weight"].shape[1] == width
     o, d = rays(24)
     hist = torch.full((1, 10), 0.1, dtype=torch.float64)
     s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=40, background=1.0,
@@ -206,6 +212,10 @@ def test_errors_name_the_argument():
         nerf.NerfModel(field="hash", hash_levels=0)
     with pytest.raises(pmrs.ConfigError, match="hash.bound"):
         nerf.NerfModel(field="hash", hash_bound=-1.0)
+    with pytest.raises(pmrs.ConfigError, match="hash.pose_freqs"):
+        nerf.NerfModel(field="hash", hash_pose_freqs=17)
+    with pytest.raises(pmrs.ConfigError, match="model.hash_pose_freqs"):
+        cfgmod.load_config(overrides=["model.hash_pose_freqs=-1"])
     with pytest.raises(pmrs.ConfigError, match="occupancy grid"):
         nerf.NerfModel(width=16, depth=2, skip=1).update_occupancy(step=0.1)
     m = hash_model()

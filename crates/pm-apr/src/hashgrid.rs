@@ -50,7 +50,7 @@ pub const GEO_FEATURES: i64 = 15;
 pub const LOG_SIGMA_MAX: f64 = 11.0;
 
 /// Configuration of the hash-grid field and its occupancy grid (defaults: instant-NGP's
-/// encoding, a 64^3 occupancy grid over `[-1, 1]^3`).
+/// encoding, a 64^3 occupancy grid over `[-1, 1]^3`, 3 pose-branch frequencies).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HashConfig {
     /// Number of levels (1..=32).
@@ -68,6 +68,10 @@ pub struct HashConfig {
     pub bound: f64,
     /// Cells per side of the occupancy grid (4..=256).
     pub occupancy_resolution: i64,
+    /// Frequencies of the positional encoding of the NeRF-world position appended to the pose
+    /// branch's input (0..=16): the input is `[h, x, sin(2^k x), cos(2^k x)]` (k <
+    /// `pose_freqs`), or `h` alone at 0, where `h` is the density MLP's hidden layer.
+    pub pose_freqs: i64,
 }
 
 impl Default for HashConfig {
@@ -80,6 +84,7 @@ impl Default for HashConfig {
             max_resolution: 2048,
             bound: 1.0,
             occupancy_resolution: 64,
+            pose_freqs: 3,
         }
     }
 }
@@ -126,6 +131,7 @@ impl HashConfig {
             4,
             256,
         )?;
+        in_range("hash.pose_freqs", self.pose_freqs, 0, 16)?;
         Ok(())
     }
 
@@ -556,6 +562,15 @@ impl Flag {
     }
 }
 
+/// Width of a [`HashField`]'s pose-branch input for these configurations.
+pub fn feature_width(config: &NerfHConfig, hash: &HashConfig) -> i64 {
+    if hash.pose_freqs > 0 {
+        config.width + encoded_dims(3, hash.pose_freqs, true)
+    } else {
+        config.width
+    }
+}
+
 /// The hash-grid field: [`HashEncoding`] plus small MLPs for density, colour (with the
 /// appearance embedding), the NeRF-W transient branch and, through [`FieldOutput::features`],
 /// NeRF-P's pose branch.
@@ -625,6 +640,12 @@ impl HashField {
     /// The hash configuration.
     pub fn hash_config(&self) -> &HashConfig {
         &self.hash
+    }
+
+    /// Width of the per-sample features handed to the pose branch: `width`, plus
+    /// `3 + 6 pose_freqs` when `pose_freqs > 0` (see [`HashConfig::pose_freqs`]).
+    pub fn feature_width(&self) -> i64 {
+        feature_width(&self.config, &self.hash)
     }
 
     /// The encoding.
@@ -712,7 +733,7 @@ impl HashField {
 
     /// Evaluate the field at packed `points` `[M, 3]` seen along `dirs` `[M, 3]` (unit) with
     /// histograms `[M, bins]` or `[1, bins]`. Outputs are per sample (`[M]`, `[M, 3]`,
-    /// features `[M, width]`).
+    /// features `[M, feature_width()]`).
     pub fn forward(
         &self,
         points: &Tensor,
@@ -756,11 +777,17 @@ impl HashField {
                 Some(t.forward(&geo, &emb)?)
             }
         };
+        let features = if self.hash.pose_freqs > 0 {
+            let x = positional_encoding(points, self.hash.pose_freqs, true)?;
+            Tensor::f_cat(&[&h, &x], -1)?
+        } else {
+            h
+        };
         Ok(FieldOutput {
             sigma,
             rgb,
             transient,
-            features: h,
+            features,
         })
     }
 }
@@ -1000,6 +1027,7 @@ mod tests {
             max_resolution: 32,
             bound: 1.0,
             occupancy_resolution: 8,
+            pose_freqs: 0,
         }
     }
 
@@ -1032,6 +1060,47 @@ mod tests {
         .unwrap_err()
         .to_string()
         .contains("hash.levels"));
+    }
+
+    /// The pose branch's input is the density MLP's hidden layer followed, when
+    /// `pose_freqs > 0`, by the positional encoding of the position; the other outputs do not
+    /// depend on `pose_freqs`.
+    #[test]
+    fn pose_input_appends_the_position_encoding() {
+        let make = |pose_freqs: i64| {
+            tch::manual_seed(4);
+            let mut vs = nn::VarStore::new(Device::Cpu);
+            let hash = HashConfig {
+                pose_freqs,
+                ..small_hash()
+            };
+            let field = HashField::new(&vs.root(), small_field(), hash).expect("field");
+            vs.double();
+            (vs, field)
+        };
+        let (_v0, plain) = make(0);
+        let (_v3, rich) = make(3);
+        assert_eq!(plain.feature_width(), 16);
+        assert_eq!(rich.feature_width(), 16 + 3 * 7);
+        let pts = Tensor::rand([11, 3], (Kind::Double, Device::Cpu)) * 1.6 - 0.8;
+        let dirs = Tensor::randn([11, 3], (Kind::Double, Device::Cpu));
+        let dirs = &dirs / dirs.norm_scalaropt_dim(2, [-1i64], true);
+        let hist = Tensor::full([1, 10], 0.1, (Kind::Double, Device::Cpu));
+        let a = plain.forward(&pts, &dirs, &hist).expect("plain");
+        let b = rich.forward(&pts, &dirs, &hist).expect("rich");
+        assert_eq!(b.features.size(), vec![11, 37]);
+        assert!(a.features.equal(&b.features.narrow(-1, 0, 16)));
+        let pe = positional_encoding(&pts, 3, true).expect("pe");
+        assert!(pe.equal(&b.features.narrow(-1, 16, 21)));
+        assert!(a.sigma.equal(&b.sigma) && a.rgb.equal(&b.rgb));
+        assert!(HashConfig {
+            pose_freqs: 17,
+            ..small_hash()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("hash.pose_freqs"));
     }
 
     /// The encoding's gradient with respect to the table and the positions against central

@@ -129,9 +129,13 @@ impl NerfModel {
                 )?,
             },
         };
+        let pose_width = match &field {
+            FieldConfig::Mlp => config.width,
+            FieldConfig::Hash(h) => crate::hashgrid::feature_width(&config, h),
+        };
         let pose = PoseBranch::new(
             &(pose_vs.root() / "pose"),
-            config.width,
+            pose_width,
             config.pose_feature_dim,
         )?;
         let decoder = PoseDecoder::new(&(pose_vs.root() / "decoder"), config.pose_feature_dim)?;

@@ -427,7 +427,7 @@ pub fn render_rays_hash(
     }
     let pose_features = match pose {
         Some(p) => {
-            let width = field.config().width;
+            let width = field.feature_width();
             let cat = |v: &[Tensor], empty: Tensor| -> Result<Tensor> {
                 Ok(if v.is_empty() {
                     empty

@@ -169,7 +169,8 @@ impl PyNerfModel {
         appearance_dim = 48, histogram_bins = 10, transient = true, transient_dim = 16,
         pose_feature_dim = 256, field = "mlp", hash_levels = 16, hash_log2_table_size = 19,
         hash_features_per_level = 2, hash_base_resolution = 16, hash_max_resolution = 2048,
-        hash_bound = 1.0, occupancy_resolution = 64, dtype = "float32", device = "cpu"))]
+        hash_bound = 1.0, occupancy_resolution = 64, hash_pose_freqs = 3, dtype = "float32",
+        device = "cpu"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -191,6 +192,7 @@ impl PyNerfModel {
         hash_max_resolution: i64,
         hash_bound: f64,
         occupancy_resolution: i64,
+        hash_pose_freqs: i64,
         dtype: &str,
         device: &str,
     ) -> PyResult<Self> {
@@ -204,6 +206,7 @@ impl PyNerfModel {
                 max_resolution: hash_max_resolution,
                 bound: hash_bound,
                 occupancy_resolution,
+                pose_freqs: hash_pose_freqs,
             }),
             other => {
                 return Err(raise(
@@ -264,6 +267,7 @@ impl PyNerfModel {
                 d.set_item("hash_max_resolution", h.max_resolution)?;
                 d.set_item("hash_bound", h.bound)?;
                 d.set_item("occupancy_resolution", h.occupancy_resolution)?;
+                d.set_item("hash_pose_freqs", h.pose_freqs)?;
             }
         }
         Ok(d)

@@ -141,7 +141,9 @@ class NerfModel:
     ``hash_max_resolution``) over the box ``[-hash_bound, hash_bound]^3`` with small MLPs of
     ``width`` units (``depth``, ``skip`` and ``pos_freqs`` are unused), and an occupancy grid
     of ``occupancy_resolution^3`` cells (the ``"state"`` group) that :meth:`update_occupancy`
-    refreshes during training. Rays are then marched with ``RenderSettings.march_steps``
+    refreshes during training. The pose branch sees the density MLP's hidden layer and, when
+    ``hash_pose_freqs > 0``, a positional encoding of the position with that many
+    frequencies. Rays are then marched with ``RenderSettings.march_steps``
     uniform steps, only in occupied cells, with early termination; ``rgb_coarse`` equals
     ``rgb``.
     Weights are drawn from torch's global generator: call ``torch.manual_seed`` first for

@@ -354,6 +354,10 @@ class ModelConfig(_Section):
     (the field is empty outside)."""
     occupancy_resolution: int = 64
     """Hash field: cells per side of the occupancy grid (4..256)."""
+    hash_pose_freqs: int = 3
+    """Hash field: frequencies of a positional encoding of the position appended to the pose
+    branch's input (0..16; 0: the density MLP's hidden layer alone). Low frequencies give the
+    PoseMap smooth, position-aware features; on the built-in room 3 decoded rotations best."""
 
     def _cross_check(self) -> None:
         if self.skip != 0 and not 1 <= self.skip <= self.depth - 1:
@@ -592,6 +596,7 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "hash_max_resolution": _ge(2),
         "hash_bound": _gt(0),
         "occupancy_resolution": _within(4, 256, "an integer"),
+        "hash_pose_freqs": _within(0, 16, "an integer"),
     },
     RenderConfig: {
         "near": _ge(0, "a number"),

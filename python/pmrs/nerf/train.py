@@ -163,7 +163,8 @@ def build_model(cfg: TrainConfig, device: str) -> NerfModel:
                      hash_features_per_level=m.hash_features_per_level,
                      hash_base_resolution=m.hash_base_resolution,
                      hash_max_resolution=m.hash_max_resolution, hash_bound=m.hash_bound,
-                     occupancy_resolution=m.occupancy_resolution, device=device)
+                     occupancy_resolution=m.occupancy_resolution,
+                     hash_pose_freqs=m.hash_pose_freqs, device=device)
 
 
 def resolve_device(device: str) -> str:
