@@ -8,6 +8,11 @@ included, evaluation excluded):
   * time to reach the MLP field's final PSNR and to reach 25 dB, per field, and the ratio;
   * PSNR of each field at equal wall time (the shorter of the two runs).
 
+The two fields take turns of ``--chunk`` steps (each turn stops its run with a checkpoint and
+the next resumes it, bit-identical to one uninterrupted run; the time axis keeps counting
+across resumes), so that both see the same machine: on shared 2-core VMs the speed of the
+same computation drifts by up to 2x over minutes.
+
 With ``--pmnet`` it also trains NeRF-P's stage 2 and a PMNet (Exp. 4) APR on the built-in
 scene from each NeRF-P, one per APR seed (``--seeds``, default 3), and reports their median
 pose errors on the labelled test frames and the mean over the seeds.
@@ -31,6 +36,7 @@ from pathlib import Path
 
 import torch
 
+from pmrs.nerf import checkpoint as ckpt
 from pmrs.nerf.config import load_config, replace
 from pmrs.nerf.train import train
 
@@ -113,18 +119,46 @@ def ratio(mlp: float | None, hsh: float | None, mlp_limit: float) -> str:
     return f"{mlp / hsh:.1f}x"
 
 
-def run_scene(scene: str, steps: dict[str, int], eval_every: int, out: Path,
-              stage2: bool = False, quick: bool = False) -> dict:
-    cfgs = scene_configs(scene, steps, eval_every, out, stage2, quick)
-    res: dict = {"scene": scene, "fields": {}, "configs": cfgs}
-    for field, cfg in cfgs.items():
+def train_interleaved(cfgs: dict, chunk: int) -> dict:
+    """Train the runs of ``cfgs`` (fresh run directories) in turns of ``chunk`` stage-1 steps
+    (stop, then resume: bit-identical to uninterrupted runs), then each run to its end (stage
+    2). Taking turns exposes both fields to the same machine: this machine class slows down
+    and speeds up by up to 2x over minutes, which one run after the other would book on one
+    field. ``chunk = 0``: one run after the other. Returns each run's final summary and its
+    wall time (loading and resuming included)."""
+    for cfg in cfgs.values():
         if Path(cfg.run_dir).exists():
             shutil.rmtree(cfg.run_dir)
+    done = {f: 0 for f in cfgs}
+    wall = {f: 0.0 for f in cfgs}
+    if chunk > 0:
+        while any(done[f] < cfg.stage1.steps for f, cfg in cfgs.items()):
+            for f, cfg in cfgs.items():
+                if done[f] >= cfg.stage1.steps:
+                    continue
+                target = min(done[f] + chunk, cfg.stage1.steps)
+                t0 = time.perf_counter()
+                train(cfg, progress=False, resume=done[f] > 0, stop_after=target)
+                wall[f] += time.perf_counter() - t0
+                done[f] = target
+                ckpt.prune_checkpoints(cfg.run_dir, keep=1)
+    summaries = {}
+    for f, cfg in cfgs.items():
         t0 = time.perf_counter()
-        s = train(cfg, progress=False)
+        summaries[f] = train(cfg, progress=False, resume=done[f] > 0)
+        wall[f] += time.perf_counter() - t0
+    return {f: (summaries[f], wall[f]) for f in cfgs}
+
+
+def run_scene(scene: str, steps: dict[str, int], eval_every: int, out: Path,
+              stage2: bool = False, quick: bool = False, chunk: int = 100) -> dict:
+    cfgs = scene_configs(scene, steps, eval_every, out, stage2, quick)
+    res: dict = {"scene": scene, "fields": {}, "configs": cfgs, "chunk": chunk}
+    for field, (s, wall_s) in train_interleaved(cfgs, chunk).items():
+        cfg = cfgs[field]
         pts = curve(Path(cfg.run_dir))
         res["fields"][field] = {
-            "steps": cfg.stage1.steps, "wall_s": time.perf_counter() - t0,
+            "steps": cfg.stage1.steps, "wall_s": wall_s,
             "train_s": pts[-1][0], "final_psnr": pts[-1][1], "curve": pts,
             "parameters": s["parameters"]["color"], "resolution": s["resolution"],
         }
@@ -176,8 +210,10 @@ def markdown(results: dict) -> str:
     lines = []
     for r in results["scenes"]:
         m, h = r["fields"]["mlp"], r["fields"]["hash"]
+        turns = (f"; the fields took turns of {r['chunk']} steps" if r.get("chunk")
+                 else "; one field after the other")
         lines += [f"**{r['scene']}** ({m['resolution'][0]}x{m['resolution'][1]}; MLP "
-                  f"{m['parameters']:,} parameters, hash {h['parameters']:,})", "",
+                  f"{m['parameters']:,} parameters, hash {h['parameters']:,}{turns})", "",
                   "| | MLP field | hash field | speed-up |", "|---|---:|---:|---:|"]
         lines.append(f"| steps run (training s) | {m['steps']} ({m['train_s']:.0f} s) | "
                      f"{h['steps']} ({h['train_s']:.0f} s) | |")
@@ -215,6 +251,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test)")
     ap.add_argument("--scenes", default="builtin,lego")
     ap.add_argument("--pmnet", action="store_true", help="also compare PMNet on the built-in scene")
+    ap.add_argument("--chunk", type=int, default=100,
+                    help="stage-1 steps per turn when the two fields take turns (0: one run "
+                         "after the other)")
     ap.add_argument("--seeds", type=int, default=None,
                     help="APR seeds of the PMNet comparison (default 3, --quick 1)")
     ap.add_argument("--out", default="out/bench_fields")
@@ -230,7 +269,8 @@ def main() -> None:
         "command": "python benchmarks/bench_fields.py " + " ".join(
             a for a in ("--quick" if args.quick else "", f"--scenes {args.scenes}",
                         "--pmnet" if args.pmnet else "",
-                        f"--seeds {args.seeds}" if args.seeds else "") if a),
+                        f"--seeds {args.seeds}" if args.seeds else "",
+                        f"--chunk {args.chunk}" if args.chunk != 100 else "") if a),
         "scenes": [],
     }
     for scene in args.scenes.split(","):
@@ -245,7 +285,8 @@ def main() -> None:
             steps, every = {"mlp": 1500, "hash": 600}, 50
         print(f"{scene}:", flush=True)
         pm = args.pmnet and scene == "builtin"
-        r = run_scene(scene, steps, every, out, stage2=pm, quick=args.quick)
+        chunk = min(args.chunk, 20) if args.quick and args.chunk else args.chunk
+        r = run_scene(scene, steps, every, out, stage2=pm, quick=args.quick, chunk=chunk)
         if pm:
             seeds = args.seeds or (1 if args.quick else 3)
             results["pmnet"] = run_pmnet(r["configs"], args.quick, seeds)

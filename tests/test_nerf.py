@@ -265,8 +265,13 @@ def test_stage_two_leaves_colour_bit_identical_and_resume_equals_uninterrupted(t
     s = train(part, progress=False, stop_after=7)
     assert s["interrupted"] and s["global_step"] == 7
     colour_after_stage1 = None
+    train_s_7 = ckpt.read_state(ckpt.latest_checkpoint(tmp_path / "part"))["train_s"]["1"]
+    assert train_s_7 > 0
     s = train(part, progress=False, resume=True, stop_after=12)
     assert s["interrupted"] and s["global_step"] == 12
+    # The training-time axis goes on counting across a resume (it does not restart at 0).
+    train_s_12 = ckpt.read_state(ckpt.latest_checkpoint(tmp_path / "part"))["train_s"]["1"]
+    assert train_s_12 > train_s_7
     colour_after_stage1 = {k: v.clone() for k, v in s["model"].named_parameters("color").items()}
     s = train(part, progress=False, resume=True, stop_after=15)
     assert s["global_step"] == 15
@@ -283,6 +288,8 @@ def test_stage_two_leaves_colour_bit_identical_and_resume_equals_uninterrupted(t
     b = ckpt.read_tensors(ckpt.latest_checkpoint(tmp_path / "part"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert s_full["final"]["psnr"] == s["final"]["psnr"]
+    stage1_evals = [h["train_s"] for h in s["history"] if h["stage"] == 1]
+    assert stage1_evals == sorted(stage1_evals) and stage1_evals[-1] >= train_s_12
     with pytest.raises(pmrs.ConfigError, match="resume"):
         train(tiny_config(tiny_dataset, tmp_path / "empty"), resume=True, progress=False)
 

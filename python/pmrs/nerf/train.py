@@ -384,7 +384,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     optimizers = {"stage1": opt1, "stage2": opt2}
     tensors = model.named_parameters()
 
-    stage, done, history = 1, 0, []
+    stage, done, history, saved_train_s = 1, 0, [], {}
     if resume:
         path = ckpt.latest_checkpoint(run_dir)
         if path is None:
@@ -393,6 +393,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         if state.get("config", {}).get("model") != config_to_dict(cfg)["model"]:
             raise ConfigError(f"resume: the model configuration differs from the one of {path}")
         stage, done, history = int(state["stage"]), int(state["step"]), list(state["history"])
+        saved_train_s = dict(state.get("train_s", {}))
     save_config(cfg, run_dir / "config.toml")
     steps = {1: cfg.stage1.steps, 2: cfg.stage2.steps}
     global_done = (done if stage == 1 else steps[1] + done)
@@ -401,7 +402,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
 
     def save(stage_: int, step_: int) -> Path:
         state = {"stage": stage_, "step": step_, "global_step": global_done,
-                 "config": config_to_dict(cfg), "history": history}
+                 "config": config_to_dict(cfg), "history": history,
+                 "train_s": {str(k): v for k, v in train_s.items()}}
         path = ckpt.checkpoint_path(run_dir, global_done)
         ckpt.save_checkpoint(path, tensors, optimizers, state)
         return path
@@ -421,9 +423,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         return entry
 
     interrupted = False
-    # Seconds spent in training steps (occupancy updates included; evaluation and
-    # checkpoints excluded) in this call, per stage: the time axis of time-to-PSNR figures.
-    train_s = {1: 0.0, 2: 0.0}
+    # Seconds spent in training steps (occupancy updates included; evaluation, checkpoints and
+    # the time between a stop and its resume excluded) since the start of the run, per stage:
+    # the time axis of time-to-PSNR figures. Kept in checkpoints, so a resumed run goes on
+    # counting.
+    train_s = {k: float(saved_train_s.get(str(k), 0.0)) for k in (1, 2)}
     losses: dict[int, list[float]] = {1: [], 2: []}
     stop = _StopRequest()
     bar = tqdm(total=steps[1] + steps[2], initial=global_done, disable=not progress,
