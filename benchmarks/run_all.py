@@ -7,7 +7,7 @@ Sections, in this order (each run as its own script, in this process's environme
   render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
   apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
   composite  compositing throughput against plain PyTorch   (bench_composite.py)
-  criterion  the criterion benches of pm-render              (cargo bench -p pm-render)
+  criterion  the criterion benches of pm-render    (cargo bench -p pm-render --bench composite)
 
 Each section's results replace the block between ``<!-- bench:NAME -->`` and
 ``<!-- /bench:NAME -->`` in BENCHMARKS.md (appended when missing), headed by the machine, the
@@ -74,7 +74,10 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
     elif name == "criterion":
         times = ["--warm-up-time", "0.5", "--measurement-time", "1"] if quick else \
             ["--warm-up-time", "1", "--measurement-time", "3"]
-        cmd = ["cargo", "bench", "--locked", "-p", "pm-render", "--", *times]
+        # --bench: only the criterion target (the library's libtest harness would reject
+        # criterion's options).
+        cmd = ["cargo", "bench", "--locked", "-p", "pm-render", "--bench", "composite", "--",
+               *times]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         if r.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr[-3000:]}")
