@@ -74,8 +74,8 @@ py-test: build
 bench-render: $(DEPS_STAMP)
 	$(CARGO) bench --locked -p pm-render $(BENCH_ARGS)
 
-# Every benchmark, written into BENCHMARKS.md (75-90 min; BENCH_ARGS=--quick: under 15 min;
-# BENCH_ARGS="--only fields,render" for some sections).
+# Every benchmark, written into BENCHMARKS.md (60-110 min, as the machine's speed drifts;
+# BENCH_ARGS=--quick: under 15 min; BENCH_ARGS="--only fields,render" for some sections).
 bench: build
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
