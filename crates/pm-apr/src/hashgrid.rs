@@ -740,6 +740,19 @@ impl HashField {
         dirs: &Tensor,
         histogram: &Tensor,
     ) -> Result<FieldOutput> {
+        self.evaluate(points, dirs, histogram, true)
+    }
+
+    /// [`HashField::forward`], building the pose-branch input only when `pose_input`: without
+    /// it, `features` is the hidden layer `h` alone `[M, width]` (the renderer passes `false`
+    /// when no pose branch reads the features, which saves the encoding and concatenation).
+    pub(crate) fn evaluate(
+        &self,
+        points: &Tensor,
+        dirs: &Tensor,
+        histogram: &Tensor,
+        pose_input: bool,
+    ) -> Result<FieldOutput> {
         let p = check::ndim("points", points, 2, "[M, 3]")?;
         if p[1] != 3 || dirs.size() != p {
             return Err(RenderError::Shape {
@@ -777,7 +790,7 @@ impl HashField {
                 Some(t.forward(&geo, &emb)?)
             }
         };
-        let features = if self.hash.pose_freqs > 0 {
+        let features = if pose_input && self.hash.pose_freqs > 0 {
             let x = positional_encoding(points, self.hash.pose_freqs, true)?;
             Tensor::f_cat(&[&h, &x], -1)?
         } else {
@@ -1064,7 +1077,7 @@ mod tests {
 
     /// The pose branch's input is the density MLP's hidden layer followed, when
     /// `pose_freqs > 0`, by the positional encoding of the position; the other outputs do not
-    /// depend on `pose_freqs`.
+    /// depend on `pose_freqs`, nor on whether the pose input is built.
     #[test]
     fn pose_input_appends_the_position_encoding() {
         let make = |pose_freqs: i64| {
@@ -1093,6 +1106,13 @@ mod tests {
         let pe = positional_encoding(&pts, 3, true).expect("pe");
         assert!(pe.equal(&b.features.narrow(-1, 16, 21)));
         assert!(a.sigma.equal(&b.sigma) && a.rgb.equal(&b.rgb));
+        // Without a pose branch to feed, the renderer's evaluation skips the encoding.
+        let c = rich
+            .evaluate(&pts, &dirs, &hist, false)
+            .expect("no pose input");
+        assert_eq!(c.features.size(), vec![11, 16]);
+        assert!(c.features.equal(&a.features));
+        assert!(c.sigma.equal(&b.sigma) && c.rgb.equal(&b.rgb));
         assert!(HashConfig {
             pose_freqs: 17,
             ..small_hash()

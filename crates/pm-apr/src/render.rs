@@ -360,7 +360,7 @@ pub fn render_rays_hash(
         } else {
             histogram.shallow_clone()
         };
-        let out = field.forward(&p, &d, &hist)?;
+        let out = field.evaluate(&p, &d, &hist, pose.is_some())?;
         let dl = d_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let tl = t_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let dense = |v: &Tensor| -> Result<Tensor> {
