@@ -8,10 +8,11 @@ included, evaluation excluded):
   * time to reach the MLP field's final PSNR and to reach 25 dB, per field, and the ratio;
   * PSNR of each field at equal wall time (the shorter of the two runs).
 
-The two fields take turns of ``--chunk`` steps (each turn stops its run with a checkpoint and
-the next resumes it, bit-identical to one uninterrupted run; the time axis keeps counting
-across resumes), so that both see the same machine: on shared 2-core VMs the speed of the
-same computation drifts by up to 2x over minutes.
+The two fields take turns (each turn stops its run with a checkpoint and the next resumes it,
+bit-identical to one uninterrupted run; the time axis keeps counting across resumes): the
+longer run ``--chunk`` steps a turn, the shorter one proportionally fewer, so that both end
+together and see the same machine: on shared 2-core VMs the speed of the same computation
+drifts by up to 2x over minutes.
 
 With ``--pmnet`` it also trains NeRF-P's stage 2 and a PMNet (Exp. 4) APR on the built-in
 scene from each NeRF-P, one per APR seed (``--seeds``, default 3), and reports their median
@@ -120,23 +121,28 @@ def ratio(mlp: float | None, hsh: float | None, mlp_limit: float) -> str:
 
 
 def train_interleaved(cfgs: dict, chunk: int) -> dict:
-    """Train the runs of ``cfgs`` (fresh run directories) in turns of ``chunk`` stage-1 steps
-    (stop, then resume: bit-identical to uninterrupted runs), then each run to its end (stage
-    2). Taking turns exposes both fields to the same machine: this machine class slows down
-    and speeds up by up to 2x over minutes, which one run after the other would book on one
-    field. ``chunk = 0``: one run after the other. Returns each run's final summary and its
-    wall time (loading and resuming included)."""
+    """Train the runs of ``cfgs`` (fresh run directories) in turns of stage-1 steps (stop,
+    then resume: bit-identical to uninterrupted runs): the longest run ``chunk`` steps a turn,
+    the others proportionally fewer, so that all end together; then each run to its end
+    (stage 2). Taking turns exposes both fields to the same machine: this machine class slows
+    down and speeds up by up to 2x over minutes, which one run after the other (or the longer
+    run going on alone) would book on one field. ``chunk = 0``: one run after the other.
+    Returns each run's final summary and its wall time (loading and resuming included)."""
     for cfg in cfgs.values():
         if Path(cfg.run_dir).exists():
             shutil.rmtree(cfg.run_dir)
     done = {f: 0 for f in cfgs}
     wall = {f: 0.0 for f in cfgs}
     if chunk > 0:
+        # The longest run takes turns of ``chunk`` steps and the others proportionally shorter
+        # ones, so that all runs end together and span the same stretch of the machine.
+        turns = -(-max(cfg.stage1.steps for cfg in cfgs.values()) // chunk)
+        size = {f: max(1, -(-cfg.stage1.steps // turns)) for f, cfg in cfgs.items()}
         while any(done[f] < cfg.stage1.steps for f, cfg in cfgs.items()):
             for f, cfg in cfgs.items():
                 if done[f] >= cfg.stage1.steps:
                     continue
-                target = min(done[f] + chunk, cfg.stage1.steps)
+                target = min(done[f] + size[f], cfg.stage1.steps)
                 t0 = time.perf_counter()
                 train(cfg, progress=False, resume=done[f] > 0, stop_after=target)
                 wall[f] += time.perf_counter() - t0
@@ -210,7 +216,8 @@ def markdown(results: dict) -> str:
     lines = []
     for r in results["scenes"]:
         m, h = r["fields"]["mlp"], r["fields"]["hash"]
-        turns = (f"; the fields took turns of {r['chunk']} steps" if r.get("chunk")
+        turns = (f"; the fields took turns, {r['chunk']} steps a turn for the longer run and "
+                 "proportionally fewer for the other" if r.get("chunk")
                  else "; one field after the other")
         lines += [f"**{r['scene']}** ({m['resolution'][0]}x{m['resolution'][1]}; MLP "
                   f"{m['parameters']:,} parameters, hash {h['parameters']:,}{turns})", "",
@@ -252,8 +259,9 @@ def main() -> None:
     ap.add_argument("--scenes", default="builtin,lego")
     ap.add_argument("--pmnet", action="store_true", help="also compare PMNet on the built-in scene")
     ap.add_argument("--chunk", type=int, default=100,
-                    help="stage-1 steps per turn when the two fields take turns (0: one run "
-                         "after the other)")
+                    help="stage-1 steps per turn of the longer run when the two fields take "
+                         "turns (the shorter run takes proportionally fewer; 0: one run after "
+                         "the other)")
     ap.add_argument("--seeds", type=int, default=None,
                     help="APR seeds of the PMNet comparison (default 3, --quick 1)")
     ap.add_argument("--out", default="out/bench_fields")
