@@ -1,15 +1,23 @@
-"""Localisation accuracy on real data: the baseline APR (Exp. 1, no PoseMap), PMNet (Exp. 4) and
-PMNet_ud (Exp. 6) on ``../shared/data/lego`` and ``../shared/data/fox`` (train on train,
-evaluate on val), under one stated compute budget per scene.
+"""Localisation accuracy on real data: the paper's ablation (Exp. 1-6) on
+``../shared/data/lego`` and ``../shared/data/fox`` (train on train, evaluate on val), beside
+the mean training pose and nearest-neighbour image retrieval, under one stated compute budget
+per scene.
 
-Per scene: a NeRF-P with the hash field (stage 1 + stage 2), then Exp. 1 and Exp. 4 with the
-same APR schedule from the same seed, then Exp. 6 fine-tuning Exp. 4 on the unlabelled 10 % of
-the val split. Reported: median translation error (dataset units; lego: Blender units, fox:
-instant-ngp units, neither is metres) and rotation error on the labelled val frames, with the
-mean training pose as a floor, and the wall time of every stage.
+Per scene: a NeRF-P with the hash field (stage 1 + stage 2) and the error of its pose decoder
+on PoseMaps rendered at the *true* held-out poses (what bounds L_posemap); retrieval (the
+nearest labelled training image by a 32x32 thumbnail descriptor, its pose); then, with the
+same APR schedule, Exp. 1 (no PoseMap), Exp. 4 (PMNet) and Exp. 6 (PMNet_ud fine-tuning Exp. 4
+on the unlabelled 10 % of the val split) for ``--seeds`` APR seeds (``apr.seed``: the splits
+and the NeRF stay the same), and one seed of Exp. 2, 3 and 5. Reported: median translation
+error (dataset units; lego: Blender units, fox: instant-ngp units, neither is metres) and
+rotation error on the labelled val frames (the test part; never used for selection, which is
+on every 10th training frame), the mean over seeds of the per-seed medians, the loss-balancing
+statistics of the PMNet runs (per-term gradient norms and shares, active triplets, from
+``metrics.jsonl``), whether Exp. 6 moved away from its starting weights, and every stage's wall
+time.
 
-    python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--out out/bench_accuracy]
-                                        [--json FILE]
+    python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3]
+                                        [--out out/bench_accuracy] [--json FILE]
 """
 
 from __future__ import annotations
@@ -17,11 +25,18 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import statistics
 import time
 from pathlib import Path
 
+import torch
+
+from pmrs import metrics as pm_metrics
+from pmrs import retrieval as pm_retrieval
+from pmrs.apr import train as T
 from pmrs.apr.train import finetune_apr, train_apr
-from pmrs.nerf.config import load_config, replace
+from pmrs.nerf import checkpoint as ckpt
+from pmrs.nerf.config import load_config, posemap_stride_for, replace
 from pmrs.nerf.train import train
 
 HERE = Path(__file__).resolve().parent
@@ -38,52 +53,24 @@ SCENES = {
 COMMON = [
     "model.field=hash", "model.hash_log2_table_size=17", "model.hash_max_resolution=1024",
     "model.width=64", "model.dir_freqs=2", "model.appearance_dim=8", "model.transient=false",
-    "model.pose_feature_dim=64", "render.march_steps=128", "render.chunk=4096",
-    "data.max_eval_images=4",
+    "model.pose_feature_dim=256", "render.march_steps=128", "render.chunk=4096",
+    "render.posemap_stride=0", "data.max_eval_images=4",
+    "apr.backbone=compact", "apr.batch_size=8", "apr.lr=1e-3", "apr.lr_final=1e-4",
+    "apr.image_pairs=4", "apr.rvs_batch=2", "apr.rvs_pool=32", "apr.render_downsample=1",
+    "finetune.select=last", "finetune.lr=1e-4",
 ]
 
 
 def budget(quick: bool) -> list[str]:
     if quick:
-        return ["stage1.steps=200", "stage2.steps=40", "apr.steps=30", "finetune.steps=10",
-                "stage1.eval_every=200", "stage2.eval_every=40", "apr.eval_every=15",
-                "finetune.eval_every=5", "apr.checkpoint_every=30",
-                "finetune.checkpoint_every=10"]
-    return ["stage1.steps=1000", "stage2.steps=300", "apr.steps=300", "finetune.steps=60",
-            "stage1.eval_every=500", "stage2.eval_every=150", "apr.eval_every=50",
-            "finetune.eval_every=20", "apr.checkpoint_every=100",
-            "finetune.checkpoint_every=30"]
-
-
-def run_scene(scene: str, quick: bool, out: Path) -> dict:
-    run_dir = out / scene
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    over = [f"data.root={DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
-            f"run_dir={run_dir}", *SCENES[scene], *COMMON, *budget(quick)]
-    cfg = load_config(None, preset="quick", overrides=over)
-    res: dict = {"scene": scene, "budget": budget(quick)}
-    t0 = time.perf_counter()
-    s = train(cfg, progress=False)
-    res["nerf"] = {"s": time.perf_counter() - t0, "psnr": s["final"]["psnr"],
-                   "resolution": s["resolution"], "train_images": s["train_images"]}
-    print(f"  {scene}: NeRF-P {res['nerf']['s']:.0f} s, val PSNR {res['nerf']['psnr']:.2f} dB",
-          flush=True)
-    for exp in (1, 4):
-        c = replace(cfg, **{"apr.experiment": exp, "apr.run_name": f"exp{exp}"})
-        t0 = time.perf_counter()
-        s = train_apr(c, progress=False)
-        res[f"exp{exp}"] = {"s": time.perf_counter() - t0, **_errors(s["test"])}
-        res["mean_pose"] = _errors(s["mean_pose_baseline"])
-        print(f"  {scene}: Exp. {exp} {res[f'exp{exp}']['t']:.3f} / "
-              f"{res[f'exp{exp}']['r']:.2f} deg", flush=True)
-    c = replace(cfg, **{"finetune.experiment": 6, "finetune.init": "exp4",
-                        "finetune.run_name": "exp6"})
-    t0 = time.perf_counter()
-    s = finetune_apr(c, progress=False)
-    res["exp6"] = {"s": time.perf_counter() - t0, **_errors(s["test"])}
-    print(f"  {scene}: Exp. 6 {res['exp6']['t']:.3f} / {res['exp6']['r']:.2f} deg", flush=True)
-    return res
+        return ["stage1.steps=200", "stage2.steps=60", "apr.steps=40", "finetune.steps=10",
+                "stage1.eval_every=200", "stage2.eval_every=60", "apr.eval_every=20",
+                "finetune.eval_every=5", "apr.checkpoint_every=40",
+                "finetune.checkpoint_every=10", "apr.rvs_refresh_every=20"]
+    return ["stage1.steps=1000", "stage2.steps=1500", "apr.steps=1200", "finetune.steps=100",
+            "stage1.eval_every=500", "stage2.eval_every=500", "apr.eval_every=100",
+            "finetune.eval_every=25", "apr.checkpoint_every=400",
+            "finetune.checkpoint_every=50", "apr.rvs_refresh_every=200"]
 
 
 def _errors(e: dict) -> dict:
@@ -91,22 +78,171 @@ def _errors(e: dict) -> dict:
             "n": int(e.get("n", 0))}
 
 
+@torch.no_grad()
+def decoder_errors(cfg, data: T.AprData, images_u8: torch.Tensor, c2w: torch.Tensor) -> dict:
+    """NeRF-P's pose decoder on PoseMaps rendered at the true poses ``c2w`` (NeRF world; the
+    appearance histogram of each frame's own image, as the APR's PoseMaps are rendered):
+    median errors in dataset units / degrees."""
+    nerf = T.load_nerf(cfg, "cpu")
+    hist = T.luminance_histogram(T._f32(images_u8), cfg.model.histogram_bins)
+    pm = T._posemap(nerf, cfg, data, c2w, hist, grad=False)
+    pred = nerf.decode_pose(pm).double()
+    t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
+    sm = pm_metrics.summarize(t_err / data.scale, r_err)
+    return {"t": float(sm.t_err_median_m), "r": float(sm.r_err_median_deg),
+            "grid": list(pm.shape[1:3]), "channels": int(pm.shape[3])}
+
+
+def retrieval_errors(data: T.AprData) -> dict:
+    """The nearest labelled training image (training and validation frames) by a 32x32
+    thumbnail descriptor, its pose, against the labelled test frames."""
+    images = torch.cat([data.train_images, data.val_images], 0)
+    c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
+    e = pm_retrieval.retrieval_errors(images, c2w, data.test_images, data.test_c2w,
+                                      scale=data.scale)
+    return _errors(e)
+
+
+def balance_stats(run_dir: Path, start: int) -> dict:
+    """Means over the logged steps from ``start`` on of each term's gradient norm and share
+    (against L_pose) and of the share of active triplets."""
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r.get("split") == "train" and r["step"] > start]
+    out: dict = {}
+    for key in ("gnorm_pose", "gnorm_image", "gnorm_posemap", "gnorm_rvs", "gnorm_rvs_posemap",
+                "share_image", "share_posemap", "share_rvs", "share_rvs_posemap",
+                "triplet_active"):
+        v = [r[key] for r in rows if key in r]
+        if v:
+            out[key] = statistics.fmean(v)
+    return out
+
+
+def moved(run: Path, init: Path) -> float:
+    """Largest absolute difference between the kept weights of a fine-tuning run and those it
+    started from."""
+    a, b = ckpt.read_tensors(run / "best.safetensors"), ckpt.read_tensors(init / "best.safetensors")
+    return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+
+
+def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
+    run_dir = out / scene
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    over = [f"data.root={DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
+            f"run_dir={run_dir}", *SCENES[scene], *COMMON, *budget(quick)]
+    cfg = load_config(None, preset="quick", overrides=over)
+    res: dict = {"scene": scene, "budget": budget(quick), "common": COMMON, "runs": {}}
+    t0 = time.perf_counter()
+    s = train(cfg, progress=False)
+    res["nerf"] = {"s": time.perf_counter() - t0, "psnr": s["final"]["psnr"],
+                   "resolution": s["resolution"], "train_images": s["train_images"]}
+    data = T.load_apr_data(cfg)
+    k = data.intrinsics
+    res["posemap_stride"] = posemap_stride_for(cfg.render.posemap_stride, k.height, k.width)
+    res["decoder_test"] = decoder_errors(cfg, data, data.test_images, data.test_c2w)
+    res["decoder_val"] = decoder_errors(cfg, data, data.val_images, data.val_c2w)
+    t0 = time.perf_counter()
+    res["retrieval"] = {**retrieval_errors(data), "s": time.perf_counter() - t0}
+    res["mean_pose"] = _errors(T.mean_pose_baseline(data) | {"n": data.test_images.shape[0]})
+    print(f"  {scene}: NeRF-P {res['nerf']['s']:.0f} s, val PSNR {res['nerf']['psnr']:.2f} dB; "
+          f"decoder at true test poses {res['decoder_test']['t']:.3f} / "
+          f"{res['decoder_test']['r']:.2f} deg; retrieval {res['retrieval']['t']:.3f} / "
+          f"{res['retrieval']['r']:.2f} deg", flush=True)
+
+    def apr(exp: int, seed: int) -> None:
+        name = f"exp{exp}_s{seed}"
+        c = replace(cfg, **{"apr.experiment": exp, "apr.run_name": name, "apr.seed": seed})
+        t = time.perf_counter()
+        r = train_apr(c, progress=False)
+        res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
+                             "best_step": r["best_val"]["step"]}
+        if exp != 1:
+            start = int(c.apr.posemap_start * c.apr.steps)
+            res["runs"][name]["balance"] = balance_stats(run_dir / name, start)
+        print(f"  {scene}: {name} {res['runs'][name]['t']:.3f} / {res['runs'][name]['r']:.2f} "
+              f"deg ({res['runs'][name]['s']:.0f} s)", flush=True)
+
+    def ud(exp: int, seed: int) -> None:
+        name, init = f"exp{exp}_s{seed}", f"exp4_s{seed}"
+        c = replace(cfg, **{"finetune.experiment": exp, "finetune.init": init,
+                            "finetune.run_name": name, "apr.seed": seed})
+        t = time.perf_counter()
+        r = finetune_apr(c, progress=False)
+        res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
+                             "moved": moved(run_dir / name, run_dir / init),
+                             "best_step": r["best_val"]["step"]}
+        print(f"  {scene}: {name} {res['runs'][name]['t']:.3f} / {res['runs'][name]['r']:.2f} "
+              f"deg (weights moved {res['runs'][name]['moved']:.2e}; "
+              f"{res['runs'][name]['s']:.0f} s)", flush=True)
+
+    for seed in range(seeds):
+        apr(1, seed)
+        apr(4, seed)
+        ud(6, seed)
+    apr(2, 0)
+    apr(3, 0)
+    ud(5, 0)
+    return res
+
+
+def _mean_of(res: dict, exp: int) -> dict | None:
+    runs = [v for k, v in res["runs"].items() if k.startswith(f"exp{exp}_s")]
+    if not runs:
+        return None
+    return {"t": statistics.fmean(r["t"] for r in runs), "r": statistics.fmean(r["r"] for r in runs),
+            "n_seeds": len(runs), "s": statistics.fmean(r["s"] for r in runs),
+            "per_seed": [(r["t"], r["r"]) for r in runs]}
+
+
+NAMES = {1: "Exp. 1 (APR, no PoseMap)", 2: "Exp. 2 (+ L_posemap)", 3: "Exp. 3 (+ PoseMap in RVS)",
+         4: "Exp. 4 (PMNet)", 5: "Exp. 5 (PMNet_ud, L_image)", 6: "Exp. 6 (PMNet_ud)"}
+
+
 def markdown(results: list[dict]) -> str:
     lines = []
     for r in results:
         n = r["nerf"]
+        dt, dv = r["decoder_test"], r["decoder_val"]
         lines += [f"**{r['scene']}** ({n['resolution'][0]}x{n['resolution'][1]}, "
                   f"{n['train_images']} training images; NeRF-P hash field {n['s']:.0f} s, val "
-                  f"PSNR {n['psnr']:.2f} dB; budget `{' '.join(r['budget'])}`)", "",
-                  "| model | median t (dataset units) | median r (deg) | wall s |",
-                  "|---|---:|---:|---:|"]
-        if r.get("mean_pose"):
-            lines.append(f"| mean training pose | {r['mean_pose']['t']:.3f} | "
-                         f"{r['mean_pose']['r']:.2f} | |")
-        for key, name in (("exp1", "Exp. 1 (APR, no PoseMap)"), ("exp4", "Exp. 4 (PMNet)"),
-                          ("exp6", "Exp. 6 (PMNet_ud)")):
-            v = r[key]
-            lines.append(f"| {name} | {v['t']:.3f} | {v['r']:.2f} | {v['s']:.0f} |")
+                  f"PSNR {n['psnr']:.2f} dB; PoseMap stride {r['posemap_stride']} "
+                  f"({dt['grid'][0]}x{dt['grid'][1]} cells, {dt['channels']} channels); "
+                  f"pose decoder on PoseMaps at the true poses: test {dt['t']:.3f} / "
+                  f"{dt['r']:.2f} deg, training-split validation {dv['t']:.3f} / "
+                  f"{dv['r']:.2f} deg)", "",
+                  f"Budget: `{' '.join(r['budget'])}`; settings `{' '.join(r['common'])}`.", "",
+                  "| model | seeds | median t (dataset units) | median r (deg) | per seed | "
+                  "wall s per run |",
+                  "|---|---:|---:|---:|---|---:|",
+                  f"| mean training pose | | {r['mean_pose']['t']:.3f} | "
+                  f"{r['mean_pose']['r']:.2f} | | |",
+                  f"| retrieval (32x32 thumbnails) | | {r['retrieval']['t']:.3f} | "
+                  f"{r['retrieval']['r']:.2f} | | {r['retrieval']['s']:.1f} |"]
+        for exp in (1, 4, 6, 2, 3, 5):
+            m = _mean_of(r, exp)
+            if m is None:
+                continue
+            per = ", ".join(f"{t:.3f} / {rr:.2f}" for t, rr in m["per_seed"]) \
+                if m["n_seeds"] > 1 else ""
+            lines.append(f"| {NAMES[exp]} | {m['n_seeds']} | {m['t']:.3f} | {m['r']:.2f} | "
+                         f"{per} | {m['s']:.0f} |")
+        e1, e4, e6 = _mean_of(r, 1), _mean_of(r, 4), _mean_of(r, 6)
+        if e1 and e4:
+            lines += ["", f"Exp. 4 / Exp. 1: translation {e4['t'] / e1['t']:.2f}x, rotation "
+                      f"{e4['r'] / e1['r']:.2f}x (target <= 0.8x each). Exp. 4 / retrieval: "
+                      f"{e4['t'] / r['retrieval']['t']:.2f}x, "
+                      f"{e4['r'] / r['retrieval']['r']:.2f}x."]
+        if e4 and e6:
+            mv = [v["moved"] for k, v in r["runs"].items() if k.startswith("exp6_")]
+            lines.append(f"Exp. 6 / Exp. 4: translation {e6['t'] / e4['t']:.2f}x, rotation "
+                         f"{e6['r'] / e4['r']:.2f}x; Exp. 6 weights differ from their start by "
+                         f"up to {min(mv):.1e}-{max(mv):.1e} (max abs).")
+        bal = r["runs"].get("exp4_s0", {}).get("balance")
+        if bal:
+            parts = [f"{k} {v:.3g}" for k, v in bal.items()]
+            lines.append("Loss balancing in Exp. 4 seed 0 (means over the logged steps after "
+                         "the PoseMap terms switch on): " + ", ".join(parts) + ".")
         lines.append("")
     return "\n".join(lines)
 
@@ -115,6 +251,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--scenes", default="lego,fox")
+    ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", default="out/bench_accuracy")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -126,10 +263,10 @@ def main() -> None:
             print(f"{scene}: skipped ({DATA / scene} not found)")
             continue
         print(f"{scene}:", flush=True)
-        results.append(run_scene(scene, args.quick, out))
+        results.append(run_scene(scene, args.quick, 1 if args.quick else args.seeds, out))
+        if args.json:  # written after each scene, so a long run leaves partial results
+            Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(markdown(results))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
-"""APRNet (pmrs._core.AprNet, crate pm_apr::apr): torchvision-compatible VGG-16 names, a plain
-PyTorch reference of the pose head and the DFNet features, gradients, errors."""
+"""APRNet (pmrs._core.AprNet, crate pm_apr::apr): torchvision-compatible VGG-16 / VGG-16-BN
+names, plain PyTorch references (torch.nn modules built here) of the three backbones, the pose
+head and the DFNet features, gradients, errors."""
 
 from __future__ import annotations
+
+from collections import OrderedDict
 
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 import pmrs
 from pmrs import _core
@@ -94,7 +98,8 @@ def test_backbone_names_match_torchvision_vgg16():
     assert net.parameter_count() == sum(t.numel() for t in trainable.values())
     assert sum(backbone[k][0] * (1 if k.endswith("bias") else backbone[k][1] * 9)
                for k in backbone) == 14_714_688
-    assert net.config == {"feature_dim": 128, "adapt_hidden": 64, "feature_stride": 2}
+    assert net.config == {"feature_dim": 128, "adapt_hidden": 64, "feature_stride": 2,
+                          "backbone": "vgg16"}
     assert (net.dtype, net.device) == ("float32", "cpu")
     assert repr(net).startswith("AprNet(feature_dim=128")
     assert _core.AprNet(dtype="float64").variables()["adapt1.bn.running_var"].dtype == torch.float64
@@ -194,3 +199,252 @@ def test_errors_name_the_argument():
         _core.AprNet(device="tpu")
     with pytest.raises(TypeError):
         _core.AprNet(8)  # keyword-only
+
+
+# --- vgg16_bn and compact backbones ------------------------------------------------------------
+
+# torchvision.models.vgg16_bn().features, by hand: conv at i, BatchNorm2d at i + 1, ReLU at
+# i + 2; max-pools at 6, 13, 23, 33, 43.
+VGG16_BN_CONVS = [
+    (0, 3, 64), (3, 64, 64),
+    (7, 64, 128), (10, 128, 128),
+    (14, 128, 256), (17, 256, 256), (20, 256, 256),
+    (24, 256, 512), (27, 512, 512), (30, 512, 512),
+    (34, 512, 512), (37, 512, 512), (40, 512, 512),
+]
+VGG16_BN_POOLS = (6, 13, 23, 33, 43)
+VGG16_BN_TAPS = (5, 22, 42)  # the ReLUs of conv1_2, conv3_3, conv5_3
+COMPACT_CHANNELS = (32, 32, 64, 64, 128, 128, 256, 256, 256, 256)
+COMPACT_TAPS = (1, 5, 9)
+
+
+class Adapt(nn.Module):
+    def __init__(self, c_in: int, hidden: int, dim: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, hidden, 1)
+        self.conv2 = nn.Conv2d(hidden, dim, 5, padding=2)
+        self.bn = nn.BatchNorm2d(dim)
+
+    def forward(self, x):
+        return self.bn(self.conv2(F.relu(self.conv1(x))))
+
+
+class RefNet(nn.Module):
+    """torch.nn reference: torchvision's vgg16_bn features (by index) or the compact backbone
+    (backbone.{k} = conv 3x3 pad 1 no bias, stride 2 for even k, + bn + ReLU), a linear pose head
+    on the global average pool, three adaptation blocks."""
+
+    def __init__(self, backbone: str, hidden: int, dim: int) -> None:
+        super().__init__()
+        self.kind = backbone
+        if backbone == "vgg16_bn":
+            mods: list[nn.Module] = [None] * 44  # type: ignore[list-item]
+            for i, cin, cout in VGG16_BN_CONVS:
+                mods[i] = nn.Conv2d(cin, cout, 3, padding=1)
+                mods[i + 1] = nn.BatchNorm2d(cout)
+                mods[i + 2] = nn.ReLU()
+            for i in VGG16_BN_POOLS:
+                mods[i] = nn.MaxPool2d(2, 2)
+            assert all(m is not None for m in mods)
+            self.features = nn.Sequential(*mods)
+            taps, last = (64, 256, 512), 512
+        else:
+            blocks, cin = [], 3
+            for k, c in enumerate(COMPACT_CHANNELS):
+                blocks.append(nn.Sequential(OrderedDict(
+                    conv=nn.Conv2d(cin, c, 3, stride=2 if k % 2 == 0 else 1, padding=1,
+                                   bias=False),
+                    bn=nn.BatchNorm2d(c), relu=nn.ReLU())))
+                cin = c
+            self.backbone = nn.ModuleList(blocks)
+            taps, last = (32, 128, 256), 256
+        self.pose_head = nn.Linear(last, 12)
+        self.adapt1, self.adapt2, self.adapt3 = (Adapt(c, hidden, dim) for c in taps)
+
+    def forward(self, images, stride):
+        mean = torch.tensor(IMAGENET_MEAN, dtype=images.dtype).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=images.dtype).view(1, 3, 1, 1)
+        x = (images.permute(0, 3, 1, 2) - mean) / std
+        taps = []
+        if self.kind == "vgg16_bn":
+            for i, m in enumerate(self.features):
+                x = m(x)
+                if i in VGG16_BN_TAPS:
+                    taps.append(x)
+        else:
+            for k, m in enumerate(self.backbone):
+                x = m(x)
+                if k in COMPACT_TAPS:
+                    taps.append(x)
+        pose = self.pose_head(x.mean(dim=(2, 3)))
+        h, w = images.shape[1] // stride, images.shape[2] // stride
+        levels = []
+        for t, block in zip(taps, (self.adapt1, self.adapt2, self.adapt3)):
+            # Area-average along the dimensions where the tap is larger than the output, adapt,
+            # then bilinear up to (h, w) where it is smaller.
+            inner = (min(t.shape[2], h), min(t.shape[3], w))
+            if inner != tuple(t.shape[2:]):
+                t = F.adaptive_avg_pool2d(t, inner)
+            y = block(t)
+            if tuple(y.shape[2:]) != (h, w):
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
+            levels.append(y)
+        return pose, torch.stack(levels, 1)
+
+
+def perturb_all(net: _core.AprNet) -> None:
+    """Non-trivial batch norms (backbone ones included) and pose head, in place."""
+    v = net.variables()
+    bns = {k[: -len(".running_mean")] for k in v if k.endswith(".running_mean")}
+    with torch.no_grad():
+        for bn in bns:
+            v[f"{bn}.running_var"].uniform_(0.5, 2.0)
+            v[f"{bn}.weight"].uniform_(0.5, 2.0)
+            v[f"{bn}.running_mean"].normal_(0.0, 0.5)
+            v[f"{bn}.bias"].normal_(0.0, 0.5)
+        v["pose_head.weight"].normal_(0.0, 0.1)
+
+
+def reference_of(net: _core.AprNet, backbone: str) -> RefNet:
+    ref = RefNet(backbone, net.config["adapt_hidden"], net.config["feature_dim"]).double()
+    state = {k: t.detach().clone() for k, t in net.variables().items()}
+    # The names match torch.nn's exactly; pmrs has no num_batches_tracked.
+    assert set(state) == {k for k in ref.state_dict() if not k.endswith(".num_batches_tracked")}
+    missing, unexpected = ref.load_state_dict(state, strict=False)
+    assert unexpected == []
+    assert all(k.endswith(".num_batches_tracked") for k in missing), missing
+    return ref
+
+
+def test_compact_names_and_config():
+    net = _core.AprNet(**SMALL, backbone="compact")
+    ref = RefNet("compact", 4, 8)
+    ours = {k: tuple(t.shape) for k, t in net.variables().items()}
+    theirs = {k: tuple(t.shape) for k, t in ref.state_dict().items()
+              if not k.endswith("num_batches_tracked")}
+    assert ours == theirs
+    assert not any(k.startswith("features.") for k in ours)
+    assert ours["backbone.0.conv.weight"] == (32, 3, 3, 3)
+    assert "backbone.0.conv.bias" not in ours
+    assert net.parameter_count() == sum(p.numel() for p in ref.parameters())
+    backbone = sum(p.numel() for n, p in ref.named_parameters() if n.startswith("backbone."))
+    assert backbone == 2_353_888
+    assert net.config == {"feature_dim": 8, "adapt_hidden": 4, "feature_stride": 2,
+                          "backbone": "compact"}
+    assert "backbone=compact" in repr(net)
+
+
+def test_vgg16_bn_names_match_torchvision():
+    net = _core.AprNet(**SMALL, backbone="vgg16_bn")
+    ref = RefNet("vgg16_bn", 4, 8)
+    ours = {k: tuple(t.shape) for k, t in net.variables().items()}
+    theirs = {k: tuple(t.shape) for k, t in ref.state_dict().items()
+              if not k.endswith("num_batches_tracked")}
+    assert ours == theirs
+    feats = sum(p.numel() for n, p in ref.named_parameters() if n.startswith("features."))
+    assert feats == 14_723_136  # torchvision vgg16_bn (138,365,992) less its classifier
+    assert net.config["backbone"] == "vgg16_bn"
+
+
+@pytest.mark.parametrize("backbone,size,stride", [
+    ("compact", (45, 80), 2), ("compact", (50, 50), 1), ("compact", (33, 64), 7),
+    ("vgg16_bn", (32, 32), 2), ("vgg16_bn", (36, 44), 1),
+])
+def test_backbones_match_torch_reference_float64(backbone, size, stride):
+    torch.manual_seed(0)
+    net = _core.AprNet(**SMALL, feature_stride=stride, backbone=backbone, dtype="float64")
+    perturb_all(net)
+    ref = reference_of(net, backbone)
+    images = torch.rand(2, *size, 3, dtype=torch.float64)
+    h, w = size[0] // stride, size[1] // stride
+    # Eval mode: running statistics.
+    ref.eval()
+    with torch.no_grad():
+        pose, feats = net.forward(images, features=True)
+        ref_pose, ref_feats = ref(images, stride)
+    assert pose.shape == (2, 12) and feats.shape == (2, 3, 8, h, w)
+    torch.testing.assert_close(pose, ref_pose, rtol=0, atol=1e-10)
+    torch.testing.assert_close(feats, ref_feats, rtol=0, atol=1e-10)
+    # Train mode: batch statistics, running ones updated (momentum 0.1, unbiased variance).
+    ref.train()
+    with torch.no_grad():
+        pose, feats = net.forward(images, train=True, features=True)
+        ref_pose, ref_feats = ref(images, stride)
+    torch.testing.assert_close(pose, ref_pose, rtol=0, atol=1e-9)
+    torch.testing.assert_close(feats, ref_feats, rtol=0, atol=1e-9)
+    theirs = ref.state_dict()
+    stats = [k for k in net.variables() if "running" in k]
+    assert len(stats) == 2 * (13 + 3 if backbone == "vgg16_bn" else 10 + 3)
+    for k in stats:
+        torch.testing.assert_close(net.variables()[k], theirs[k], rtol=0, atol=1e-10)
+    # Eval again, with the updated statistics.
+    ref.eval()
+    with torch.no_grad():
+        pose, _ = net.forward(images)
+        ref_pose, _ = ref(images, stride)
+    torch.testing.assert_close(pose, ref_pose, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("backbone", ["compact", "vgg16_bn"])
+def test_backbone_gradients_flow(backbone):
+    from pmrs.apr import AprNet
+
+    torch.manual_seed(1)
+    net = AprNet(**SMALL, backbone=backbone)
+    images = torch.rand(2, 40, 36, 3)
+    out = net(images, train=True, features=True)
+    loss = (out.pose * torch.randn_like(out.pose)).sum() \
+        + (out.features * torch.randn_like(out.features)).sum()
+    loss.backward()
+    params = net._m.trainable_variables()
+    assert set(params) == {k for k in net.named_parameters() if "running" not in k}
+    for name, p in params.items():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_backbone_errors():
+    with pytest.raises(pmrs.ConfigError, match=r'^backbone: expected one of "vgg16", '
+                                               r'"vgg16_bn", "compact", got "resnet"$'):
+        _core.AprNet(backbone="resnet")
+    with pytest.raises(pmrs.ConfigError, match="backbone"):
+        _core.AprNet(backbone="VGG16")
+    with pytest.raises(TypeError):
+        _core.AprNet(backbone=16)
+    # One value per channel at a batch norm in train mode (compact's 1x1 last stage of a 32x32
+    # image, batch 1) is refused as in PyTorch; eval mode works.
+    net = _core.AprNet(**SMALL, backbone="compact")
+    with pytest.raises(pmrs.ShapeError, match=r"^images: .*backbone\.8\.bn"):
+        net.forward(torch.rand(1, 32, 32, 3), train=True)
+    net.forward(torch.rand(1, 32, 32, 3))
+    net.forward(torch.rand(2, 32, 32, 3), train=True, features=True)
+
+
+def test_localizer_builds_the_checkpoints_backbone(tmp_path):
+    from pmrs.localize import Localizer
+    from pmrs.nerf.checkpoint import save_checkpoint
+
+    net = _core.AprNet(feature_dim=8, adapt_hidden=4, feature_stride=4, backbone="compact")
+    perturb_all(net)
+    state = {"format": "pmrs-apr-1", "apr": {"feature_dim": 8, "feature_stride": 4,
+                                             "backbone": "compact"},
+             "image_size": [40, 32],
+             "world": {"average_c2w": torch.eye(4).tolist(), "scale": 1.0}}
+    path = tmp_path / "best.safetensors"
+    save_checkpoint(path, net.variables(), state=state)
+    loc = Localizer.load(path)
+    assert loc.apr.config == {"feature_dim": 8, "adapt_hidden": 4, "feature_stride": 4,
+                              "backbone": "compact"}  # adapt_hidden from the tensors
+    for k, t in loc.apr.named_parameters().items():
+        assert torch.equal(t, net.variables()[k]), k
+    images = torch.rand(2, 32, 40, 3)
+    torch.testing.assert_close(loc.apr(images).pose, net.forward(images)[0], rtol=0, atol=0)
+
+    # No backbone (older checkpoints): vgg16, which these tensors do not fit.
+    del state["apr"]["backbone"]
+    save_checkpoint(path, net.variables(), state=state)
+    with pytest.raises(pmrs.CheckpointError, match=r"backbone\.\d+\."):
+        Localizer.load(path)
+    state["apr"]["backbone"] = "resnet"
+    save_checkpoint(path, net.variables(), state=state)
+    with pytest.raises(pmrs.CheckpointError, match=r"invalid APR configuration: backbone: "):
+        Localizer.load(path)

@@ -3,6 +3,7 @@ finite differences, an end-to-end run on the built-in scene, resume, the CLI."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -129,16 +130,85 @@ def test_posemap_loss_gradient_matches_finite_differences():
     assert torch.autograd.gradcheck(f, (pose12,), eps=1e-6, atol=1e-7, rtol=1e-4)
 
 
+def _cos_dist(x: torch.Tensor, y: torch.Tensor) -> float:
+    """1 - cos over the channels (dim 1 of [L, C, h, w]) of every cell, averaged: loops."""
+    total, n = 0.0, 0
+    for lvl in range(x.shape[0]):
+        for i in range(x.shape[2]):
+            for j in range(x.shape[3]):
+                u, v = x[lvl, :, i, j].double(), y[lvl, :, i, j].double()
+                total += 1.0 - float(u @ v / (u.norm() * v.norm()))
+                n += 1
+    return total / n
+
+
 def test_triplet_loss_matches_definition():
-    a = torch.randn(3, 2, 4, 2, 2)
-    b = torch.randn(3, 2, 4, 2, 2)
-    d = lambda x, y: (x - y).pow(2).flatten(1).mean(1)
-    want = torch.maximum(torch.relu(1 + d(a, b) - d(a, b.roll(-1, 0))),
-                         torch.relu(1 + d(a, b) - d(b, a.roll(-1, 0)))).mean()
-    torch.testing.assert_close(A.triplet_loss(a, b, 1.0), want)
-    assert A.triplet_loss(a, a * 0 + a, 1.0) <= 1.0 + 1e-6
+    torch.manual_seed(3)
+    a = torch.randn(4, 2, 5, 2, 3)
+    b = a + 0.8 * torch.randn(4, 2, 5, 2, 3)
+    m, B = 0.2, a.shape[0]
+    d = [[_cos_dist(a[i], b[j]) for j in range(B)] for i in range(B)]
+    per = []
+    for i in range(B):
+        neg_r = min(d[i][j] for j in range(B) if j != i)   # anchor real i
+        neg_s = min(d[j][i] for j in range(B) if j != i)   # anchor rendered i
+        per.append(max(max(0.0, m + d[i][i] - neg_r), max(0.0, m + d[i][i] - neg_s)))
+    loss, stats = A.triplet_loss(a, b, m, return_stats=True)
+    assert float(loss) == pytest.approx(sum(per) / B, rel=1e-5, abs=1e-6)
+    assert stats["triplet_active"] == pytest.approx(sum(p > 0 for p in per) / B)
+    assert stats["triplet_d_pos"] == pytest.approx(sum(d[i][i] for i in range(B)) / B, rel=1e-5)
+    # Scale-free: the distance is a cosine, so scaling the features changes nothing.
+    torch.testing.assert_close(A.triplet_loss(3.0 * a, 0.1 * b, m), loss)
+    # Identical pairs and distant negatives: inactive.
+    far = torch.stack([torch.eye(5)[i][None, :, None, None].expand(2, 5, 2, 3)
+                       for i in range(4)])
+    loss, stats = A.triplet_loss(far, far, 0.5, return_stats=True)
+    assert float(loss) == 0.0 and stats["triplet_active"] == 0.0
     with pytest.raises(ValueError, match="batch"):
         A.triplet_loss(a[:1], b[:1])
+
+
+def test_loss_balancing_caps_each_share():
+    """_optimise: each auxiliary term's gradient is scaled to at most max_ratio times L_pose's;
+    the step's gradient is g_pose + sum s_k g_k (checked against autograd on the sum)."""
+    torch.manual_seed(4)
+    w = torch.randn(6, requires_grad=True)
+    x = torch.randn(6)
+
+    def terms():
+        return {"pose": (w * x).sum() ** 2 * 0.01, "posemap": ((w - 1.0) ** 2).sum() * 50.0,
+                "image": (w.sin()).sum() * 1e-4}
+
+    weights = {"pose": 1.0, "posemap": 2.0, "image": 1.0}
+    g = {k: torch.autograd.grad(weights[k] * v, w)[0] for k, v in terms().items()}
+    n = {k: float(v.norm()) for k, v in g.items()}
+    opt = torch.optim.SGD([w], lr=0.0)  # lr 0: the step leaves w as it is
+    stats = T._optimise(opt, terms(), weights, 0.0, 0.5)
+    s_pm = 0.5 * n["pose"] / n["posemap"]
+    assert s_pm < 1 and stats["scale_posemap"] == pytest.approx(s_pm)
+    assert stats["share_posemap"] == pytest.approx(0.5)
+    assert stats["scale_image"] == 1.0 and stats["share_image"] < 0.5  # small: untouched
+    assert set(T.BALANCED_TERMS) >= {"posemap", "image"} and "rvs" not in T.BALANCED_TERMS
+    assert stats["gnorm_posemap"] == pytest.approx(n["posemap"], rel=1e-6)
+    torch.testing.assert_close(w.grad, g["pose"] + s_pm * g["posemap"] + g["image"])
+    # max_ratio 0: the plain weighted sum.
+    T._optimise(opt, terms(), weights, 0.0, 0.0)
+    torch.testing.assert_close(w.grad, g["pose"] + g["posemap"] + g["image"])
+    # Without an L_pose term (PMNet_ud) nothing is scaled.
+    stats = T._optimise(opt, {"image": terms()["image"]}, weights, 0.0, 0.5)
+    assert stats["scale_image"] == 1.0 and "share_image" not in stats
+
+
+@pytest.mark.parametrize("hw, stride, grid", [((50, 50), 6, (8, 8)), ((45, 80), 5, (9, 16)),
+                                              ((240, 427), 16, (15, 26)), ((60, 80), 7, (8, 11)),
+                                              ((16, 20), 2, (8, 10)), ((7, 9), 1, (7, 9))])
+def test_posemap_grid_from_the_image_size(hw, stride, grid):
+    h, w = hw
+    assert cfgmod.posemap_stride_for(0, h, w) == stride
+    assert (h // stride, w // stride) == grid
+    assert cfgmod.posemap_stride_for(4, h, w) == 4  # an explicit stride is kept
+    with pytest.raises(pmrs.ConfigError, match="posemap_stride"):
+        cfgmod.posemap_stride_for(0, 0, w)
 
 
 # -- end to end on the built-in scene --------------------------------------------------------
@@ -177,6 +247,19 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
     assert test["median_t_err_m"] < base["median_t_err_m"], (test, base)
     assert s["losses"]["last"] < s["losses"]["first"]
     run = Path(trained_nerf.run_dir) / "apr"
+    # Every logged step: each auxiliary term's share of L_pose's gradient norm within the
+    # bound, per-term losses and gradient norms and the active triplets logged.
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r.get("split") == "train"]
+    bound = trained_nerf.apr.max_grad_ratio
+    assert train_rows and bound > 0
+    shares = [v for r in train_rows for k, v in r.items()
+              if k.startswith("share_") and k[len("share_"):] in T.BALANCED_TERMS]
+    assert shares and max(shares) <= bound * (1 + 1e-9)
+    late = train_rows[-1]
+    for k in ("L_pose", "L_posemap", "L_image", "L_rvs", "gnorm_pose", "gnorm_posemap",
+              "triplet_active"):
+        assert k in late, (k, late)
     state = ckpt.read_state(run / "best.safetensors")
     assert state["format"] == T.APR_FORMAT and state["image_size"] == [64, 48]
     # The Localizer gives the same poses as the trainer's evaluation, in dataset units.
@@ -202,11 +285,18 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
         pmrs.Localizer.load(run / "nope.safetensors")
     with pytest.raises(pmrs.CheckpointError, match="not an APR"):
         pmrs.Localizer.load(ckpt.latest_checkpoint(trained_nerf.run_dir))
-    # PMNet_ud starts from it and keeps the better of start and fine-tuned on validation.
+    # PMNet_ud starts from it and (select = "last") keeps what fine-tuning produced.
     u = T.finetune_apr(trained_nerf, progress=False)
     assert u["unlabelled_images"] > 0 and u["steps"] == 4
-    assert u["best_val"]["score"] <= s["best_val"]["score"] + 1e-9  # never worse on validation
-    assert "median_t_err_m" in u["test"]
+    assert u["best_val"]["step"] == 4 and "median_t_err_m" in u["test"]
+    start = ckpt.read_tensors(run / "best.safetensors")
+    tuned = ckpt.read_tensors(Path(trained_nerf.run_dir) / "apr_ud" / "best.safetensors")
+    assert any(not torch.equal(start[k], tuned[k]) for k in start)
+    # select = "val": the better of the start and the fine-tuned models on validation.
+    v = T.finetune_apr(cfgmod.replace(trained_nerf, **{"finetune.select": "val",
+                                                       "finetune.run_name": "ud_val"}),
+                       progress=False)
+    assert v["best_val"]["score"] <= s["best_val"]["score"] + 1e-9
 
 
 def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path):

@@ -39,7 +39,7 @@ def test_defaults_are_valid_and_match_dfnet():
     assert m.pose_feature_dim == 256
     r = cfg.render
     assert (r.near, r.far, r.n_coarse, r.n_fine, r.background) == (None, None, 64, 64, 1.0)
-    assert (r.chunk, r.posemap_stride) == (8192, 16)
+    assert (r.chunk, r.posemap_stride) == (8192, 0)
     s1 = cfg.stage1
     assert (s1.steps, s1.batch_rays, s1.lr, s1.lr_final, s1.lambda_u) == (
         50000, 1024, 5e-4, 5e-5, 0.01)

@@ -19,6 +19,7 @@ def test_stubs_match_the_native_module():
 
 
 def test_submodules_are_exposed():
-    for name in ("camera", "data", "sampling", "se3", "metrics", "rvs", "synthetic", "errors"):
+    for name in ("camera", "data", "sampling", "se3", "metrics", "rvs", "retrieval", "synthetic",
+                 "errors"):
         assert hasattr(pmrs, name), name
     assert pmrs.camera.Intrinsics is core.Intrinsics

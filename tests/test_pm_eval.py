@@ -186,3 +186,38 @@ def test_bad_input(apr_run, binary, tmp_path):
     assert r.returncode == 2 and "thresholds" in r.stderr
     r = run(binary)
     assert r.returncode == 2 and "--checkpoint" in r.stderr
+
+
+def test_retrieval_baseline(apr_run, binary, tmp_path):
+    """--retrieval scores the nearest-training-image baseline beside the APR; it matches
+    pmrs.retrieval on the same images (8-bit, as the trainer keeps them)."""
+    from pmrs import retrieval as R
+
+    cfg, _, path = apr_run
+    r = run(binary, "--checkpoint", path, "--retrieval", "--json", tmp_path / "r.json",
+            "--thresholds", "0.25,2")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((tmp_path / "r.json").read_text())
+    rt = report["retrieval"]
+    n = report["data"]["n_frames"]
+    assert rt["size"] == 32 and rt["n_database"] == report["data"]["n_train"]
+    s = rt["summary"]
+    assert s["n"] == n and len(rt["frames"]) == n
+    for key in ("median_t_err_m", "median_r_err_deg", "mean_t_err_m", "mean_r_err_deg"):
+        assert math.isfinite(s[key]) and s[key] >= 0, key
+    assert [x["key"] for x in s["recalls"]] == [x["key"] for x in report["summary"]["recalls"]]
+    assert all(-1.0 <= f["score"] <= 1.0 + 1e-6 for f in rt["frames"])
+    assert "retrieval (NN of" in r.stdout and "| " in r.stdout
+    # The same baseline in Python.
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=False,
+                               train_every=1, test_every=1)
+    train = T._u8(scene.train.images(list(range(len(scene.train)))))
+    test = T._u8(scene.test.images(list(range(len(scene.test)))))
+    _, idx, _ = R.RetrievalIndex(train, scene.train.poses(world=False)).localize(test)
+    assert [f["train_index"] for f in rt["frames"]] == idx.tolist()
+    assert [f["train_name"] for f in rt["frames"]] == [scene.train.names[i] for i in idx]
+    want = R.retrieval_errors(train, scene.train.poses(world=False), test,
+                              scene.test.poses(world=False))
+    assert s["median_t_err_m"] == pytest.approx(want["median_t_err_m"], abs=1e-9)
+    assert s["median_r_err_deg"] == pytest.approx(want["median_r_err_deg"], abs=1e-6)

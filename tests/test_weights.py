@@ -1,4 +1,5 @@
-"""Tests of ``pmrs.weights``: importing torchvision VGG-16 weights and loading them into an APR."""
+"""Tests of ``pmrs.weights``: importing torchvision VGG-16 / vgg16_bn weights and loading them
+into an APR."""
 
 from __future__ import annotations
 
@@ -11,7 +12,14 @@ from safetensors.torch import save_file
 
 from pmrs.errors import CheckpointError, ConfigError, PmFileNotFoundError
 from pmrs.nerf.checkpoint import read_state, read_tensors, save_checkpoint
-from pmrs.weights import VGG16_FEATURES, VGG16_PARAMETERS, import_vgg16, load_backbone_into
+from pmrs.weights import (
+    VGG16_BN_FEATURES,
+    VGG16_BN_PARAMETERS,
+    VGG16_FEATURES,
+    VGG16_PARAMETERS,
+    import_vgg16,
+    load_backbone_into,
+)
 
 # Real classifier shapes are (4096, 25088), ... (~480 MB); the importer ignores the
 # classifier, so tiny stand-ins keep the test fast.
@@ -115,7 +123,7 @@ def test_missing_and_misshaped(tmp_path: Path) -> None:
     assert not (tmp_path / "out.safetensors").exists()
 
 
-def test_vgg16_bn_refused(tmp_path: Path) -> None:
+def test_vgg16_bn_refused_as_vgg16(tmp_path: Path) -> None:
     sd = {
         "features.0.weight": torch.zeros(64, 3, 3, 3),
         "features.0.bias": torch.zeros(64),
@@ -126,12 +134,114 @@ def test_vgg16_bn_refused(tmp_path: Path) -> None:
         "features.1.num_batches_tracked": torch.tensor(0),
     }
     with pytest.raises(CheckpointError, match="vgg16_bn") as info:
-        import_vgg16(_small(tmp_path, sd), tmp_path / "out.safetensors")
+        import_vgg16(_small(tmp_path, sd), tmp_path / "out.safetensors", arch="vgg16")
     assert "VGG-16" in str(info.value) and "vgg16-397923af" in str(info.value)
+    assert "arch='vgg16_bn'" in str(info.value)
     # Batch-norm buffers stripped: features.1.weight still gives it away.
-    sd = {k: v for k, v in sd.items() if "running" not in k and "num_batches" not in k}
+    nobuf = {k: v for k, v in sd.items() if "running" not in k and "num_batches" not in k}
     with pytest.raises(CheckpointError, match="vgg16_bn"):
-        import_vgg16(_small(tmp_path, sd, "nobuf.pth"), tmp_path / "out.safetensors")
+        import_vgg16(_small(tmp_path, nobuf, "nobuf.pth"), tmp_path / "out.safetensors",
+                     arch="vgg16")
+    # Detected (no arch): read as vgg16_bn, which this partial dict is not.
+    with pytest.raises(CheckpointError) as info:
+        import_vgg16(_small(tmp_path, sd), tmp_path / "out.safetensors")
+    msg = str(info.value)
+    assert "not a torchvision vgg16_bn state dict" in msg and "missing 72 tensor(s)" in msg
+    assert "features.3.weight" in msg and "features.41.running_var" in msg
+    assert "num_batches_tracked" not in msg
+    with pytest.raises(ConfigError, match="arch"):
+        import_vgg16(_small(tmp_path, sd), tmp_path / "out.safetensors", arch="resnet")
+    assert not (tmp_path / "out.safetensors").exists()
+
+
+# torchvision.models.vgg16_bn().features, written out by hand: (conv index, in, out); each
+# conv (with bias) is followed by BatchNorm2d at index + 1 and a ReLU at + 2.
+TORCHVISION_VGG16_BN_CONVS = [
+    (0, 3, 64), (3, 64, 64),
+    (7, 64, 128), (10, 128, 128),
+    (14, 128, 256), (17, 256, 256), (20, 256, 256),
+    (24, 256, 512), (27, 512, 512), (30, 512, 512),
+    (34, 512, 512), (37, 512, 512), (40, 512, 512),
+]
+
+
+def _torchvision_vgg16_bn(seed: int) -> dict[str, torch.Tensor]:
+    """A state dict shaped as torchvision's vgg16_bn().state_dict() (random values, tiny
+    classifier stand-ins), num_batches_tracked included."""
+    g = torch.Generator().manual_seed(seed)
+    sd: dict[str, torch.Tensor] = {}
+    for i, cin, cout in TORCHVISION_VGG16_BN_CONVS:
+        sd[f"features.{i}.weight"] = torch.randn(cout, cin, 3, 3, generator=g) * 0.05
+        sd[f"features.{i}.bias"] = torch.randn(cout, generator=g) * 0.1
+        sd[f"features.{i + 1}.weight"] = torch.rand(cout, generator=g) + 0.5
+        sd[f"features.{i + 1}.bias"] = torch.randn(cout, generator=g) * 0.1
+        sd[f"features.{i + 1}.running_mean"] = torch.randn(cout, generator=g) * 0.1
+        sd[f"features.{i + 1}.running_var"] = torch.rand(cout, generator=g) + 0.5
+        sd[f"features.{i + 1}.num_batches_tracked"] = torch.tensor(1000)
+    return sd | _random(CLASSIFIER, seed + 1)
+
+
+def test_vgg16_bn_expected_names() -> None:
+    want = {}
+    for i, cin, cout in TORCHVISION_VGG16_BN_CONVS:
+        want[f"features.{i}.weight"] = (cout, cin, 3, 3)
+        want[f"features.{i}.bias"] = (cout,)
+        for n in ("weight", "bias", "running_mean", "running_var"):
+            want[f"features.{i + 1}.{n}"] = (cout,)
+    assert VGG16_BN_FEATURES == want
+    assert VGG16_BN_PARAMETERS == 14_723_136  # 138,365,992 less the classifier's 123,642,856
+
+
+def test_import_vgg16_bn_and_load_into_apr(tmp_path: Path) -> None:
+    from pmrs.apr import AprNet
+
+    sd = _torchvision_vgg16_bn(5)
+    src = tmp_path / "vgg16_bn-6c64b313.pth"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in sd.items()}}, src)
+    dst = tmp_path / "vgg16_bn.safetensors"
+    report = import_vgg16(src, dst)  # detected from features.1.running_mean
+    assert report["arch"] == "vgg16_bn"
+    assert report["tensors"] == 78
+    assert report["dropped"] == 13 + 6  # num_batches_tracked + classifier
+    assert report["parameters"] == 14_723_136
+    out = read_tensors(dst)
+    assert len(out) == 78 and not any("num_batches" in k for k in out)
+    for name, t in out.items():
+        assert t.dtype == torch.float32
+        assert torch.equal(t, sd[name]), name
+    assert read_state(dst)["kind"] == "vgg16_bn-backbone"
+    assert import_vgg16(src, tmp_path / "again.safetensors", arch="vgg16_bn")["tensors"] == 78
+
+    # Into a vgg16_bn APR: convs, batch norms and running statistics; the rest untouched.
+    torch.manual_seed(0)
+    apr = AprNet(feature_dim=8, adapt_hidden=4, backbone="vgg16_bn")
+    params = apr.named_parameters()
+    before = {k: t.detach().clone() for k, t in params.items()}
+    assert load_backbone_into(params, dst) == 78
+    now = apr.named_parameters()
+    for name, t in now.items():
+        if name.startswith("features."):
+            assert torch.equal(t.detach(), sd[name]), name
+        else:
+            assert torch.equal(t.detach(), before[name]), name
+    assert now["features.1.weight"].requires_grad
+    assert not now["features.1.running_mean"].requires_grad
+    # The network runs on what was imported (eval mode: the imported running statistics).
+    x = torch.rand(2, 32, 32, 3)
+    fresh = AprNet(feature_dim=8, adapt_hidden=4, backbone="vgg16_bn")
+    fresh.load_state_dict(before)
+    assert not torch.equal(apr(x).pose, fresh(x).pose)
+
+    # Into a plain VGG-16 APR, or the other way round: refused, naming the backbone.
+    plain = AprNet(feature_dim=8, adapt_hidden=4)
+    with pytest.raises(CheckpointError, match=r"backbone='vgg16_bn'") as info:
+        load_backbone_into(plain.named_parameters(), dst)
+    assert "features.1.running_mean" in str(info.value)
+    with pytest.raises(CheckpointError, match="missing from the checkpoint"):
+        load_backbone_into(params, dst, arch="vgg16")
+    compact = AprNet(feature_dim=8, adapt_hidden=4, backbone="compact")
+    with pytest.raises(CheckpointError, match="missing from the model"):
+        load_backbone_into(compact.named_parameters(), dst)
 
 
 def test_missing_file(tmp_path: Path) -> None:

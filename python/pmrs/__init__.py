@@ -27,7 +27,7 @@ from .errors import (
     ShapeError,
     TorchError,
 )
-from . import camera, data, metrics, rvs, sampling, se3, synthetic
+from . import camera, data, metrics, retrieval, rvs, sampling, se3, synthetic
 from . import apr, nerf
 from .localize import Localizer, Pose
 from .render import Composited, composite
@@ -41,6 +41,7 @@ __all__ = [
     "se3",
     "metrics",
     "rvs",
+    "retrieval",
     "synthetic",
     "nerf",
     "apr",

@@ -4,7 +4,7 @@ These are the raw bindings; the documented public API is in ``pmrs``, ``pmrs.cam
 ``pmrs.sampling``, ``pmrs.se3``, ``pmrs.metrics`` and ``pmrs.rvs``.
 """
 
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import torch
 
@@ -114,6 +114,19 @@ def rvs_perturb_poses(
     margin_m: float | None = None,
 ) -> Tensor: ...
 
+# --- retrieval (pm_render::retrieval) ---------------------------------------------------------
+def retrieval_thumbnail_descriptors(images: Tensor, size: int = 32) -> Tensor: ...
+def retrieval_nearest(query: Tensor, database: Tensor, k: int = 1) -> tuple[Tensor, Tensor]: ...
+
+class RetrievalIndex:
+    def __init__(self, train_images: Tensor, train_c2w: Tensor, size: int = 32) -> None: ...
+    def __len__(self) -> int: ...
+    @property
+    def size(self) -> int: ...
+    def descriptors(self) -> Tensor: ...
+    def localize(self, query_images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(c2w [Q,4,4] float64, indices [Q] int64, scores [Q] float64), CPU tensors."""
+
 # --- datasets (pm_render::data) --------------------------------------------------------------
 class PosedImages:
     names: list[str]
@@ -221,9 +234,12 @@ def nerf_nerfw_loss(
 
 # --- APRNet (pm_apr::apr) -------------------------------------------------------------------
 class AprNet:
-    """VGG-16 pose regressor + DFNet features: images [B,H,W,3] in [0,1] (H, W >= 32)."""
+    """Pose regressor + DFNet features: images [B,H,W,3] in [0,1] (H, W >= 32); backbone
+    "vgg16" (torchvision names), "vgg16_bn" (torchvision names) or "compact" (small, batch
+    norm); a bad name raises pmrs.ConfigError."""
     def __init__(
         self, *, feature_dim: int = 128, adapt_hidden: int = 64, feature_stride: int = 2,
+        backbone: Literal["vgg16", "vgg16_bn", "compact"] = "vgg16",
         dtype: str = "float32", device: str = "cpu",
     ) -> None: ...
     @property

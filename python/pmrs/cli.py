@@ -7,7 +7,7 @@ Commands::
     pmrs nerf presets
     pmrs apr train --config FILE [same options as nerf train]    APRNet / PMNet (Exp. 1-4)
     pmrs apr finetune --config FILE [same options]               PMNet_ud (Exp. 5-6)
-    pmrs weights import-vgg16 SRC DST     torchvision VGG-16 (.pth / .safetensors) -> pmrs
+    pmrs weights import-vgg16 SRC DST     torchvision VGG-16 / VGG-16-BN (.pth, .safetensors)
 
 ``--set`` overrides any configuration value with a dotted key (``--set stage1.steps=100``);
 ``--resume`` continues the newest checkpoint of the run directory (its saved ``config.toml``
@@ -45,8 +45,10 @@ def _parser() -> argparse.ArgumentParser:
                                 "100/50/25 %% study: 1, 0.5, 0.25); sets apr.train_fraction")
     w = sub.add_parser("weights", help="pretrained weights")
     wsub = w.add_subparsers(dest="weights_command", required=True)
-    imp = wsub.add_parser("import-vgg16", help="convert a torchvision VGG-16 state dict")
-    imp.add_argument("src", type=Path, help="vgg16-*.pth or .safetensors (torchvision names)")
+    imp = wsub.add_parser("import-vgg16",
+                          help="convert a torchvision VGG-16 or VGG-16-BN state dict")
+    imp.add_argument("src", type=Path,
+                     help="vgg16-*.pth / vgg16_bn-*.pth or .safetensors (torchvision names)")
     imp.add_argument("dst", type=Path, help="output .safetensors (pmrs checkpoint format)")
     return p
 

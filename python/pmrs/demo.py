@@ -152,12 +152,14 @@ def main() -> int:
         c2w_pred = apr_train.pose12_to_c2w(out.pose)
         hist = pmrs.nerf.luminance_histogram(apr_train._f32(img))
         settings = apr_train._settings(cfg, data)
+        stride = cfgmod.posemap_stride_for(cfg.render.posemap_stride, data.intrinsics.height,
+                                           data.intrinsics.width)
         rendered = nerf.render_image(c2w_pred[0], data.intrinsics, hist, settings,
                                      chunk=cfg.render.chunk).rgb
         pm_pred = nerf.render_posemap(c2w_pred, data.intrinsics, hist, settings,
-                                      stride=cfg.render.posemap_stride)[0]
+                                      stride=stride)[0]
         pm_gt = nerf.render_posemap(data.test_c2w[i:i + 1].to(device), data.intrinsics, hist,
-                                    settings, stride=cfg.render.posemap_stride)[0]
+                                    settings, stride=stride)[0]
     plots.append(report.plot_posemap_panel(
         apr_train._f32(img[0]), rendered.cpu(), pm_pred.cpu(), out.features[0].cpu(),
         OUT / "posemap-panel.png", posemap_gt=pm_gt.cpu()))

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 from . import _core
 from . import se3 as _se3
-from .errors import CheckpointError, PmFileNotFoundError, ShapeError
+from .errors import CheckpointError, ConfigError, PmFileNotFoundError, ShapeError
 
 __all__ = ["Pose", "Localizer"]
 
@@ -108,10 +108,21 @@ class Localizer:
             raise CheckpointError(f"{checkpoint}: not an APR checkpoint (format "
                                   f"{state.get('format')!r}, expected 'pmrs-apr-1')")
         a = state["apr"]
-        apr = AprNet(feature_dim=a["feature_dim"], feature_stride=a["feature_stride"],
-                     device=device)
+        tensors = ckpt.read_tensors(checkpoint)
+        # backbone: absent from checkpoints written before backbones were selectable (vgg16).
+        # adapt_hidden: from the state, else from the tensors, else the default (as pm-eval).
+        extra = {}
+        if a.get("adapt_hidden") is not None:
+            extra["adapt_hidden"] = a["adapt_hidden"]
+        elif "adapt1.conv1.weight" in tensors:
+            extra["adapt_hidden"] = tensors["adapt1.conv1.weight"].shape[0]
         try:
-            apr.load_state_dict(ckpt.read_tensors(checkpoint))
+            apr = AprNet(feature_dim=a["feature_dim"], feature_stride=a["feature_stride"],
+                         backbone=a.get("backbone", "vgg16"), device=device, **extra)
+        except ConfigError as e:  # e.g. an unknown backbone
+            raise CheckpointError(f"{checkpoint}: invalid APR configuration: {e}") from e
+        try:
+            apr.load_state_dict(tensors)
         except Exception as e:  # a ConfigError naming the tensor
             raise CheckpointError(f"{checkpoint}: {e}") from e
         return cls(apr, state, device)

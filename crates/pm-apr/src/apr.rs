@@ -1,30 +1,64 @@
-//! APRNet: DFNet / PoseMap's absolute pose regressor, a VGG-16 backbone with a linear pose head
-//! and DFNet's hypercolumn feature extractor.
+//! APRNet: DFNet / PoseMap's absolute pose regressor, a convolutional backbone with a linear
+//! pose head and DFNet's hypercolumn feature extractor.
+//!
+//! Three backbones ([`Backbone`], [`AprConfig::backbone`]):
+//!
+//! * [`Backbone::Vgg16`] (the default, DFNet's): torchvision's `vgg16().features`, 13 conv
+//!   3x3 pad 1 + ReLU, 5 max-pools 2x2 stride 2. Needs pretrained weights in practice: without
+//!   batch norm it hardly trains from scratch.
+//! * [`Backbone::Vgg16Bn`]: torchvision's `vgg16_bn().features`, the same with a batch norm
+//!   between each conv and its ReLU.
+//! * [`Backbone::Compact`]: a small batch-norm network for small images (tens of pixels),
+//!   trainable from scratch on a CPU: 5 stages of [conv 3x3 stride 2, conv 3x3 stride 1], each
+//!   conv followed by batch norm + ReLU, channels 32, 64, 128, 256, 256 (2.35 M parameters
+//!   against VGG-16's 14.7 M). Its stride-2 convs (pad 1) give `ceil(H / 2)`, so stage k's
+//!   output is `ceil(H / 2^k)`.
 //!
 //! ```text
 //! images [B, H, W, 3] in [0, 1]
 //!   --> NCHW, (x - ImageNet mean) / ImageNet std              (inside the model)
-//!   --> VGG-16 `features` (13 conv 3x3 pad 1 + ReLU, 5 max-pools 2x2 stride 2)
-//!         conv1_2 (features.2), conv3_3 (features.14), conv5_3 (features.28): hypercolumn taps
-//!         (after their ReLU, before the pool)
-//!   --> global average pool of the last pool's output [B, 512] --> pose_head: Linear 512 -> 12
-//!         (a row-major 3x4 c2w [R | t]; no activation)
-//! taps --> adapt{1,2,3}: conv1 1x1 (C_in -> adapt_hidden) + ReLU, conv2 5x5 pad 2
+//!   --> backbone; three hypercolumn taps (after their ReLU, before any pool):
+//!         vgg16     conv1_2 (features.2, 64 ch, H)    conv3_3 (features.14, 256 ch, H/4)
+//!                   conv5_3 (features.28, 512 ch, H/16)
+//!         vgg16_bn  conv1_2 (features.3..5, 64 ch, H) conv3_3 (features.20..22, 256 ch, H/4)
+//!                   conv5_3 (features.40..42, 512 ch, H/16)
+//!         compact   stage 1 (backbone.1, 32 ch, H/2)  stage 3 (backbone.5, 128 ch, H/8)
+//!                   stage 5 (backbone.9, 256 ch, H/32)
+//!   --> global average pool of the last feature map (after the last pool for VGG, of
+//!       backbone.9 for compact) [B, C] --> pose_head: Linear C -> 12, C = 512 (VGG) or
+//!       256 (compact) (a row-major 3x4 c2w [R | t]; no activation)
+//! taps --> adapt{1,2,3}: conv1 1x1 (C_tap -> adapt_hidden) + ReLU, conv2 5x5 pad 2
 //!          (adapt_hidden -> feature_dim), bn BatchNorm2d(feature_dim)
 //!      --> at (h, w) = (floor(H / s), floor(W / s)), s = feature_stride: a tap larger than
-//!          that (conv1_2 for s > 1) is area-averaged down to it *before* its block (the 5x5
-//!          conv at full resolution dominates the cost on CPU); smaller ones are adapted at
-//!          their resolution, then resized bilinearly (align_corners = false)
+//!          that along a dimension (conv1_2 for s > 1) is area-averaged down to it along that
+//!          dimension *before* its block (the 5x5 conv at full resolution dominates the cost on
+//!          CPU); a tap (or what remains of it) smaller than (h, w) is adapted at its
+//!          resolution, then resized bilinearly (align_corners = false)
 //!      --> stacked [B, 3, feature_dim, h, w]
 //! ```
 //!
-//! Variable names (the checkpoint format, torchvision-compatible for the backbone):
-//! `features.{0,2,5,7,10,12,14,17,19,21,24,26,28}.{weight,bias}` (weights `[out, in, 3, 3]`,
-//! as `torchvision.models.vgg16().features`; the indices 1, 3, ... are ReLUs and 4, 9, 16, 23,
-//! 30 the max-pools, which hold no variables), `pose_head.{weight,bias}` (`[12, 512]`, `[12]`),
-//! `adapt{1,2,3}.conv1.{weight,bias}`, `adapt{1,2,3}.conv2.{weight,bias}` and
-//! `adapt{1,2,3}.bn.{weight,bias,running_mean,running_var}` (batch norm: eps 1e-5, momentum
-//! 0.1, as `torch.nn.BatchNorm2d`; there is no `num_batches_tracked`).
+//! Variable names (the checkpoint format, torchvision-compatible for the VGG backbones):
+//!
+//! * vgg16: `features.{0,2,5,7,10,12,14,17,19,21,24,26,28}.{weight,bias}` (weights
+//!   `[out, in, 3, 3]`, as `torchvision.models.vgg16().features`; the indices 1, 3, ... are
+//!   ReLUs and 4, 9, 16, 23, 30 the max-pools, which hold no variables).
+//! * vgg16_bn: as `torchvision.models.vgg16_bn().features`: convs
+//!   `features.{0,3,7,10,14,17,20,24,27,30,34,37,40}.{weight,bias}` (with bias, as
+//!   torchvision's), each followed by its batch norm at the next index
+//!   (`features.{1,4,8,...,41}.{weight,bias,running_mean,running_var}`) and a ReLU at the one
+//!   after; max-pools at 6, 13, 23, 33, 43.
+//! * compact: `backbone.{k}.conv.weight` (`[out, in, 3, 3]`, no bias: batch norm follows) and
+//!   `backbone.{k}.bn.{weight,bias,running_mean,running_var}`, `k = 0..=9` (even `k`: stride
+//!   2; out channels 32, 32, 64, 64, 128, 128, 256, 256, 256, 256).
+//! * every backbone: `pose_head.{weight,bias}` (`[12, C]`, `[12]`),
+//!   `adapt{1,2,3}.conv1.{weight,bias}`, `adapt{1,2,3}.conv2.{weight,bias}` and
+//!   `adapt{1,2,3}.bn.{weight,bias,running_mean,running_var}`.
+//!
+//! Batch norms: eps 1e-5, momentum 0.1, as `torch.nn.BatchNorm2d`; there is no
+//! `num_batches_tracked`. Train mode normalises with the batch statistics and updates the
+//! running ones; eval mode uses the running ones. As PyTorch, train mode needs more than one
+//! value per channel at each batch norm (`B * h * w > 1`: compact's last stage is 1x1 for
+//! 32x32 images, so it needs a batch of 2 there).
 //!
 //! Initialisation (fresh models; pretrained weights are loaded with
 //! [`AprNet::load_variables`]): convolution weights Kaiming-uniform (tch's default, fan-in,
@@ -34,6 +68,8 @@
 
 use crate::{AprError, Result};
 use pm_render::{check, RenderError};
+use std::fmt;
+use std::str::FromStr;
 use tch::{nn, Device, Kind, Tensor};
 
 /// ImageNet channel means (RGB) subtracted inside [`AprNet`].
@@ -42,7 +78,8 @@ pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB) dividing inside [`AprNet`].
 pub const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
 
-/// Smallest image height and width: five 2x2 max-pools need 32 pixels.
+/// Smallest image height and width: every backbone downsamples by 32 (five 2x2 max-pools or
+/// five stride-2 convolutions).
 pub const MIN_IMAGE_SIZE: i64 = 32;
 
 /// Number of pose outputs (a row-major 3x4 `[R | t]`).
@@ -55,39 +92,152 @@ pub const POSE_HEAD_INIT: f64 = 1e-3;
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
 
-/// One entry of VGG-16's `features`: a 3x3 convolution + ReLU (torchvision index, in, out
-/// channels), or a 2x2 max-pool.
-#[derive(Debug, Clone, Copy)]
-enum VggLayer {
-    Conv(i64, i64, i64),
-    Pool,
-}
-
-/// torchvision's `vgg16().features` (configuration "D").
-const VGG16: [VggLayer; 18] = [
-    VggLayer::Conv(0, 3, 64),
-    VggLayer::Conv(2, 64, 64),
-    VggLayer::Pool,
-    VggLayer::Conv(5, 64, 128),
-    VggLayer::Conv(7, 128, 128),
-    VggLayer::Pool,
-    VggLayer::Conv(10, 128, 256),
-    VggLayer::Conv(12, 256, 256),
-    VggLayer::Conv(14, 256, 256),
-    VggLayer::Pool,
-    VggLayer::Conv(17, 256, 512),
-    VggLayer::Conv(19, 512, 512),
-    VggLayer::Conv(21, 512, 512),
-    VggLayer::Pool,
-    VggLayer::Conv(24, 512, 512),
-    VggLayer::Conv(26, 512, 512),
-    VggLayer::Conv(28, 512, 512),
-    VggLayer::Pool,
+/// torchvision's VGG-16 (configuration "D"): output channels of each 3x3 conv, 0 for a 2x2
+/// max-pool.
+const VGG16_CFG: [i64; 18] = [
+    64, 64, 0, 128, 128, 0, 256, 256, 256, 0, 512, 512, 512, 0, 512, 512, 512, 0,
 ];
 
-/// The hypercolumn taps: (torchvision index of the conv, its output channels) for conv1_2,
+/// The hypercolumn taps of the VGG backbones: ordinals (among the 13 convs) of conv1_2,
 /// conv3_3 and conv5_3 (DFNet's layers).
-const TAPS: [(i64, i64); 3] = [(2, 64), (14, 256), (28, 512)];
+const VGG_TAPS: [usize; 3] = [1, 6, 12];
+
+/// Output channels of the compact backbone's 5 stages (2 convs each, the first of stride 2).
+const COMPACT_STAGES: [i64; 5] = [32, 64, 128, 256, 256];
+
+/// The compact backbone's taps: conv indices `k` (end of stages 1, 3 and 5).
+const COMPACT_TAPS: [usize; 3] = [1, 5, 9];
+
+/// The backbone of [`AprNet`] (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Backbone {
+    /// torchvision's `vgg16().features` (DFNet's backbone).
+    #[default]
+    Vgg16,
+    /// torchvision's `vgg16_bn().features`.
+    Vgg16Bn,
+    /// A small batch-norm network (10 convs, 2.35 M parameters) for small images.
+    Compact,
+}
+
+impl Backbone {
+    /// Every backbone.
+    pub const ALL: [Self; 3] = [Self::Vgg16, Self::Vgg16Bn, Self::Compact];
+
+    /// The name (`"vgg16"`, `"vgg16_bn"` or `"compact"`), as [`FromStr`] parses it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Vgg16 => "vgg16",
+            Self::Vgg16Bn => "vgg16_bn",
+            Self::Compact => "compact",
+        }
+    }
+
+    /// Channels of the three hypercolumn taps (the adaptation blocks' inputs).
+    pub fn tap_channels(self) -> [i64; 3] {
+        match self {
+            Self::Vgg16 | Self::Vgg16Bn => [64, 256, 512],
+            Self::Compact => [COMPACT_STAGES[0], COMPACT_STAGES[2], COMPACT_STAGES[4]],
+        }
+    }
+
+    /// Channels of the last feature map: the pose head's input width.
+    pub fn out_channels(self) -> i64 {
+        match self {
+            Self::Vgg16 | Self::Vgg16Bn => 512,
+            Self::Compact => COMPACT_STAGES[4],
+        }
+    }
+
+    /// The layers, in order.
+    fn layers(self) -> Vec<LayerSpec> {
+        let mut out = Vec::new();
+        match self {
+            Self::Vgg16 | Self::Vgg16Bn => {
+                let with_bn = self == Self::Vgg16Bn;
+                let (mut index, mut ordinal, mut c_in) = (0i64, 0usize, 3i64);
+                for c_out in VGG16_CFG {
+                    if c_out == 0 {
+                        out.push(LayerSpec::Pool);
+                        index += 1;
+                        continue;
+                    }
+                    out.push(LayerSpec::Conv {
+                        conv: format!("features.{index}"),
+                        bn: with_bn.then(|| format!("features.{}", index + 1)),
+                        c_in,
+                        c_out,
+                        stride: 1,
+                        bias: true,
+                        tap: VGG_TAPS.contains(&ordinal),
+                    });
+                    // conv, [batch norm,] ReLU.
+                    index += if with_bn { 3 } else { 2 };
+                    ordinal += 1;
+                    c_in = c_out;
+                }
+            }
+            Self::Compact => {
+                let mut c_in = 3;
+                for k in 0..2 * COMPACT_STAGES.len() {
+                    let c_out = COMPACT_STAGES[k / 2];
+                    out.push(LayerSpec::Conv {
+                        conv: format!("backbone.{k}.conv"),
+                        bn: Some(format!("backbone.{k}.bn")),
+                        c_in,
+                        c_out,
+                        stride: if k % 2 == 0 { 2 } else { 1 },
+                        bias: false,
+                        tap: COMPACT_TAPS.contains(&k),
+                    });
+                    c_in = c_out;
+                }
+            }
+        }
+        out
+    }
+}
+
+impl fmt::Display for Backbone {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Backbone {
+    type Err = AprError;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|b| b.as_str() == s)
+            .ok_or_else(|| {
+                let names: Vec<String> = Self::ALL
+                    .iter()
+                    .map(|b| format!("{:?}", b.as_str()))
+                    .collect();
+                config_err(
+                    "backbone",
+                    format!("expected one of {}, got {s:?}", names.join(", ")),
+                )
+            })
+    }
+}
+
+/// One layer of a backbone: a 3x3 convolution (pad 1; variable path, optional batch norm
+/// path, channels, stride, bias; hypercolumn tap after its ReLU), or a 2x2 max-pool.
+#[derive(Debug, Clone)]
+enum LayerSpec {
+    Conv {
+        conv: String,
+        bn: Option<String>,
+        c_in: i64,
+        c_out: i64,
+        stride: i64,
+        bias: bool,
+        tap: bool,
+    },
+    Pool,
+}
 
 /// Configuration of [`AprNet`] (defaults: DFNet's feature extractor, at half resolution).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,6 +249,8 @@ pub struct AprConfig {
     /// The feature maps are resized to the input resolution divided by this (rounded down),
     /// `1..=32`. Default 2 (half resolution) to bound memory; DFNet uses 1.
     pub feature_stride: i64,
+    /// The backbone (default [`Backbone::Vgg16`], DFNet's).
+    pub backbone: Backbone,
 }
 
 impl Default for AprConfig {
@@ -107,6 +259,7 @@ impl Default for AprConfig {
             feature_dim: 128,
             adapt_hidden: 64,
             feature_stride: 2,
+            backbone: Backbone::Vgg16,
         }
     }
 }
@@ -143,40 +296,58 @@ impl AprConfig {
     }
 }
 
-/// A 2-d convolution (stride 1, `padding = k / 2`), `torch.nn.Conv2d` layout.
+/// A 2-d convolution (`padding = k / 2`), `torch.nn.Conv2d` layout.
 #[derive(Debug)]
 struct Conv {
     ws: Tensor,
-    bs: Tensor,
+    bs: Option<Tensor>,
     padding: i64,
+    stride: i64,
 }
 
 impl Conv {
+    /// Stride 1, with bias.
     fn new(p: &nn::Path<'_>, c_in: i64, c_out: i64, k: i64) -> Result<Self> {
+        Self::with(p, c_in, c_out, k, 1, true)
+    }
+
+    fn with(
+        p: &nn::Path<'_>,
+        c_in: i64,
+        c_out: i64,
+        k: i64,
+        stride: i64,
+        bias: bool,
+    ) -> Result<Self> {
         let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
         let ws = p.f_var(
             "weight",
             &[c_out, c_in, k, k],
             nn::init::DEFAULT_KAIMING_UNIFORM,
         )?;
-        let bs = p.f_var(
-            "bias",
-            &[c_out],
-            nn::Init::Uniform {
-                lo: -bound,
-                up: bound,
-            },
-        )?;
+        let bs = if bias {
+            Some(p.f_var(
+                "bias",
+                &[c_out],
+                nn::Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             ws,
             bs,
             padding: k / 2,
+            stride,
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let p = self.padding;
-        Ok(x.f_conv2d(&self.ws, Some(&self.bs), [1, 1], [p, p], [1, 1], 1)?)
+        let (p, s) = (self.padding, self.stride);
+        Ok(x.f_conv2d(&self.ws, self.bs.as_ref(), [s, s], [p, p], [1, 1], 1)?)
     }
 
     fn relu(&self, x: &Tensor) -> Result<Tensor> {
@@ -187,6 +358,8 @@ impl Conv {
 /// `torch.nn.BatchNorm2d` (affine, tracked running statistics).
 #[derive(Debug)]
 struct BatchNorm {
+    /// Variable path (for errors).
+    name: String,
     ws: Tensor,
     bs: Tensor,
     running_mean: Tensor,
@@ -196,6 +369,7 @@ struct BatchNorm {
 impl BatchNorm {
     fn new(p: &nn::Path<'_>, channels: i64) -> Result<Self> {
         Ok(Self {
+            name: p.components().collect::<Vec<_>>().join("."),
             ws: p.f_var("weight", &[channels], nn::Init::Const(1.0))?,
             bs: p.f_var("bias", &[channels], nn::Init::Const(0.0))?,
             running_mean: p.f_zeros_no_train("running_mean", &[channels])?,
@@ -204,6 +378,21 @@ impl BatchNorm {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let s = x.size();
+        // As torch.nn.functional.batch_norm: one value per channel has no variance (and would
+        // make the unbiased running variance NaN).
+        if train && s.len() == 4 && s[0] * s[2] * s[3] <= 1 {
+            return Err(RenderError::Shape {
+                arg: "images".into(),
+                expected: format!(
+                    "more than one value per channel at batch norm {} in train mode (a batch \
+                     of at least 2, or larger images)",
+                    self.name
+                ),
+                got: s,
+            }
+            .into());
+        }
         Ok(x.f_batch_norm(
             Some(&self.ws),
             Some(&self.bs),
@@ -215,6 +404,33 @@ impl BatchNorm {
             true,
         )?)
     }
+}
+
+/// A backbone convolution with its optional batch norm, then ReLU.
+#[derive(Debug)]
+struct ConvBn {
+    conv: Conv,
+    bn: Option<BatchNorm>,
+    /// A hypercolumn tap is taken after the ReLU.
+    tap: bool,
+}
+
+impl ConvBn {
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.conv.forward(x)?;
+        let y = match &self.bn {
+            Some(bn) => bn.forward(&y, train)?,
+            None => y,
+        };
+        Ok(y.f_relu()?)
+    }
+}
+
+/// A backbone layer.
+#[derive(Debug)]
+enum Layer {
+    Conv(ConvBn),
+    Pool,
 }
 
 /// DFNet's adaptation block: 1x1 conv + ReLU, 5x5 conv, batch norm.
@@ -245,19 +461,19 @@ impl Adapt {
 pub struct AprOutput {
     /// The 12 pose numbers `[B, 12]` (row-major 3x4 c2w `[R | t]`).
     pub pose: Tensor,
-    /// The adapted hypercolumn features `[B, 3, feature_dim, h, w]` (levels conv1_2, conv3_3,
-    /// conv5_3), when asked for.
+    /// The adapted hypercolumn features `[B, 3, feature_dim, h, w]` (the three taps, shallow
+    /// to deep: conv1_2, conv3_3, conv5_3 for VGG), when asked for.
     pub features: Option<Tensor>,
 }
 
-/// APRNet: VGG-16 backbone, linear pose head, DFNet feature extractor (see the module docs).
+/// APRNet: a backbone, linear pose head, DFNet feature extractor (see the module docs).
 #[derive(Debug)]
 pub struct AprNet {
     config: AprConfig,
     kind: Kind,
     vs: nn::VarStore,
-    /// The 13 convolutions of the backbone, in order (pools between them per [`VGG16`]).
-    convs: Vec<Conv>,
+    /// The backbone's layers, in order.
+    layers: Vec<Layer>,
     pose_head_ws: Tensor,
     pose_head_bs: Tensor,
     adapt: [Adapt; 3],
@@ -279,27 +495,43 @@ impl AprNet {
         }
         let mut vs = nn::VarStore::new(device);
         let root = vs.root();
-        let features = root.sub("features");
-        let mut convs = Vec::with_capacity(13);
-        for layer in VGG16 {
-            if let VggLayer::Conv(idx, c_in, c_out) = layer {
-                convs.push(Conv::new(&features.sub(idx.to_string()), c_in, c_out, 3)?);
-            }
+        let mut layers = Vec::new();
+        for spec in config.backbone.layers() {
+            layers.push(match spec {
+                LayerSpec::Conv {
+                    conv,
+                    bn,
+                    c_in,
+                    c_out,
+                    stride,
+                    bias,
+                    tap,
+                } => Layer::Conv(ConvBn {
+                    conv: Conv::with(&sub_path(&root, &conv), c_in, c_out, 3, stride, bias)?,
+                    bn: match bn {
+                        Some(path) => Some(BatchNorm::new(&sub_path(&root, &path), c_out)?),
+                        None => None,
+                    },
+                    tap,
+                }),
+                LayerSpec::Pool => Layer::Pool,
+            });
         }
         let head = root.sub("pose_head");
         let pose_head_ws = head.f_var(
             "weight",
-            &[POSE_DIM, 512],
+            &[POSE_DIM, config.backbone.out_channels()],
             nn::Init::Uniform {
                 lo: -POSE_HEAD_INIT,
                 up: POSE_HEAD_INIT,
             },
         )?;
         let pose_head_bs = head.f_var("bias", &[POSE_DIM], nn::Init::Const(0.0))?;
+        let taps = config.backbone.tap_channels();
         let adapt = [
-            Adapt::new(&root.sub("adapt1"), TAPS[0].1, &config)?,
-            Adapt::new(&root.sub("adapt2"), TAPS[1].1, &config)?,
-            Adapt::new(&root.sub("adapt3"), TAPS[2].1, &config)?,
+            Adapt::new(&root.sub("adapt1"), taps[0], &config)?,
+            Adapt::new(&root.sub("adapt2"), taps[1], &config)?,
+            Adapt::new(&root.sub("adapt3"), taps[2], &config)?,
         ];
         if kind == Kind::Double {
             vs.double();
@@ -313,7 +545,7 @@ impl AprNet {
         Ok(Self {
             config,
             kind,
-            convs,
+            layers,
             pose_head_ws,
             pose_head_bs,
             adapt,
@@ -418,29 +650,27 @@ impl AprNet {
     /// device of the variables) and, with `with_features`, the adapted hypercolumn features
     /// `[B, 3, feature_dim, floor(H / s), floor(W / s)]` (`s = feature_stride`).
     ///
-    /// `train` selects the batch norms' mode: batch statistics, updating the running ones
-    /// (train), or the running statistics (eval). Without `with_features` the adaptation blocks
-    /// do not run, so their running statistics stay unchanged.
+    /// `train` selects the batch norms' mode (the adaptation blocks' and, for vgg16_bn and
+    /// compact, the backbone's): batch statistics, updating the running ones (train; needs more
+    /// than one value per channel at each, see the module docs), or the running statistics
+    /// (eval). Without `with_features` the adaptation blocks do not run, so their running
+    /// statistics stay unchanged.
     pub fn forward(&self, images: &Tensor, train: bool, with_features: bool) -> Result<AprOutput> {
         let (h, w) = self.check_images(images)?;
         let mut x = images
             .f_permute([0, 3, 1, 2])?
             .f_sub(&self.mean)?
             .f_div(&self.std)?;
-        let mut taps: Vec<Tensor> = Vec::with_capacity(TAPS.len());
-        let mut convs = self.convs.iter();
-        for layer in VGG16 {
+        let mut taps: Vec<Tensor> = Vec::with_capacity(3);
+        for layer in &self.layers {
             match layer {
-                VggLayer::Conv(idx, _, _) => {
-                    let conv = convs
-                        .next()
-                        .ok_or_else(|| config_err("features", "missing a convolution".into()))?;
-                    x = conv.relu(&x)?;
-                    if with_features && TAPS.iter().any(|(t, _)| *t == idx) {
+                Layer::Conv(c) => {
+                    x = c.forward(&x, train)?;
+                    if with_features && c.tap {
                         taps.push(x.shallow_clone());
                     }
                 }
-                VggLayer::Pool => {
+                Layer::Pool => {
                     x = x.f_max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false)?;
                 }
             }
@@ -452,19 +682,19 @@ impl AprNet {
             let size = [h / s, w / s];
             let mut levels = Vec::with_capacity(taps.len());
             for (tap, block) in taps.iter().zip(&self.adapt) {
-                // A tap larger than the output (conv1_2 when feature_stride > 1) is
-                // area-averaged down *before* its block: the 5x5 convolution then runs at the
-                // output resolution (4x cheaper at stride 2). Smaller taps are adapted at
-                // their own resolution and upsampled afterwards.
+                // A tap larger than the output along a dimension (conv1_2 when
+                // feature_stride > 1) is area-averaged down along it *before* its block: the
+                // 5x5 convolution then runs at the output resolution (4x cheaper at stride 2).
+                // What is smaller is adapted at its own resolution and upsampled afterwards.
                 let ts = tap.size();
-                let tap = if ts[2] > size[0] || ts[3] > size[1] {
-                    tap.f_adaptive_avg_pool2d(size)?
+                let inner = [ts[2].min(size[0]), ts[3].min(size[1])];
+                let tap = if inner != [ts[2], ts[3]] {
+                    tap.f_adaptive_avg_pool2d(inner)?
                 } else {
                     tap.shallow_clone()
                 };
                 let f = block.forward(&tap, train)?;
-                let fs = f.size();
-                levels.push(if fs[2] == size[0] && fs[3] == size[1] {
+                levels.push(if inner == size {
                     f
                 } else {
                     f.f_upsample_bilinear2d(size, false, None, None)?
@@ -502,7 +732,7 @@ impl AprNet {
             return Err(RenderError::Shape {
                 arg: "images".into(),
                 expected: format!(
-                    "H and W >= {MIN_IMAGE_SIZE} ([B, H, W, 3]; VGG-16 has five 2x2 max-pools)"
+                    "H and W >= {MIN_IMAGE_SIZE} ([B, H, W, 3]; the backbone downsamples by 32)"
                 ),
                 got: s,
             }
@@ -513,6 +743,13 @@ impl AprNet {
         check::same_device("images", images, "the model's variables", self.device())?;
         Ok((s[1], s[2]))
     }
+}
+
+/// The sub-path of `root` at a dotted `path` (`"features.3"`: tch's `sub` takes one component).
+fn sub_path<'a>(root: &nn::Path<'a>, path: &str) -> nn::Path<'a> {
+    let mut parts = path.split('.');
+    let first = root.sub(parts.next().unwrap_or_default());
+    parts.fold(first, |p, c| p.sub(c))
 }
 
 fn is_running_stat(name: &str) -> bool {
@@ -528,6 +765,14 @@ mod tests {
             feature_dim: 8,
             adapt_hidden: 4,
             feature_stride: 2,
+            backbone: Backbone::Vgg16,
+        }
+    }
+
+    fn small_with(backbone: Backbone) -> AprConfig {
+        AprConfig {
+            backbone,
+            ..small()
         }
     }
 
@@ -922,6 +1167,298 @@ mod tests {
         ] {
             err_starts(net.forward(&bad, false, true), "images");
             err_starts(net.features(&bad, false), "images");
+        }
+    }
+
+    /// torchvision's `vgg16_bn().features`, written out by hand: (index of each conv, in,
+    /// out channels); its batch norm is at index + 1, the ReLU at + 2, max-pools at 6, 13, 23,
+    /// 33 and 43.
+    const TORCHVISION_VGG16_BN_CONVS: [(i64, i64, i64); 13] = [
+        (0, 3, 64),
+        (3, 64, 64),
+        (7, 64, 128),
+        (10, 128, 128),
+        (14, 128, 256),
+        (17, 256, 256),
+        (20, 256, 256),
+        (24, 256, 512),
+        (27, 512, 512),
+        (30, 512, 512),
+        (34, 512, 512),
+        (37, 512, 512),
+        (40, 512, 512),
+    ];
+
+    fn shapes(net: &AprNet, prefix: &str) -> Vec<(String, Vec<i64>)> {
+        let mut v: Vec<(String, Vec<i64>)> = net
+            .variables()
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(n, t)| (n.clone(), t.size()))
+            .collect();
+        v.sort();
+        v
+    }
+
+    fn sorted(mut v: Vec<(String, Vec<i64>)>) -> Vec<(String, Vec<i64>)> {
+        v.sort();
+        v
+    }
+
+    /// Parameters of the pose head and the three adaptation blocks (feature_dim 8,
+    /// adapt_hidden 4) for taps of `c` channels and a last map of `last` channels.
+    fn head_and_adapt(c: [i64; 3], last: i64) -> i64 {
+        let adapt: i64 = c.iter().map(|c| c * 4 + 4 + 4 * 8 * 25 + 8 + 2 * 8).sum();
+        last * 12 + 12 + adapt
+    }
+
+    #[test]
+    fn apr_vgg16_bn_names_match_torchvision() {
+        let net =
+            AprNet::new(small_with(Backbone::Vgg16Bn), Kind::Float, Device::Cpu).expect("net");
+        let mut expected = Vec::new();
+        for (i, c_in, c_out) in TORCHVISION_VGG16_BN_CONVS {
+            expected.push((format!("features.{i}.weight"), vec![c_out, c_in, 3, 3]));
+            expected.push((format!("features.{i}.bias"), vec![c_out]));
+            for s in ["weight", "bias", "running_mean", "running_var"] {
+                expected.push((format!("features.{}.{s}", i + 1), vec![c_out]));
+            }
+        }
+        assert_eq!(shapes(&net, "features."), sorted(expected));
+        let head = shapes(&net, "pose_head.");
+        assert_eq!(
+            head,
+            sorted(vec![
+                ("pose_head.weight".into(), vec![12, 512]),
+                ("pose_head.bias".into(), vec![12]),
+            ])
+        );
+        for (i, c) in [(1, 64), (2, 256), (3, 512)] {
+            assert_eq!(
+                shapes(&net, &format!("adapt{i}.conv1.weight")),
+                [(format!("adapt{i}.conv1.weight"), vec![4, c, 1, 1])]
+            );
+        }
+        // 14,723,136: torchvision's vgg16_bn (138,365,992) less its classifier (123,642,856).
+        assert_eq!(
+            net.parameter_count(),
+            14_723_136 + head_and_adapt([64, 256, 512], 512)
+        );
+        // 13 backbone + 3 adaptation batch norms, two running statistics each.
+        let stats = net
+            .variables()
+            .iter()
+            .filter(|(n, _)| is_running_stat(n))
+            .count();
+        assert_eq!(stats, 32);
+        assert_eq!(net.config().backbone, Backbone::Vgg16Bn);
+    }
+
+    #[test]
+    fn apr_compact_names_and_shapes() {
+        let net =
+            AprNet::new(small_with(Backbone::Compact), Kind::Float, Device::Cpu).expect("net");
+        assert!(shapes(&net, "features.").is_empty());
+        let channels = [32, 32, 64, 64, 128, 128, 256, 256, 256, 256];
+        let mut expected = Vec::new();
+        let mut c_in = 3;
+        for (k, c) in channels.into_iter().enumerate() {
+            expected.push((format!("backbone.{k}.conv.weight"), vec![c, c_in, 3, 3]));
+            for s in ["weight", "bias", "running_mean", "running_var"] {
+                expected.push((format!("backbone.{k}.bn.{s}"), vec![c]));
+            }
+            c_in = c;
+        }
+        assert_eq!(shapes(&net, "backbone."), sorted(expected));
+        assert_eq!(
+            shapes(&net, "pose_head."),
+            sorted(vec![
+                ("pose_head.weight".into(), vec![12, 256]),
+                ("pose_head.bias".into(), vec![12]),
+            ])
+        );
+        for (i, c) in [(1, 32), (2, 128), (3, 256)] {
+            assert_eq!(
+                shapes(&net, &format!("adapt{i}.conv1.weight")),
+                [(format!("adapt{i}.conv1.weight"), vec![4, c, 1, 1])]
+            );
+        }
+        // Convs: 9 * (3*32 + 32*32 + 32*64 + 64*64 + 64*128 + 128*128 + 128*256 + 3*256*256);
+        // batch norms: 2 * 1472.
+        let convs = 9 * (96 + 1024 + 2048 + 4096 + 8192 + 16384 + 32768 + 3 * 65536);
+        assert_eq!(convs, 2_350_944);
+        assert_eq!(
+            net.parameter_count(),
+            convs + 2944 + head_and_adapt([32, 128, 256], 256)
+        );
+    }
+
+    #[test]
+    fn apr_backbone_output_shapes() {
+        tch::manual_seed(6);
+        for backbone in Backbone::ALL {
+            for stride in [1, 2, 3] {
+                let config = AprConfig {
+                    feature_stride: stride,
+                    ..small_with(backbone)
+                };
+                let net = AprNet::new(config, Kind::Float, Device::Cpu).expect("net");
+                let sizes: &[(i64, i64)] = if stride == 2 {
+                    &[(50, 50), (45, 80), (32, 32), (33, 64)]
+                } else {
+                    &[(50, 50), (45, 80)]
+                };
+                for &(h, w) in sizes {
+                    let x = images(2, h, w, Kind::Float);
+                    for train in [false, true] {
+                        let out = tch::no_grad(|| net.forward(&x, train, true)).expect("forward");
+                        assert_eq!(out.pose.size(), [2, 12], "{backbone} {h}x{w}");
+                        assert_eq!(
+                            out.features.as_ref().map(Tensor::size),
+                            Some(vec![2, 3, 8, h / stride, w / stride]),
+                            "{backbone} {h}x{w} stride {stride}"
+                        );
+                        let f = out.features.expect("features");
+                        assert!(
+                            f.isfinite().all().int64_value(&[]) == 1,
+                            "{backbone} {h}x{w}"
+                        );
+                    }
+                }
+            }
+        }
+        // A compact tap larger along one dimension and smaller along the other: stage 3 of
+        // 33x64 is 5x8, the output at stride 7 is 4x9.
+        let net = AprNet::new(
+            AprConfig {
+                feature_stride: 7,
+                ..small_with(Backbone::Compact)
+            },
+            Kind::Float,
+            Device::Cpu,
+        )
+        .expect("net");
+        let f = tch::no_grad(|| net.features(&images(1, 33, 64, Kind::Float), false))
+            .expect("features");
+        assert_eq!(f.size(), [1, 3, 8, 4, 9]);
+    }
+
+    #[test]
+    fn apr_backbone_batch_norm_modes() {
+        tch::manual_seed(7);
+        for backbone in [Backbone::Vgg16Bn, Backbone::Compact] {
+            let net = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
+            let stats = || -> Vec<(String, Tensor)> {
+                copies(
+                    &net.variables()
+                        .into_iter()
+                        .filter(|(n, _)| is_running_stat(n) && !n.starts_with("adapt"))
+                        .collect::<Vec<_>>(),
+                )
+            };
+            let before = stats();
+            assert_eq!(
+                before.len(),
+                if backbone == Backbone::Compact {
+                    20
+                } else {
+                    26
+                }
+            );
+            let x = images(2, 40, 40, Kind::Float);
+            let e1 = tch::no_grad(|| net.forward(&x, false, false)).expect("eval");
+            for ((n, a), (_, b)) in before.iter().zip(stats().iter()) {
+                assert!(a.equal(b), "{backbone}: {n} changed in eval mode");
+            }
+            // Train mode: the backbone's statistics change (with or without features) and the
+            // output differs from eval mode (batch statistics, not the initial 0 / 1).
+            let t = tch::no_grad(|| net.forward(&x, true, false)).expect("train");
+            for ((n, a), (_, b)) in before.iter().zip(stats().iter()) {
+                assert!(!a.equal(b), "{backbone}: {n} did not change in train mode");
+            }
+            assert!(!t.pose.equal(&e1.pose), "{backbone}");
+            // Eval mode again: deterministic, with the updated running statistics.
+            let after = stats();
+            let e2 = tch::no_grad(|| net.forward(&x, false, false)).expect("eval");
+            let e3 = tch::no_grad(|| net.forward(&x, false, false)).expect("eval");
+            assert!(e2.pose.equal(&e3.pose));
+            assert!(!e2.pose.equal(&e1.pose), "{backbone}");
+            for ((n, a), (_, b)) in after.iter().zip(stats().iter()) {
+                assert!(a.equal(b), "{backbone}: {n} changed in eval mode");
+            }
+        }
+        // One value per channel at a batch norm in train mode is refused (compact: 1x1 at the
+        // last stage of a 32x32 image), as PyTorch does; eval mode and a batch of 2 are fine.
+        let net =
+            AprNet::new(small_with(Backbone::Compact), Kind::Float, Device::Cpu).expect("net");
+        let one = images(1, 32, 32, Kind::Float);
+        let e = net.forward(&one, true, false).expect_err("1x1").to_string();
+        assert!(
+            e.starts_with("images: ") && e.contains("backbone.8.bn"),
+            "{e}"
+        );
+        net.forward(&one, false, true).expect("eval");
+        net.forward(&images(2, 32, 32, Kind::Float), true, true)
+            .expect("batch of 2");
+        net.forward(&images(1, 33, 32, Kind::Float), true, true)
+            .expect("2x1");
+    }
+
+    #[test]
+    fn apr_backbone_gradients() {
+        tch::manual_seed(8);
+        for backbone in [Backbone::Vgg16Bn, Backbone::Compact] {
+            let net = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
+            let x = images(2, 36, 40, Kind::Float);
+            for train in [true, false] {
+                for (_, v) in net.variables() {
+                    let mut g = v.grad();
+                    if g.defined() {
+                        let _ = g.zero_();
+                    }
+                }
+                let out = net.forward(&x, train, true).expect("forward");
+                let f = out.features.expect("features");
+                let wts = Tensor::randn(f.size(), (Kind::Float, Device::Cpu));
+                let pw = Tensor::randn(out.pose.size(), (Kind::Float, Device::Cpu));
+                let loss = (out.pose * pw).sum(Kind::Float) + (f * wts).sum(Kind::Float);
+                loss.backward();
+                for (name, var) in net.trainable_variables() {
+                    let g = var.grad();
+                    assert!(
+                        g.defined(),
+                        "{backbone} {name}: no gradient (train={train})"
+                    );
+                    assert!(
+                        g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                        "{backbone} {name}: zero gradient (train={train})"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn apr_backbone_names_parse() {
+        for b in Backbone::ALL {
+            assert_eq!(b.as_str().parse::<Backbone>().expect("parse"), b);
+            assert_eq!(b.to_string(), b.as_str());
+        }
+        assert_eq!(
+            ["vgg16", "vgg16_bn", "compact"].map(|s| s.parse::<Backbone>().expect("p")),
+            [Backbone::Vgg16, Backbone::Vgg16Bn, Backbone::Compact]
+        );
+        assert_eq!(Backbone::default(), Backbone::Vgg16);
+        assert_eq!(AprConfig::default().backbone, Backbone::Vgg16);
+        for bad in ["VGG16", "vgg16bn", "", "resnet"] {
+            let e = bad.parse::<Backbone>().expect_err("bad");
+            assert!(matches!(&e, AprError::Config { arg, .. } if arg == "backbone"));
+            let msg = e.to_string();
+            assert!(msg.starts_with("backbone: "), "{msg}");
+            for name in ["\"vgg16\"", "\"vgg16_bn\"", "\"compact\""] {
+                assert!(msg.contains(name), "{msg}");
+            }
+            assert!(msg.contains(&format!("{bad:?}")), "{msg}");
         }
     }
 }

@@ -29,6 +29,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
+use crate::apr::Backbone;
 use crate::{AprConfig, AprNet};
 
 /// Value of the `pmrs_format` metadata entry of every pmrs checkpoint.
@@ -176,6 +177,34 @@ pub struct AprSection {
     /// read from the tensors, else [`DEFAULT_ADAPT_HIDDEN`]).
     #[serde(default)]
     pub adapt_hidden: Option<i64>,
+    /// The backbone (`"vgg16"`, `"vgg16_bn"` or `"compact"`; absent or null in checkpoints
+    /// written before backbones were selectable: [`Backbone::Vgg16`]). An unknown name fails
+    /// to parse, naming `apr.backbone`.
+    #[serde(
+        default,
+        deserialize_with = "backbone_from_name",
+        serialize_with = "backbone_to_name"
+    )]
+    pub backbone: Backbone,
+}
+
+fn backbone_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Backbone, D::Error> {
+    match serde_json::Value::deserialize(d)? {
+        serde_json::Value::Null => Ok(Backbone::default()),
+        serde_json::Value::String(name) => name
+            .parse()
+            .map_err(|e| serde::de::Error::custom(format!("apr.{e}"))),
+        other => Err(serde::de::Error::custom(format!(
+            "apr.backbone: expected a string (one of {}), got {other}",
+            Backbone::ALL
+                .map(|b| format!("{:?}", b.as_str()))
+                .join(", ")
+        ))),
+    }
+}
+
+fn backbone_to_name<S: serde::Serializer>(b: &Backbone, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(b.as_str())
 }
 
 /// `state.world`: the mapping of the NeRF world the APR predicts in to the dataset.
@@ -318,6 +347,7 @@ impl AprState {
             feature_dim: self.apr.feature_dim,
             adapt_hidden,
             feature_stride: self.apr.feature_stride,
+            backbone: self.apr.backbone,
         }
     }
 }
@@ -858,6 +888,125 @@ pub fn outliers(train: &[Frame], results: &[FrameResult]) -> Result<OutlierEntry
     })
 }
 
+/// Thumbnail side of `pm-eval --retrieval`.
+pub const RETRIEVAL_SIZE: i64 = pm_render::retrieval::DEFAULT_THUMBNAIL_SIZE;
+
+/// Thumbnail descriptors `[N, 3 * size * size]` (float32, see
+/// `pm_render::retrieval::thumbnail_descriptors`) of the frames' images, decoded and quantised
+/// to 8 bits as [`Evaluator`] does, 64 images at a time (images may differ in size).
+pub fn frame_descriptors(frames: &[Frame], options: &ImageOptions, size: i64) -> Result<Tensor> {
+    if frames.is_empty() {
+        bail!("no frames to describe");
+    }
+    let mut parts = Vec::with_capacity(frames.len());
+    for part in frames.chunks(64) {
+        let paths: Vec<PathBuf> = part.iter().map(|f| f.image_path.clone()).collect();
+        let intr: Vec<_> = part.iter().map(|f| Some(f.intrinsics)).collect();
+        let dist: Vec<_> = part.iter().map(|f| f.distortion).collect();
+        let images = img::load_many(&paths, options, &intr, &dist)?;
+        for (mut im, f) in images.into_iter().zip(part) {
+            quantize_u8(&mut im.data);
+            let x = Tensor::f_from_slice(&im.data)?.f_view([
+                1,
+                im.height as i64,
+                im.width as i64,
+                3,
+            ])?;
+            let d = pm_render::retrieval::thumbnail_descriptors(&x, size)
+                .with_context(|| format!("image {}", f.image_path.display()))?;
+            parts.push(d);
+        }
+    }
+    Ok(Tensor::f_cat(&parts, 0)?)
+}
+
+/// One frame of the retrieval baseline.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RetrievalMatch {
+    /// Frame name.
+    pub name: String,
+    /// The nearest training frame, whose pose is the prediction.
+    pub train_name: String,
+    /// Index of that frame in the training split.
+    pub train_index: usize,
+    /// Cosine similarity of the two descriptors, in `[-1, 1]`.
+    pub score: f64,
+    /// Translation error (dataset units).
+    pub t_err_m: f64,
+    /// Rotation error (degrees).
+    pub r_err_deg: f64,
+}
+
+/// The retrieval baseline of the report (`--retrieval`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RetrievalEntry {
+    /// What it is, in words.
+    pub method: String,
+    /// Thumbnail side.
+    pub size: i64,
+    /// Training frames in the database.
+    pub n_database: usize,
+    /// Seconds of decoding, describing and searching, both splits.
+    pub total_s: f64,
+    /// Errors summary (same thresholds as the APR's).
+    pub summary: SummaryEntry,
+    /// Per-frame matches, in the order of the evaluated frames.
+    pub frames: Vec<RetrievalMatch>,
+}
+
+/// The retrieval baseline (`pm_render::retrieval`): each of `frames` takes the pose of the
+/// training frame (of `train`) with the most similar `size x size` thumbnail descriptor;
+/// errors against `frames`' poses, summarised at the defaults and `thresholds`.
+pub fn retrieval(
+    train: &[Frame],
+    frames: &[Frame],
+    options: &ImageOptions,
+    size: i64,
+    thresholds: &[Threshold],
+) -> Result<RetrievalEntry> {
+    let t0 = Instant::now();
+    if train.is_empty() {
+        bail!("retrieval: the training split is empty");
+    }
+    let db = frame_descriptors(train, options, size).context("retrieval: training images")?;
+    let index = pm_render::retrieval::RetrievalIndex::from_descriptors(
+        db,
+        train.iter().map(|f| f.c2w).collect(),
+        size,
+    )?;
+    let q = frame_descriptors(frames, options, size).context("retrieval: evaluated images")?;
+    let found = index.localize_descriptors(&q)?;
+    let as34 = |m: &Matrix4<f64>| -> HostPose { m.fixed_view::<3, 4>(0, 0).into_owned() };
+    let e = metrics::pose_errors(
+        &found.c2w.iter().map(as34).collect::<Vec<_>>(),
+        &frames.iter().map(|f| as34(&f.c2w)).collect::<Vec<_>>(),
+    )?;
+    let summary = metrics::summarize(&e, thresholds)?;
+    let matches = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| RetrievalMatch {
+            name: f.name.clone(),
+            train_name: train[found.indices[i]].name.clone(),
+            train_index: found.indices[i],
+            score: found.scores[i],
+            t_err_m: e.t_err_m[i],
+            r_err_deg: e.r_err_deg[i],
+        })
+        .collect();
+    Ok(RetrievalEntry {
+        method: format!(
+            "nearest training image by {size}x{size} RGB thumbnail (zero-mean, unit-norm: \
+             normalised cross-correlation); its pose"
+        ),
+        size,
+        n_database: index.len(),
+        total_s: t0.elapsed().as_secs_f64(),
+        summary: (&summary).into(),
+        frames: matches,
+    })
+}
+
 /// One frame of the report.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FrameEntry {
@@ -916,6 +1065,8 @@ pub struct CheckpointEntry {
     pub adapt_hidden: i64,
     /// Feature stride.
     pub feature_stride: i64,
+    /// The backbone (`vgg16`, `vgg16_bn` or `compact`).
+    pub backbone: String,
     /// `float32` / `float64`.
     pub dtype: String,
     /// Trainable parameters.
@@ -964,6 +1115,9 @@ pub struct Report {
     pub summary: SummaryEntry,
     /// Outlier analysis.
     pub outliers: OutlierEntry,
+    /// The retrieval baseline (`--retrieval`; absent from the JSON otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub retrieval: Option<RetrievalEntry>,
     /// Wall times.
     pub timing: Timing,
     /// Per-frame results, in dataset order.
@@ -1000,21 +1154,44 @@ pub fn format_tables(r: &Report) -> String {
         let _ = writeln!(o, "  {k:<22} {v}");
     };
     row(&mut o, "frames", format!("{} (train {})", s.n, d.n_train));
+    // With --retrieval, the baseline's numbers in a second column.
+    let nn = r.retrieval.as_ref().map(|x| &x.summary);
+    let beside = |apr: String, f: &dyn Fn(&SummaryEntry) -> Option<String>| match nn.and_then(f) {
+        Some(v) => format!("{apr:<24} | {v}"),
+        None => apr,
+    };
+    if let Some(x) = &r.retrieval {
+        row(
+            &mut o,
+            "",
+            beside("APR".into(), &|_| {
+                Some(format!(
+                    "retrieval (NN of {}, {}x{})",
+                    x.n_database, x.size, x.size
+                ))
+            }),
+        );
+    }
+    let median =
+        |s: &SummaryEntry| format!("{:.4} m  {:.3} deg", s.median_t_err_m, s.median_r_err_deg);
+    let mean = |s: &SummaryEntry| format!("{:.4} m  {:.3} deg", s.mean_t_err_m, s.mean_r_err_deg);
+    let recall = |s: &SummaryEntry, i: usize| {
+        s.recalls
+            .get(i)
+            .map(|rc| format!("{:>6}  ({}/{})", pct(rc.fraction), rc.count, s.n))
+    };
     row(
         &mut o,
         "median t / r",
-        format!("{:.4} m  {:.3} deg", s.median_t_err_m, s.median_r_err_deg),
+        beside(median(s), &|x| Some(median(x))),
     );
-    row(
-        &mut o,
-        "mean t / r",
-        format!("{:.4} m  {:.3} deg", s.mean_t_err_m, s.mean_r_err_deg),
-    );
-    for rc in &s.recalls {
+    row(&mut o, "mean t / r", beside(mean(s), &|x| Some(mean(x))));
+    for (i, rc) in s.recalls.iter().enumerate() {
+        let apr = recall(s, i).unwrap_or_default();
         row(
             &mut o,
             &format!("recall {}", rc.key),
-            format!("{:>6}  ({}/{})", pct(rc.fraction), rc.count, s.n),
+            beside(apr, &|x| recall(x, i)),
         );
     }
     row(
@@ -1162,6 +1339,100 @@ mod tests {
         let ck = Checkpoint::parse(Path::new("x"), &bytes).expect("parse");
         let s = AprState::from_checkpoint(&ck).expect("state");
         assert_eq!(s.apr_config(&ck).adapt_hidden, 4);
+    }
+
+    #[test]
+    fn backbone_is_read_from_the_state() {
+        tch::manual_seed(11);
+        let config = AprConfig {
+            feature_dim: 8,
+            adapt_hidden: 4,
+            feature_stride: 4,
+            backbone: Backbone::Compact,
+        };
+        let src = AprNet::new(config, Kind::Float, Device::Cpu).expect("net");
+        let vars: Vec<(String, Vec<usize>, Vec<f32>)> = src
+            .variables()
+            .into_iter()
+            .map(|(n, t)| {
+                let shape = t.size().iter().map(|&d| d as usize).collect();
+                let v = Vec::<f32>::try_from(t.detach().reshape([-1])).expect("values");
+                (format!("{MODEL_PREFIX}{n}"), shape, v)
+            })
+            .collect();
+        let named: Vec<(&str, Vec<usize>, Vec<f32>)> = vars
+            .iter()
+            .map(|(n, s, v)| (n.as_str(), s.clone(), v.clone()))
+            .collect();
+        let ck_with = |apr: serde_json::Value| {
+            let mut st = apr_state();
+            st["apr"] = apr;
+            let state = st.to_string();
+            let b = st_bytes(
+                &named,
+                &[("pmrs_format", CHECKPOINT_FORMAT), ("state", &state)],
+            );
+            Checkpoint::parse(Path::new("dir/c.safetensors"), &b).expect("parse")
+        };
+
+        let ck = ck_with(serde_json::json!(
+            {"feature_dim": 8, "feature_stride": 4, "backbone": "compact"}));
+        let s = AprState::from_checkpoint(&ck).expect("state");
+        assert_eq!(s.apr.backbone, Backbone::Compact);
+        let c = s.apr_config(&ck);
+        assert_eq!(c, config); // adapt_hidden 4 from the tensors
+        let net = build_network(&ck, &s, Device::Cpu).expect("build");
+        assert_eq!(net.config().backbone, Backbone::Compact);
+        assert_eq!(net.parameter_count(), src.parameter_count());
+        for ((n, a), (_, b)) in src.variables().iter().zip(net.variables().iter()) {
+            assert!(a.equal(b), "{n}");
+        }
+        // The state serialises the name back.
+        let back = serde_json::to_value(&s.apr).expect("json");
+        assert_eq!(back["backbone"], "compact");
+
+        // No backbone (older checkpoints), or null: vgg16, which these tensors do not fit.
+        for apr in [
+            serde_json::json!({"feature_dim": 8, "feature_stride": 4}),
+            serde_json::json!({"feature_dim": 8, "feature_stride": 4, "backbone": null}),
+        ] {
+            let ck = ck_with(apr);
+            let s = AprState::from_checkpoint(&ck).expect("state");
+            assert_eq!(s.apr.backbone, Backbone::Vgg16);
+            assert_eq!(s.apr_config(&ck).backbone, Backbone::Vgg16);
+            let e = format!(
+                "{:#}",
+                build_network(&ck, &s, Device::Cpu).expect_err("vgg16")
+            );
+            assert!(
+                e.contains("dir/c.safetensors") && e.contains("do not fit"),
+                "{e}"
+            );
+        }
+
+        // An unknown name: a named error listing the valid ones.
+        for bad in [serde_json::json!("resnet50"), serde_json::json!(3)] {
+            let ck = ck_with(serde_json::json!(
+                {"feature_dim": 8, "feature_stride": 4, "backbone": bad}));
+            let e = format!(
+                "{:#}",
+                AprState::from_checkpoint(&ck).expect_err("bad backbone")
+            );
+            assert!(
+                e.contains("dir/c.safetensors") && e.contains("backbone"),
+                "{e}"
+            );
+            if bad.is_string() {
+                assert!(
+                    e.contains("apr.backbone: ")
+                        && e.contains("\"resnet50\"")
+                        && e.contains("\"vgg16\"")
+                        && e.contains("\"vgg16_bn\"")
+                        && e.contains("\"compact\""),
+                    "{e}"
+                );
+            }
+        }
     }
 
     #[test]
@@ -1362,6 +1633,52 @@ mod tests {
     }
 
     #[test]
+    fn retrieval_finds_the_training_frame_of_a_copy() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let mut train = Vec::new();
+        for i in 0..4u32 {
+            let path = dir.path().join(format!("t{i}.png"));
+            image::RgbImage::from_fn(40, 30, |x, y| {
+                let v = ((x * (i + 1) + y * (3 - i)) * 7 % 256) as u8;
+                image::Rgb([v, 255 - v, (x * 6) as u8])
+            })
+            .save(&path)
+            .expect("save");
+            let mut c2w = Matrix4::identity();
+            c2w[(0, 3)] = f64::from(i);
+            let mut f = frame(&format!("train{i}"), c2w);
+            f.image_path = path;
+            f.intrinsics = Intrinsics::new(30.0, 30.0, 20.0, 15.0, 40, 30).expect("k");
+            train.push(f);
+        }
+        // Queries: copies of training frames 2 and 0, with poses 0.5 m off along y.
+        let queries: Vec<Frame> = [2usize, 0]
+            .iter()
+            .map(|&i| {
+                let mut f = train[i].clone();
+                f.name = format!("query{i}");
+                f.c2w[(1, 3)] = 0.5;
+                f
+            })
+            .collect();
+        let r = retrieval(&train, &queries, &ImageOptions::default(), 8, &[]).expect("nn");
+        assert_eq!((r.size, r.n_database), (8, 4));
+        let idx: Vec<usize> = r.frames.iter().map(|m| m.train_index).collect();
+        assert_eq!(idx, [2, 0]);
+        assert_eq!(r.frames[0].train_name, "train2");
+        for m in &r.frames {
+            assert_abs_diff_eq!(m.score, 1.0, epsilon = 1e-5);
+            assert_abs_diff_eq!(m.t_err_m, 0.5, epsilon = 1e-12);
+            assert_abs_diff_eq!(m.r_err_deg, 0.0, epsilon = 1e-9);
+        }
+        assert_abs_diff_eq!(r.summary.median_t_err_m, 0.5, epsilon = 1e-12);
+        assert_eq!(r.summary.recalls.len(), 3);
+        let d = frame_descriptors(&train, &ImageOptions::default(), 8).expect("d");
+        assert_eq!(d.size(), [4, 3 * 8 * 8]);
+        assert!(retrieval(&[], &queries, &ImageOptions::default(), 8, &[]).is_err());
+    }
+
+    #[test]
     fn evaluator_runs_a_tiny_network_end_to_end() {
         // Two 32x32 PNGs in the 7-Scenes-less layout: just frames with paths.
         let dir = tempfile::tempdir().expect("tmp");
@@ -1384,6 +1701,7 @@ mod tests {
                 feature_dim: 4,
                 adapt_hidden: 4,
                 feature_stride: 4,
+                ..AprConfig::default()
             },
             Kind::Float,
             Device::Cpu,

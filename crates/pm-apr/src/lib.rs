@@ -14,7 +14,7 @@ pub mod model;
 pub mod nerf;
 pub mod render;
 
-pub use apr::{AprConfig, AprNet, AprOutput};
+pub use apr::{AprConfig, AprNet, AprOutput, Backbone};
 pub use encoding::positional_encoding;
 pub use hashgrid::{HashConfig, HashEncoding, HashField, OccupancyGrid, OccupancyUpdate};
 pub use model::{FieldConfig, Group, ImageRender, NerfModel};

@@ -1,8 +1,10 @@
-//! Bindings of `pm_apr::apr` (APRNet: VGG-16 pose regressor and DFNet feature extractor).
+//! Bindings of `pm_apr::apr` (APRNet: pose regressor on a VGG-16, VGG-16-BN or compact
+//! backbone, and DFNet feature extractor).
 
 use crate::convert::{named_dict, named_tensors_arg, tensor_arg, to_py};
 use crate::errors::{lock, run_released, BindError};
 use crate::py_nerf::{device_arg, device_name, dtype_arg, dtype_name};
+use pm_apr::apr::Backbone;
 use pm_apr::{AprConfig, AprNet};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -26,19 +28,24 @@ impl PyAprNet {
 impl PyAprNet {
     #[new]
     #[pyo3(signature = (*, feature_dim = 128, adapt_hidden = 64, feature_stride = 2,
-        dtype = "float32", device = "cpu"))]
+        backbone = "vgg16", dtype = "float32", device = "cpu"))]
     fn new(
         py: Python<'_>,
         feature_dim: i64,
         adapt_hidden: i64,
         feature_stride: i64,
+        backbone: &str,
         dtype: &str,
         device: &str,
     ) -> PyResult<Self> {
+        let backbone: Backbone = backbone
+            .parse()
+            .map_err(|e| BindError::from(e).into_py_err(py))?;
         let config = AprConfig {
             feature_dim,
             adapt_hidden,
             feature_stride,
+            backbone,
         };
         let kind = dtype_arg(py, dtype)?;
         let device = device_arg(py, device)?;
@@ -56,6 +63,7 @@ impl PyAprNet {
         d.set_item("feature_dim", c.feature_dim)?;
         d.set_item("adapt_hidden", c.adapt_hidden)?;
         d.set_item("feature_stride", c.feature_stride)?;
+        d.set_item("backbone", c.backbone.as_str())?;
         Ok(d)
     }
 
@@ -138,11 +146,12 @@ impl PyAprNet {
             Ok(m) => {
                 let c = m.config();
                 format!(
-                    "AprNet(feature_dim={}, adapt_hidden={}, feature_stride={}, dtype={}, \
-                     parameters={})",
+                    "AprNet(feature_dim={}, adapt_hidden={}, feature_stride={}, backbone={}, \
+                     dtype={}, parameters={})",
                     c.feature_dim,
                     c.adapt_hidden,
                     c.feature_stride,
+                    c.backbone,
                     dtype_name(m.kind()),
                     m.parameter_count()
                 )

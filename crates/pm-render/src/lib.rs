@@ -2,8 +2,9 @@
 //!
 //! The geometric and rendering core of pmrs: cameras and rays, sampling along rays,
 //! volumetric compositing of colour and features (the PoseMap), SE(3) on the host (nalgebra)
-//! and batched in tch, random-view-synthesis perturbation, and pose metrics. It knows nothing
-//! of Python; the `pmrs` module in `pm-py` binds it.
+//! and batched in tch, random-view-synthesis perturbation, pose metrics, and nearest-neighbour
+//! image retrieval (the localisation baseline, [`retrieval`]). It knows nothing of Python; the
+//! `pmrs` module in `pm-py` binds it.
 //!
 //! Conventions: poses are camera-to-world (`c2w`) unless named `w2c`; camera axes are OpenGL
 //! (x right, y up, looking along -z) unless a name says OpenCV; quaternions are `wxyz`;
@@ -16,6 +17,7 @@ pub mod data;
 pub mod error;
 pub mod fused;
 pub mod metrics;
+pub mod retrieval;
 pub mod rvs;
 pub mod sampling;
 pub mod se3;

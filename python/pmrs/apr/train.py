@@ -20,21 +20,35 @@ poses ``P``::
        + w_rvs         * |APR(NeRF(P')) - P'|^2                          (L_rvs, P' = RVS(P))
        + w_rvs_posemap * |PoseMap(APR(NeRF(P'))) - PoseMap(P')|^2
 
-The PoseMap terms switch on after ``apr.posemap_start`` of the steps (25 %): from scratch,
-early predicted rotations are near-singular 3x3 matrices whose SO(3) projection (SVD) makes
-the PoseMap gradients explode, and PoseMaps far from every view carry no signal. Every step
-clips the global gradient norm to ``apr.grad_clip``.
+``triplet`` is the cosine-distance triplet loss with hard negatives of
+:func:`pmrs.apr.triplet_loss`. The PoseMap terms switch on after ``apr.posemap_start`` of the
+steps (25 %): from scratch, early predicted rotations are near-singular 3x3 matrices whose
+SO(3) projection (SVD) makes the PoseMap gradients explode, and PoseMaps far from every view
+carry no signal.
+
+**Loss balancing** (``apr.max_grad_ratio``, default 0.5): each term's gradient in parameter
+space is computed on its own; L_image and the PoseMap terms (:data:`BALANCED_TERMS`) are
+scaled down where needed so that each gradient norm is at most ``max_grad_ratio`` times
+L_pose's in the same step (see :func:`_optimise`). Measured before this rule: L_posemap's gradient was 10-50x L_pose's and,
+after clipping of the sum, switched L_pose off. L_posemap points the right way only near the
+true pose, so it may refine L_pose's direction but never replace it. Every step then clips the
+global gradient norm to ``apr.grad_clip``. Each term's loss ``L_k``, gradient norm
+``gnorm_k``, scale and share, and the share of active triplets go to ``metrics.jsonl``
+(``"split": "train"`` lines) and TensorBoard (``train/...``) every ``apr.log_every`` steps.
 
 Renders at the true training poses are cached (the NeRF is frozen); the RVS views are a pool of
 ``apr.rvs_pool`` renders refreshed every ``apr.rvs_refresh_every`` steps. NeRF renders are made
-at the APR resolution divided by ``render_downsample`` (2) and upsampled, to keep CPU runs
-short.
+at the APR resolution divided by ``apr.render_downsample`` (default 1: full resolution).
 
 PMNet_ud (``finetune``), batch of unlabelled images ``U``: ``pred = APR(U)``, ``R = NeRF(pred)``
 rendered *with* gradients with respect to the pose,
-``L = w_image |F(U) - F(R)|^2 + w_posemap (1 - cos(PoseMap(pred), PoseMap(APR(R))))``
-(experiment 6; experiment 5 drops the PoseMap term). Batch norm stays in evaluation mode
-(batch 1). This is our reading of the paper's self-supervised objective.
+``L = w_image |F0(U) - F0(R)|^2 + w_posemap (1 - cos(PoseMap(pred), PoseMap(APR(R))))``
+(experiment 6; experiment 5 drops the PoseMap term), where ``F0`` are the DFNet features of a
+frozen copy of the starting model (DFNet keeps its feature extractor fixed in this stage: with
+the APR's own features the loss could fall by making the two feature maps alike instead of by
+moving the pose). Batch norm stays in evaluation mode (batch 1). ``finetune.select`` keeps the
+last model (default; what fine-tuning produced) or the best training-split validation one.
+This is our reading of the paper's self-supervised objective.
 
 Predicted 3x4 poses are projected onto SO(3) (SVD) before rendering and before metrics;
 translation errors are reported in dataset units (metres).
@@ -60,7 +74,7 @@ from ..camera import Intrinsics, image_rays
 from ..errors import CheckpointError, ConfigError
 from ..nerf import NerfModel, RenderSettings, luminance_histogram
 from ..nerf import checkpoint as ckpt
-from ..nerf.config import TrainConfig, config_to_dict, save_config
+from ..nerf.config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 from ..nerf.train import (_StopRequest, load_scene, _ensure_builtin, _lr, _mean, _Log, _seed,
                           build_model, resolve_device)
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
@@ -69,7 +83,6 @@ from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, 
 __all__ = ["AprData", "load_apr_data", "load_nerf", "build_apr", "train_apr", "finetune_apr",
            "evaluate", "predict", "mean_pose_baseline"]
 
-RENDER_DOWNSAMPLE = 2
 APR_FORMAT = "pmrs-apr-1"
 
 
@@ -174,14 +187,22 @@ def build_apr(cfg: TrainConfig, device: str, *, announce: bool = True) -> AprNet
     is set; without it, training starts from scratch (said once)."""
     from ..weights import load_backbone_into
 
-    torch.manual_seed(cfg.seed + 17)
+    torch.manual_seed(cfg.seed + cfg.apr.seed + 17)
     apr = AprNet(feature_dim=cfg.apr.feature_dim, feature_stride=cfg.apr.feature_stride,
-                 device=device)
+                 backbone=cfg.apr.backbone, device=device)
     if cfg.apr.backbone_weights:
         load_backbone_into(apr.named_parameters(), cfg.apr.backbone_weights)
-    elif announce:
-        print("pmrs apr: no backbone_weights given: the VGG-16 backbone trains from scratch")
+    elif announce and cfg.apr.backbone != "compact":
+        print(f"pmrs apr: no backbone_weights given: the {cfg.apr.backbone} backbone trains "
+              "from scratch")
     return apr
+
+
+def _apr_seed(cfg: TrainConfig, stage: int, step: int) -> int:
+    """The random stream of an APR run: the run's ``seed`` (which also fixes the splits) plus
+    ``apr.seed``, so that repeated APR trainings on the same splits and NeRF differ in it
+    alone."""
+    return _seed(cfg.seed + cfg.apr.seed, stage, step)
 
 
 def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
@@ -191,38 +212,47 @@ def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
                           min_transmittance=r.min_transmittance, **changes)
 
 
+def _upsampled(x: torch.Tensor, k: Intrinsics) -> torch.Tensor:
+    """``[B, h, w, 3]`` renders resized bilinearly to the APR input size (a no-op at full
+    resolution), clamped to ``[0, 1]``."""
+    if x.shape[1:3] != (k.height, k.width):
+        x = F.interpolate(x.permute(0, 3, 1, 2), size=(k.height, k.width), mode="bilinear",
+                          align_corners=False).permute(0, 2, 3, 1)
+    return x.clamp(0, 1).contiguous()
+
+
 def _render_small(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,
                   hist: torch.Tensor) -> torch.Tensor:
-    """NeRF renders ``[B, H, W, 3]`` (no gradient) at ``RENDER_DOWNSAMPLE`` x lower resolution,
-    upsampled bilinearly to the APR input size."""
+    """NeRF renders ``[B, H, W, 3]`` (no gradient) at the APR resolution divided by
+    ``apr.render_downsample`` (1: full resolution), upsampled bilinearly to the APR input
+    size."""
     k = data.intrinsics
-    small = k.scaled(RENDER_DOWNSAMPLE)
+    small = k.scaled(cfg.apr.render_downsample) if cfg.apr.render_downsample > 1 else k
     s = _settings(cfg, data)
     out = []
     for i in range(c2w.shape[0]):
         out.append(nerf.render_image(c2w[i], small, hist[i:i + 1], s,
                                      chunk=cfg.render.chunk).rgb)
-    x = torch.stack(out).permute(0, 3, 1, 2)
-    x = F.interpolate(x, size=(k.height, k.width), mode="bilinear", align_corners=False)
-    return x.permute(0, 2, 3, 1).clamp(0, 1).contiguous()
+    return _upsampled(torch.stack(out), k)
 
 
 def _render_grad(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,
                  hist: torch.Tensor) -> torch.Tensor:
-    """One render ``[1, H, W, 3]`` differentiable with respect to ``c2w`` ``[1, 3, 4]``."""
+    """One render ``[1, H, W, 3]`` differentiable with respect to ``c2w`` ``[1, 3, 4]`` (at the
+    resolution of :func:`_render_small`)."""
     k = data.intrinsics
-    small = k.scaled(RENDER_DOWNSAMPLE)
+    small = k.scaled(cfg.apr.render_downsample) if cfg.apr.render_downsample > 1 else k
     rays = image_rays(c2w, small)
     out = nerf.render_rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), hist,
                            _settings(cfg, data))
-    x = out.rgb.reshape(1, small.height, small.width, 3).permute(0, 3, 1, 2)
-    x = F.interpolate(x, size=(k.height, k.width), mode="bilinear", align_corners=False)
-    return x.permute(0, 2, 3, 1).clamp(0, 1)
+    return _upsampled(out.rgb.reshape(1, small.height, small.width, 3), k)
 
 
 def _posemap(nerf, cfg, data, c2w, hist, *, grad: bool) -> torch.Tensor:
     s = _settings(cfg, data, detach_weights=not grad)
-    return nerf.render_posemap(c2w, data.intrinsics, hist, s, stride=cfg.render.posemap_stride)
+    k = data.intrinsics
+    return nerf.render_posemap(c2w, k, hist, s, stride=posemap_stride_for(
+        cfg.render.posemap_stride, k.height, k.width))
 
 
 @torch.no_grad()
@@ -278,17 +308,18 @@ class _RvsPool:
     def __init__(self) -> None:
         self.index = -1
         self.images = self.c2w = self.posemaps = self.hist = None
+        self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
 
     def get(self, nerf, cfg, data, step, device):
         a = cfg.apr
         index = step // a.rvs_refresh_every
         if index != self.index:
-            gen = torch.Generator().manual_seed(_seed(cfg, 11, index))
+            gen = torch.Generator().manual_seed(_apr_seed(cfg, 11, index))
             idx = torch.randint(data.train_c2w.shape[0], (a.rvs_pool,), generator=gen)
             trans = a.rvs_trans_m if a.rvs_trans_m is not None else cfg.stage2.perturb_trans_m
             rot = a.rvs_rot_deg if a.rvs_rot_deg is not None else cfg.stage2.perturb_rot_deg
             c2w = pm_rvs.perturb_poses(data.train_c2w[idx], trans * data.scale, rot,
-                                       seed=_seed(cfg, 12, index),
+                                       seed=_apr_seed(cfg, 12, index),
                                        clamp_positions=data.train_c2w)
             hist = data.train_hist[idx]
             with torch.no_grad():
@@ -315,7 +346,8 @@ class _RenderCache:
     def for_run(cls, cfg: TrainConfig) -> "_RenderCache":
         d = config_to_dict(cfg)
         key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
-                          d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"]],
+                          d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"],
+                          d["apr"]["render_downsample"]],
                          sort_keys=True)
         return cls._shared.setdefault(key, cls())
 
@@ -356,18 +388,20 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     w = _weights(cfg, step)
     for g in opt.param_groups:
         g["lr"] = _lr(a.lr, a.lr_final, step, a.steps)
-    gen = torch.Generator().manual_seed(_seed(cfg, 10, step))
+    gen = torch.Generator().manual_seed(_apr_seed(cfg, 10, step))
     n = data.train_images.shape[0]
     idx = torch.randperm(n, generator=gen)[:a.batch_size].tolist()
     images = _f32(data.train_images[idx]).to(device)
     gt = data.train_c2w[idx].to(device)
     out = apr(images, train=True, features=w["image"] > 0)
     terms: dict[str, torch.Tensor] = {"pose": pose_loss(out.pose, gt)}
+    extra: dict[str, float] = {}
     if w["image"] > 0:
         k = a.image_pairs if a.image_pairs else len(idx)
         rendered = cache.renders(nerf, cfg, data, idx[:k], device)
         f_r = apr(rendered, train=True, features=True).features
-        terms["image"] = triplet_loss(out.features[:k], f_r, a.triplet_margin)
+        terms["image"], extra = triplet_loss(out.features[:k], f_r, a.triplet_margin,
+                                             return_stats=True)
     if w["posemap"] > 0:
         pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(out.pose), data.train_hist[idx].to(
             device), grad=True)
@@ -381,42 +415,94 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
             pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), p.hist[j].to(device),
                             grad=True)
             terms["rvs_posemap"] = posemap_l2_loss(pm_r, p.posemaps[j].to(device))
-    return _optimise(opt, terms, w, a.grad_clip)
+    return {**_optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio), **extra}
 
 
 def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     f = cfg.finetune
-    gen = torch.Generator().manual_seed(_seed(cfg, 20, step))
+    gen = torch.Generator().manual_seed(_apr_seed(cfg, 20, step))
     u = data.unlabelled_images.shape[0]
     idx = torch.randint(u, (f.batch_size,), generator=gen).tolist()
     images = _f32(data.unlabelled_images[idx]).to(device)
     hist = data.unlabelled_hist[idx].to(device)
-    out = apr(images, train=False, features=True)
+    out = apr(images, train=False)
     c2w = pose12_to_c2w(out.pose)
     renders = torch.cat([_render_grad(nerf, cfg, data, c2w[i:i + 1], hist[i:i + 1])
                          for i in range(len(idx))], 0)
-    r_out = apr(renders, train=False, features=True)
-    terms = {"image": feature_loss(out.features, r_out.features)}
+    # The feature-metric term compares features of a frozen copy of the starting model
+    # (pool.teacher, DFNet's fixed feature extractor): its gradient reaches the APR only
+    # through the render at the predicted pose. With the APR's own, changing features the
+    # loss could fall by making real and rendered features alike instead of moving the pose.
+    teacher = pool.teacher
+    with torch.no_grad():
+        f_real = teacher(images, features=True).features
+    terms = {"image": feature_loss(f_real, teacher(renders, features=True).features)}
     if f.experiment == 6 and f.w_posemap > 0:
+        r_out = apr(renders, train=False)
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
     return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap},
-                     cfg.apr.grad_clip)
+                     cfg.apr.grad_clip, 0.0)
+
+
+def _norm(grads) -> torch.Tensor:
+    sq = [g.detach().double().pow(2).sum() for g in grads if g is not None]
+    return torch.stack(sq).sum().sqrt() if sq else torch.zeros((), dtype=torch.float64)
+
+
+BALANCED_TERMS = ("image", "posemap", "rvs_posemap")
+"""The terms whose gradient :func:`_optimise` bounds against L_pose's: L_image and the PoseMap
+terms. L_rvs is not bounded: it is L_pose's own L2 on rendered views (measured on lego, its
+gradient is 1.5-3x L_pose's throughout, as a second batch of the same loss would be)."""
 
 
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
-              clip: float) -> dict[str, float]:
-    """One optimiser step on ``sum_k weights[k] * terms[k]`` (global gradient norm clipped to
-    ``clip`` unless 0); returns the loss, each term and the gradient norm before clipping."""
-    loss = sum(weights[k] * v for k, v in terms.items() if weights[k] > 0)
+              clip: float, max_ratio: float) -> dict[str, float]:
+    """One optimiser step on the weighted terms, with loss balancing.
+
+    Each term's gradient ``g_k = d(w_k L_k) / d(params)`` is taken on its own. With
+    ``max_ratio > 0`` and an L_pose term, every term of :data:`BALANCED_TERMS` is scaled by
+    ``s_k = min(1, max_ratio * |g_pose| / |g_k|)``, so that its gradient norm is at most
+    ``max_ratio`` times L_pose's (its *share*, ``s_k |g_k| / |g_pose|``, stays within
+    ``max_ratio``); the step uses ``g_pose + sum_k s_k g_k``, then the global norm is clipped to
+    ``clip`` (unless 0). Returns the loss, each term ``L_k``, its gradient norm before scaling
+    ``gnorm_k``, its scale ``scale_k`` and share ``share_k`` (against L_pose), and the global
+    gradient norm before clipping."""
+    active = [k for k, v in terms.items() if weights.get(k, 0.0) > 0]
+    params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
     opt.zero_grad(set_to_none=True)
-    loss.backward()
-    params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
-    norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
+    per: dict[str, tuple] = {}
+    for i, k in enumerate(active):
+        per[k] = torch.autograd.grad(weights[k] * terms[k], params,
+                                     retain_graph=i < len(active) - 1, allow_unused=True)
+    norms = {k: _norm(g) for k, g in per.items()}
+    ref = norms.get("pose")
+    scale = {k: 1.0 for k in active}
+    if max_ratio > 0 and ref is not None:
+        for k in active:
+            if k in BALANCED_TERMS and float(norms[k]) > 0:
+                scale[k] = min(1.0, max_ratio * float(ref) / float(norms[k]))
+    for j, p in enumerate(params):
+        acc = None
+        for k in active:
+            g = per[k][j]
+            if g is not None:
+                g = g * scale[k] if scale[k] != 1.0 else g
+                acc = g if acc is None else acc + g
+        p.grad = acc
+    with_grad = [p for p in params if p.grad is not None]
+    norm = torch.nn.utils.clip_grad_norm_(with_grad, clip if clip > 0 else float("inf")) \
+        if with_grad else torch.zeros(())
     opt.step()
-    stats = {"loss": float(loss.detach()), "grad_norm": float(norm)}
+    loss = sum(scale[k] * weights[k] * float(terms[k].detach()) for k in active)
+    stats = {"loss": float(loss), "grad_norm": float(norm)}
     stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
+    for k in active:
+        stats[f"gnorm_{k}"] = float(norms[k])
+        stats[f"scale_{k}"] = scale[k]
+        if ref is not None and float(ref) > 0:
+            stats[f"share_{k}"] = scale[k] * float(norms[k]) / float(ref)
     return stats
 
 
@@ -424,7 +510,8 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
     """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``)."""
     k = data.intrinsics
     return {"format": APR_FORMAT, "kind": kind,
-            "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride},
+            "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride,
+                    "backbone": cfg.apr.backbone},
             "world": data.world, "image_size": [k.width, k.height],
             "intrinsics": [k.fx, k.fy, k.cx, k.cy],
             "data": config_to_dict(cfg)["data"], "pose_format": "c2w 3x4 row-major, NeRF world, "
@@ -453,6 +540,9 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             raise CheckpointError(f"{init}: no APR model to fine-tune; run `pmrs apr train` "
                                   "first")
         apr.load_state_dict(ckpt.read_tensors(init))
+        teacher = build_apr(cfg, device_name, announce=False)
+        teacher.load_state_dict(ckpt.read_tensors(init))
+        teacher.set_trainable(False)
     else:
         # The pose head starts at the mean training pose (its weights start near zero): the
         # regressor begins where the mean-pose baseline is and learns the deviations.
@@ -474,6 +564,9 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     save_config(cfg, run_dir / "config.toml")
     log = _Log(run_dir, purge_step=done if resume else None)
     cache, pool = _RenderCache.for_run(cfg), _RvsPool()
+    if is_ud:
+        pool.teacher = teacher
+    keep_last = is_ud and cfg.finetune.select == "last"
     losses: list[float] = []
     steps = sect.steps
     step_fn = _ud_step if is_ud else _apr_step
@@ -493,13 +586,16 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         history.append(e)
         log.record({"split": "val", **e})
         log.scalars(n, {f"val/{k}": v for k, v in e.items() if k.startswith("median")})
-        if best is None or e["score"] < best["score"]:
+        # PMNet_ud with select = "last" keeps the model fine-tuning produced (the latest
+        # validation), else the best validation score is kept.
+        if best is None or e["score"] < best["score"] or keep_last:
             best = e
             ckpt.save_checkpoint(run_dir / "best.safetensors", tensors, None,
                                  {"step": n, "val": e, **state_extra})
 
     if is_ud and not resume:
-        # Fine-tuning keeps the starting model unless a later one validates better.
+        # The starting model's validation (select = "val": kept unless a later one validates
+        # better; "last": replaced by the last step's).
         validate(0)
     stop = _StopRequest()
     interrupted = False
@@ -512,8 +608,10 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             n = step + 1
             bar.update(1)
             if n % sect.log_every == 0 or n == steps:
-                bar.set_postfix(**{k: f"{v:.4g}" for k, v in stats.items()})
+                bar.set_postfix(**{k: f"{v:.4g}" for k, v in stats.items()
+                                   if k == "loss" or k.startswith("L_")})
                 log.scalars(n, {f"train/{k}": v for k, v in stats.items()})
+                log.record({"split": "train", "step": n, **stats})
             if n % sect.eval_every == 0 or n == steps:
                 validate(n)
             if n % sect.checkpoint_every == 0 or n == steps:

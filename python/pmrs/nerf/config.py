@@ -67,7 +67,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers):
     n_fine = 64                   # importance samples per ray (0: coarse only)
     background = 1.0              # grey level behind the scene; "none": no background
     chunk = 8192                  # rays per forward pass
-    posemap_stride = 16           # pixel stride of the rendered pose-feature map
+    posemap_stride = 0            # pixel stride of the PoseMap; 0: from the image size
 
     [stage1]                      # NeRF-H colour training
     steps = 50000
@@ -136,6 +136,7 @@ __all__ = [
     "config_to_dict",
     "default_config",
     "load_config",
+    "posemap_stride_for",
     "preset_names",
     "replace",
     "save_config",
@@ -388,8 +389,11 @@ class RenderConfig(_Section):
     None: no background (the leftover transmittance contributes nothing, as on black)."""
     chunk: int = 8192
     """Rays per forward pass when rendering images (>= 1; bounds memory, not results)."""
-    posemap_stride: int = 16
-    """Pixel stride (>= 1) at which NeRF-P's pose-feature map is rendered."""
+    posemap_stride: int = 0
+    """Pixel stride at which NeRF-P's pose-feature map (the PoseMap) is rendered: >= 1, or 0
+    for a stride chosen from the image size, ``clamp(min(H, W) // 8, 1, 16)`` (see
+    :func:`posemap_stride_for`): the paper's 16 for 240x427 images (a 15x26 PoseMap), 6 for
+    50x50 (8x8 instead of a 3x3 grid at stride 16)."""
     march_steps: int = 0
     """Hash field: uniform ray-marching steps between near and far (0: n_coarse + n_fine);
     only steps in occupied cells are evaluated."""
@@ -473,6 +477,10 @@ class AprConfig(_Section):
 
     experiment: int = 4
     """Ablation: 1 (no PoseMap), 2 (L_posemap), 3 (PoseMap in RVS), 4 (PMNet, all terms)."""
+    seed: int = 0
+    """Added to the run's ``seed`` for the APR's initialisation, batches and RVS draws (and
+    PMNet_ud's batches), but not for the splits or the NeRF: several APR seeds on the same
+    data and NeRF-P (>= 0)."""
     steps: int = 20000
     """Optimiser steps (>= 0)."""
     batch_size: int = 8
@@ -485,6 +493,11 @@ class AprConfig(_Section):
     """Channels of each DFNet feature level (>= 1)."""
     feature_stride: int = 2
     """The feature maps are upsampled to the conv1_2 resolution divided by this (>= 1)."""
+    backbone: str = "compact"
+    """APR backbone: ``"compact"`` (10 conv + batch-norm layers, 32 -> 256 channels; trains
+    from scratch on a CPU budget), ``"vgg16_bn"`` (torchvision's VGG-16 with batch norm; its
+    ImageNet weights import) or ``"vgg16"`` (plain VGG-16, the paper's, for users who import
+    ImageNet weights: it does not train from scratch in a CPU budget). See BENCHMARKS.md."""
     backbone_weights: str | None = None
     """A VGG-16 backbone written by ``pmrs weights import-vgg16``; None: train from scratch."""
     w_pose: float = 1.0
@@ -497,8 +510,18 @@ class AprConfig(_Section):
     """Weight of L_rvs's pose term (L2 on rendered RVS views), >= 0."""
     w_rvs_posemap: float = 1.0
     """Weight of L_rvs's PoseMap term (L2 of the PoseMaps at predicted and RVS pose), >= 0."""
-    triplet_margin: float = 1.0
-    """Margin of the triplet loss (> 0)."""
+    triplet_margin: float = 0.1
+    """Margin of the triplet loss (> 0), on the cosine distance of :func:`pmrs.apr.
+    triplet_loss` (in [0, 2])."""
+    max_grad_ratio: float = 0.5
+    """Loss balancing: the gradient (in parameter space) of L_image, L_posemap and L_rvs's
+    PoseMap term is scaled down, where needed, so that its norm is at most this times the norm
+    of L_pose's gradient in the same step (L_rvs's pose term, an L2 of the same kind as L_pose,
+    is not bounded); 0: no balancing (the plain weighted sum). The PoseMap terms then refine
+    L_pose's direction, never drown it."""
+    render_downsample: int = 1
+    """NeRF renders for L_image and RVS are made at the APR resolution divided by this (>= 1)
+    and upsampled; 1 renders at full resolution (DFNet)."""
     image_pairs: int = 0
     """Real/rendered pairs of each batch that L_image uses (0: the whole batch; else the
     first ``k >= 2``: cheaper on CPU)."""
@@ -559,6 +582,10 @@ class FinetuneConfig(_Section):
     re-predicted from the render), >= 0."""
     init: str = "apr"
     """The APR run (sub-folder of ``run_dir``) to start from (its best validation model)."""
+    select: str = "last"
+    """Which model the run keeps as ``best.safetensors`` and reports: ``"last"`` (the model
+    fine-tuning produced, as the paper reports; the unlabelled images have no poses to select
+    by) or ``"val"`` (the training-split validation error, the starting model included)."""
     log_every: int = 25
     """Steps between logged scalars (>= 1)."""
     eval_every: int = 250
@@ -605,7 +632,7 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "n_fine": _ge(0),
         "background": _within(0, 1),
         "chunk": _ge(1),
-        "posemap_stride": _ge(1),
+        "posemap_stride": _ge(0),
         "march_steps": _ge(0),
         "min_transmittance": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
     },
@@ -624,6 +651,7 @@ _RULES: dict[type, dict[str, _Rule]] = {
     },
     AprConfig: {
         "experiment": _within(1, 4, "an integer"),
+        "seed": _ge(0),
         "steps": _ge(0),
         "batch_size": _ge(2),
         "lr": _gt(0),
@@ -637,6 +665,9 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "w_rvs": _ge(0, "a number"),
         "w_rvs_posemap": _ge(0, "a number"),
         "triplet_margin": _gt(0),
+        "backbone": _one_of(("compact", "vgg16_bn", "vgg16")),
+        "max_grad_ratio": _ge(0, "a number"),
+        "render_downsample": _ge(1),
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
         "posemap_start": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
         "grad_clip": _ge(0, "a number"),
@@ -661,6 +692,7 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "w_image": _ge(0, "a number"),
         "w_posemap": _ge(0, "a number"),
         "init": _NON_EMPTY,
+        "select": _one_of(("last", "val")),
         "log_every": _ge(1),
         "eval_every": _ge(1),
         "checkpoint_every": _ge(1),
@@ -775,7 +807,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "builtin": {
         "data": {"kind": "synthetic", "root": "out/builtin/dataset", "downsample": 1},
         "model": {"transient": False},
-        "render": {"posemap_stride": 16},
         "stage1": {"steps": 20000},
         "stage2": {"steps": 4000},
     },
@@ -800,7 +831,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "transient": False,
             "pose_feature_dim": 64,
         },
-        "render": {"n_coarse": 32, "n_fine": 32, "chunk": 4096, "posemap_stride": 16},
+        "render": {"n_coarse": 32, "n_fine": 32, "chunk": 4096},
         "stage1": {
             "steps": 1000,
             "batch_rays": 1024,
@@ -877,6 +908,28 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage2": {"perturb_trans_m": 0.3, "perturb_rot_deg": 10.0},
     },
 }
+
+
+POSEMAP_MIN_CELLS = 8
+"""Cells along the short side of an automatically strided PoseMap (``render.posemap_stride =
+0``)."""
+POSEMAP_MAX_STRIDE = 16
+"""The paper's PoseMap stride (240x427 images give 15x26 cells), the automatic stride's
+upper bound."""
+
+
+def posemap_stride_for(stride: int, height: int, width: int) -> int:
+    """The PoseMap pixel stride used for ``height x width`` images: ``stride`` itself when it
+    is >= 1, else (0, automatic) ``clamp(min(H, W) // 8, 1, 16)``, so that small images still
+    get at least 8 cells on their short side while images of 128+ pixels keep the paper's
+    stride of 16 (e.g. 50x50 -> 6, an 8x8 PoseMap; 45x80 -> 5, 9x16; 240x427 -> 16,
+    15x26)."""
+    if stride >= 1:
+        return int(stride)
+    if height < 1 or width < 1:
+        raise ConfigError(f"render.posemap_stride: image size {height}x{width} must be "
+                          "positive to choose a stride")
+    return max(1, min(POSEMAP_MAX_STRIDE, min(height, width) // POSEMAP_MIN_CELLS))
 
 
 def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:

@@ -39,7 +39,7 @@ from ..camera import Intrinsics
 from ..errors import ConfigError, DatasetError
 from . import NerfModel, RenderSettings, luminance_histogram, nerfw_loss, psnr
 from . import checkpoint as ckpt
-from .config import TrainConfig, config_to_dict, save_config
+from .config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 
 __all__ = ["SceneTensors", "load_scene_tensors", "build_model", "train", "evaluate_psnr",
            "evaluate_pose"]
@@ -173,9 +173,10 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def _seed(cfg: TrainConfig, stage: int, step: int) -> int:
+def _seed(cfg: TrainConfig | int, stage: int, step: int) -> int:
     # A fixed mixing of (seed, stage, step) into 63 bits: every batch has its own stream.
-    x = (cfg.seed * 0x9E3779B97F4A7C15 + stage * 0xBF58476D1CE4E5B9 + step * 0x94D049BB133111EB)
+    seed = cfg if isinstance(cfg, int) else cfg.seed
+    x = (seed * 0x9E3779B97F4A7C15 + stage * 0xBF58476D1CE4E5B9 + step * 0x94D049BB133111EB)
     return x % (1 << 63)
 
 
@@ -253,7 +254,9 @@ def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> di
     settings = settings_of(cfg, scene)
     pm = model.render_posemap(scene.test_c2w.to(dev), scene.intrinsics,
                               scene.test_histograms.to(dev), settings,
-                              stride=cfg.render.posemap_stride)
+                              stride=posemap_stride_for(
+                                  cfg.render.posemap_stride, scene.intrinsics.height,
+                                  scene.intrinsics.width))
     pred = model.decode_pose(pm).cpu().double()
     t_err, r_err = pm_metrics.pose_errors(pred, scene.test_c2w.double())
     t_err_m = t_err / scene.scale  # the world set-up is a similarity: scale back to metres
@@ -346,7 +349,9 @@ def _stage2_step(model, cfg, scene, opt, step, device):
     c2w, hist = _pose_batch(cfg, scene, step, device)
     settings = settings_of(cfg, scene, seed=_seed(cfg, 5, step))
     pm = model.render_posemap(c2w, scene.intrinsics, hist, settings,
-                              stride=cfg.render.posemap_stride)
+                              stride=posemap_stride_for(
+                                  cfg.render.posemap_stride, scene.intrinsics.height,
+                                  scene.intrinsics.width))
     pred = model.decode_pose(pm)
     loss = torch.mean((pred - c2w[:, :3, :4].reshape(-1, 12)) ** 2)
     opt.zero_grad(set_to_none=True)

@@ -5,7 +5,7 @@
 //! ```text
 //! pm-eval --checkpoint FILE [--data ROOT] [--kind KIND] [--split test|train]
 //!         [--downsample N] [--device cpu|cuda|cuda:N] [--batch 16] [--json OUT.json]
-//!         [--poses OUT.txt] [--thresholds T_M,R_DEG ...] [--quiet]
+//!         [--poses OUT.txt] [--thresholds T_M,R_DEG ...] [--retrieval] [--quiet]
 //! ```
 //!
 //! What it does:
@@ -30,8 +30,13 @@
 //!    and PoseMap's outlier analysis: the mean errors of the 30 frames farthest from 10 k-means
 //!    clusters (seed 0) of the training positions.
 //!
+//! With `--retrieval`, the nearest-neighbour retrieval baseline (`pm_render::retrieval`: each
+//! frame takes the pose of the training frame with the most similar 32x32 thumbnail) is scored
+//! on the same frames, printed beside the APR and added to the JSON as `retrieval`.
+//!
 //! Outputs: a table on stdout (unless `--quiet`), `--json` one JSON object (`tool`, `version`,
-//! `checkpoint`, `data`, `summary`, `outliers`, `timing`, `frames`), `--poses` a text file of
+//! `checkpoint`, `data`, `summary`, `outliers`, `timing`, `frames`; `retrieval` with
+//! `--retrieval`), `--poses` a text file of
 //! one line per frame `name qw qx qy qz tx ty tz t_err_m r_err_deg` after a `#` header (the
 //! predicted camera-to-world pose, dataset frame and units, quaternion wxyz with `w >= 0`,
 //! OpenGL camera axes: x right, y up, looking along -z).
@@ -73,7 +78,9 @@ training positions).
 
 --json writes one object with the keys tool, version, checkpoint, data, summary (n, medians, \
 means, recalls [{key, t_m, r_deg, count, fraction}]), outliers, timing and frames ([{name, \
-t_err_m, r_err_deg, pred_c2w, pred_quat_wxyz, gt_c2w}]). --poses writes one line per frame: \
+t_err_m, r_err_deg, pred_c2w, pred_quat_wxyz, gt_c2w}]); with --retrieval also retrieval \
+(method, size, n_database, total_s, summary, frames [{name, train_name, train_index, score, \
+t_err_m, r_err_deg}]): the nearest-training-image baseline on the same frames. --poses writes one line per frame: \
 `name qw qx qy qz tx ty tz t_err_m r_err_deg`, the predicted camera-to-world pose in the \
 dataset's frame and units, quaternion wxyz (w >= 0), OpenGL camera axes (x right, y up, \
 looking along -z), after a '#' header line.
@@ -120,6 +127,11 @@ struct Cli {
     /// A name not in the split is an error.
     #[arg(long, value_name = "FILE")]
     frames: Option<PathBuf>,
+    /// Also score the retrieval baseline: each evaluated frame takes the pose of the training
+    /// frame with the most similar 32x32 thumbnail (normalised cross-correlation); its
+    /// medians and recalls are printed beside the APR's and written as "retrieval" in --json.
+    #[arg(long)]
+    retrieval: bool,
     /// Print nothing on success (files are still written).
     #[arg(long, short)]
     quiet: bool,
@@ -250,6 +262,7 @@ fn run(cli: &Cli) -> Result<()> {
         feature_dim: net.config().feature_dim,
         adapt_hidden: net.config().adapt_hidden,
         feature_stride: net.config().feature_stride,
+        backbone: net.config().backbone.as_str().into(),
         dtype: dtype.into(),
         parameters,
         image_size: state.image_size,
@@ -271,6 +284,20 @@ fn run(cli: &Cli) -> Result<()> {
     let summary = metrics::summarize(&errors, &cli.thresholds)?;
     let outliers = eval::outliers(&scene.train, &results)?;
     timing.total_s = t_start.elapsed().as_secs_f64();
+    let retrieval = if cli.retrieval {
+        eval::check_image_size(&scene.train, &spec, state.image_size)
+            .context("--retrieval: the training split (the retrieval database)")?;
+        let r = eval::retrieval(
+            &scene.train,
+            frames,
+            &spec.image_options(),
+            eval::RETRIEVAL_SIZE,
+            &cli.thresholds,
+        )?;
+        Some(r)
+    } else {
+        None
+    };
     let report = Report {
         tool: "pm-eval".into(),
         version: env!("CARGO_PKG_VERSION").into(),
@@ -288,6 +315,7 @@ fn run(cli: &Cli) -> Result<()> {
         },
         summary: (&summary).into(),
         outliers,
+        retrieval,
         timing,
         frames: results
             .iter()
