@@ -67,10 +67,10 @@ def budget(quick: bool) -> list[str]:
                 "stage1.eval_every=200", "stage2.eval_every=60", "apr.eval_every=20",
                 "finetune.eval_every=5", "apr.checkpoint_every=40",
                 "finetune.checkpoint_every=10", "apr.rvs_refresh_every=20"]
-    return ["stage1.steps=1000", "stage2.steps=1500", "apr.steps=1200", "finetune.steps=100",
-            "stage1.eval_every=500", "stage2.eval_every=500", "apr.eval_every=100",
-            "finetune.eval_every=25", "apr.checkpoint_every=400",
-            "finetune.checkpoint_every=50", "apr.rvs_refresh_every=200"]
+    return ["stage1.steps=1000", "stage2.steps=1500", "apr.steps=400", "finetune.steps=40",
+            "stage1.eval_every=500", "stage2.eval_every=500", "apr.eval_every=50",
+            "finetune.eval_every=10", "apr.checkpoint_every=200",
+            "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100"]
 
 
 def _errors(e: dict) -> dict:

@@ -3,7 +3,7 @@
 Sections, in this order (each run as its own script, in this process's environment):
 
   fields     NeRF training: MLP vs hash field, time to PSNR  (bench_fields.py, with PMNet)
-  accuracy   Exp. 1 / 4 / 6 on lego and fox                  (bench_accuracy.py)
+  accuracy   Exp. 1-6, retrieval, on lego and fox           (bench_accuracy.py)
   render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
   apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
   composite  compositing throughput against plain PyTorch   (bench_composite.py)
@@ -37,7 +37,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 TITLES = {
     "fields": "NeRF training: MLP field against hash field (time to PSNR), PMNet from each",
-    "accuracy": "Localisation accuracy on real data (lego, fox): Exp. 1, 4, 6",
+    "accuracy": "Localisation accuracy on real data (lego, fox): Exp. 1-6 against retrieval",
     "render": "Full PoseMap rendering against plain PyTorch",
     "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
     "composite": "Compositing throughput (pm-render) against plain PyTorch",

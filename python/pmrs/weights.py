@@ -23,6 +23,7 @@ is dropped). Then point the APR configuration at the result:
 
 .. code-block:: toml
 
+    backbone = "vgg16"                 # or "vgg16_bn" for a vgg16_bn file
     backbone_weights = "vgg16.safetensors"
 
 and the backbone is initialised from it (:func:`load_backbone_into`, which tells the two

@@ -447,8 +447,11 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
 
 
 def _norm(grads) -> torch.Tensor:
-    sq = [g.detach().double().pow(2).sum() for g in grads if g is not None]
-    return torch.stack(sq).sum().sqrt() if sq else torch.zeros((), dtype=torch.float64)
+    """The global L2 norm of a list of gradients (None entries skipped)."""
+    gs = [g.detach() for g in grads if g is not None]
+    if not gs:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(gs)))
 
 
 BALANCED_TERMS = ("image", "posemap", "rvs_posemap")

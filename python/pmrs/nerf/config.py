@@ -510,9 +510,11 @@ class AprConfig(_Section):
     """Weight of L_rvs's pose term (L2 on rendered RVS views), >= 0."""
     w_rvs_posemap: float = 1.0
     """Weight of L_rvs's PoseMap term (L2 of the PoseMaps at predicted and RVS pose), >= 0."""
-    triplet_margin: float = 0.1
+    triplet_margin: float = 0.5
     """Margin of the triplet loss (> 0), on the cosine distance of :func:`pmrs.apr.
-    triplet_loss` (in [0, 2])."""
+    triplet_loss` (in [0, 2]). Measured on lego after 1200 Exp. 1 steps: positive pairs (real
+    and rendered view of one pose) at 0.06, the hardest other view of a batch at 0.47, so a
+    margin of 0.5 keeps most triplets active (0.1 left all of them at zero)."""
     max_grad_ratio: float = 0.5
     """Loss balancing: the gradient (in parameter space) of L_image, L_posemap and L_rvs's
     PoseMap term is scaled down, where needed, so that its norm is at most this times the norm
