@@ -57,6 +57,11 @@ COMMON = [
     "render.posemap_stride=0", "data.max_eval_images=4",
     "apr.backbone=compact", "apr.batch_size=8", "apr.lr=1e-3", "apr.lr_final=1e-4",
     "apr.image_pairs=4", "apr.rvs_batch=2", "apr.rvs_pool=32", "apr.render_downsample=1",
+    # Chosen on lego's training-split validation frames (BENCHMARKS.md): at this budget L_rvs's
+    # pose term and L_image made Exp. 1 worse (best val 0.279 / 3.76 deg with L_pose alone,
+    # 0.309 / 4.09 with L_image, 0.428 / 5.65 with L_rvs, 0.356 / 8.62 with both). The RVS
+    # views still feed L_rvs's PoseMap term (Exp. 3, 4).
+    "apr.w_image=0", "apr.w_rvs=0",
     "finetune.select=last", "finetune.lr=1e-4",
 ]
 
@@ -67,9 +72,9 @@ def budget(quick: bool) -> list[str]:
                 "stage1.eval_every=200", "stage2.eval_every=60", "apr.eval_every=20",
                 "finetune.eval_every=5", "apr.checkpoint_every=40",
                 "finetune.checkpoint_every=10", "apr.rvs_refresh_every=20"]
-    return ["stage1.steps=1000", "stage2.steps=1500", "apr.steps=400", "finetune.steps=40",
-            "stage1.eval_every=500", "stage2.eval_every=500", "apr.eval_every=50",
-            "finetune.eval_every=10", "apr.checkpoint_every=200",
+    return ["stage1.steps=1000", "stage2.steps=4000", "apr.steps=800", "finetune.steps=40",
+            "stage1.eval_every=500", "stage2.eval_every=1000", "apr.eval_every=50",
+            "finetune.eval_every=10", "apr.checkpoint_every=400",
             "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100"]
 
 

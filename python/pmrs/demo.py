@@ -11,7 +11,8 @@
    frames: errors, recalls, throughput, the outlier table;
 5. reports: trajectory plots (ground truth green, predictions red, rotation-error colour bar)
    and a PoseMap panel (input, render at the predicted pose, PoseMap PCA, APR features);
-6. the table of the three models against the mean-pose baseline.
+6. the table of the three models against the mean-pose baseline and nearest-neighbour image
+   retrieval (the pose of the most similar training image).
 
 Everything goes under ``$PMRS_OUT`` (default ``out/demo``). A second run reuses finished
 stages (checkpoints are resumed); delete the folder to start over. No GPU needed; a visible
@@ -168,6 +169,16 @@ def main() -> int:
     rows = []
     base = runs["exp1"][1]["mean_pose_baseline"]
     rows.append({"name": "mean training pose", **base, "note": "the floor to beat"})
+    # The peer a user would pick instead: the pose of the nearest labelled training image.
+    from . import retrieval
+
+    ret = retrieval.retrieval_errors(torch.cat([data.train_images, data.val_images]),
+                                     torch.cat([data.train_c2w, data.val_c2w]),
+                                     data.test_images, data.test_c2w, scale=data.scale)
+    rows.append({"name": "retrieval (32x32 thumbnails)",
+                 **{k: ret[k] for k in ("median_t_err_m", "median_r_err_deg", "mean_t_err_m",
+                                        "mean_r_err_deg")},
+                 "note": "the pose of the nearest training image"})
     for name, (label, r) in runs.items():
         e = evals.get(name, {}).get("summary") or r.get("test") or {}
         row = {"name": label, "median_t_err_m": e.get("median_t_err_m"),

@@ -1007,36 +1007,41 @@ mod tests {
     #[test]
     fn apr_gradients_reach_every_trainable_variable() {
         tch::manual_seed(3);
-        let mut net = AprNet::new(small(), Kind::Float, Device::Cpu).expect("net");
-        let x = images(2, 32, 32, Kind::Float);
-        for train in [true, false] {
-            for (_, v) in net.variables() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
+        for backbone in Backbone::ALL {
+            let net = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
+            let x = images(2, 36, 40, Kind::Float);
+            for train in [true, false] {
+                for (_, v) in net.variables() {
+                    let mut g = v.grad();
+                    if g.defined() {
+                        let _ = g.zero_();
+                    }
                 }
-            }
-            let out = net.forward(&x, train, true).expect("forward");
-            let f = out.features.expect("features");
-            // Random weights: a plain sum of batch-normalised maps has zero gradient in train
-            // mode (sum over the batch of x_hat is 0).
-            let wts = Tensor::randn(f.size(), (Kind::Float, Device::Cpu));
-            let loss = out.pose.sum(Kind::Float) + (f * wts).sum(Kind::Float);
-            loss.backward();
-            for (name, var) in net.trainable_variables() {
-                let g = var.grad();
-                assert!(g.defined(), "{name}: no gradient (train={train})");
-                assert!(
-                    g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
-                    "{name}: zero gradient (train={train})"
-                );
-            }
-            for (name, var) in net.variables() {
-                if is_running_stat(&name) {
-                    assert!(!var.requires_grad(), "{name}");
+                let out = net.forward(&x, train, true).expect("forward");
+                let f = out.features.expect("features");
+                // Random weights: a plain sum of batch-normalised maps has zero gradient in
+                // train mode (sum over the batch of x_hat is 0).
+                let wts = Tensor::randn(f.size(), (Kind::Float, Device::Cpu));
+                let pw = Tensor::randn(out.pose.size(), (Kind::Float, Device::Cpu));
+                let loss = (out.pose * pw).sum(Kind::Float) + (f * wts).sum(Kind::Float);
+                loss.backward();
+                for (name, var) in net.trainable_variables() {
+                    let g = var.grad();
+                    assert!(g.defined(), "{backbone} {name}: no gradient (train={train})");
+                    assert!(
+                        g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                        "{backbone} {name}: zero gradient (train={train})"
+                    );
+                }
+                for (name, var) in net.variables() {
+                    if is_running_stat(&name) {
+                        assert!(!var.requires_grad(), "{name}");
+                    }
                 }
             }
         }
+        let mut net = AprNet::new(small(), Kind::Float, Device::Cpu).expect("net");
+        let x = images(2, 32, 32, Kind::Float);
         net.set_trainable(false);
         assert!(net.variables().iter().all(|(_, v)| !v.requires_grad()));
         let out = net.forward(&x, false, true).expect("frozen");
@@ -1402,40 +1407,6 @@ mod tests {
             .expect("batch of 2");
         net.forward(&images(1, 33, 32, Kind::Float), true, true)
             .expect("2x1");
-    }
-
-    #[test]
-    fn apr_backbone_gradients() {
-        tch::manual_seed(8);
-        for backbone in [Backbone::Vgg16Bn, Backbone::Compact] {
-            let net = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
-            let x = images(2, 36, 40, Kind::Float);
-            for train in [true, false] {
-                for (_, v) in net.variables() {
-                    let mut g = v.grad();
-                    if g.defined() {
-                        let _ = g.zero_();
-                    }
-                }
-                let out = net.forward(&x, train, true).expect("forward");
-                let f = out.features.expect("features");
-                let wts = Tensor::randn(f.size(), (Kind::Float, Device::Cpu));
-                let pw = Tensor::randn(out.pose.size(), (Kind::Float, Device::Cpu));
-                let loss = (out.pose * pw).sum(Kind::Float) + (f * wts).sum(Kind::Float);
-                loss.backward();
-                for (name, var) in net.trainable_variables() {
-                    let g = var.grad();
-                    assert!(
-                        g.defined(),
-                        "{backbone} {name}: no gradient (train={train})"
-                    );
-                    assert!(
-                        g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
-                        "{backbone} {name}: zero gradient (train={train})"
-                    );
-                }
-            }
-        }
     }
 
     #[test]

@@ -36,6 +36,11 @@ global gradient norm to ``apr.grad_clip``. Each term's loss ``L_k``, gradient no
 ``gnorm_k``, scale and share, and the share of active triplets go to ``metrics.jsonl``
 (``"split": "train"`` lines) and TensorBoard (``train/...``) every ``apr.log_every`` steps.
 
+Batch norm runs in training mode (batch statistics) on the real images only; the rendered
+views of L_image and L_rvs go through it in evaluation mode, normalised by the real images'
+running statistics, so that the running statistics (used at test time) are those of real
+images.
+
 Renders at the true training poses are cached (the NeRF is frozen); the RVS views are a pool of
 ``apr.rvs_pool`` renders refreshed every ``apr.rvs_refresh_every`` steps. NeRF renders are made
 at the APR resolution divided by ``apr.render_downsample`` (default 1: full resolution).
@@ -399,7 +404,11 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     if w["image"] > 0:
         k = a.image_pairs if a.image_pairs else len(idx)
         rendered = cache.renders(nerf, cfg, data, idx[:k], device)
-        f_r = apr(rendered, train=True, features=True).features
+        # Rendered and RVS views are normalised with the running statistics of the real
+        # images (batch norm in evaluation mode): a batch of 2-4 renders has statistics of its
+        # own that would pull every running mean towards the rendered domain and make the
+        # gradient of L_rvs fight L_pose's (measured: cosine -0.7 to +0.7 from step to step).
+        f_r = apr(rendered, train=False, features=True).features
         terms["image"], extra = triplet_loss(out.features[:k], f_r, a.triplet_margin,
                                              return_stats=True)
     if w["posemap"] > 0:
@@ -409,7 +418,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
         p = pool.get(nerf, cfg, data, step, device)
         j = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
-        r_out = apr(_f32(p.images[j]).to(device), train=True)
+        r_out = apr(_f32(p.images[j]).to(device), train=False)
         terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
         if w["rvs_posemap"] > 0:
             pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), p.hist[j].to(device),
@@ -506,6 +515,11 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
         stats[f"scale_{k}"] = scale[k]
         if ref is not None and float(ref) > 0:
             stats[f"share_{k}"] = scale[k] * float(norms[k]) / float(ref)
+            if k != "pose" and float(norms[k]) > 0:
+                # Alignment with L_pose's gradient: > 0 helps L_pose, < 0 fights it.
+                dot = sum(float((a.detach() * b.detach()).sum()) for a, b in
+                          zip(per[k], per["pose"]) if a is not None and b is not None)
+                stats[f"cos_{k}"] = dot / (float(norms[k]) * float(ref))
     return stats
 
 
