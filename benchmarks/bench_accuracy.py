@@ -130,13 +130,43 @@ def moved(run: Path, init: Path) -> float:
     return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
 
 
+def scene_config(scene: str, quick: bool, out: Path):
+    over = [f"data.root={DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
+            f"run_dir={out / scene}", *SCENES[scene], *COMMON, *budget(quick)]
+    return load_config(None, preset="quick", overrides=over)
+
+
+def ud(cfg, res: dict, exp: int, seed: int, name: str | None = None, **changes) -> None:
+    """PMNet_ud (Exp. 5 / 6) from ``exp4_s{seed}``; ``changes``: other finetune settings."""
+    run_dir = Path(cfg.run_dir)
+    name, init = name or f"exp{exp}_s{seed}", f"exp4_s{seed}"
+    c = replace(cfg, **{"finetune.experiment": exp, "finetune.init": init,
+                        "finetune.run_name": name, "apr.seed": seed, **changes})
+    t = time.perf_counter()
+    r = finetune_apr(c, progress=False)
+    res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
+                         "moved": moved(run_dir / name, run_dir / init),
+                         "best_step": r["best_val"]["step"]}
+    print(f"  {res['scene']}: {name} {res['runs'][name]['t']:.3f} / "
+          f"{res['runs'][name]['r']:.2f} deg (weights moved {res['runs'][name]['moved']:.2e}; "
+          f"{res['runs'][name]['s']:.0f} s)", flush=True)
+
+
+def finetune_runs(cfg, res: dict, seeds: int) -> None:
+    """Exp. 6 for every seed, Exp. 5 and the anchor-only control for seed 0."""
+    for seed in range(seeds):
+        ud(cfg, res, 6, seed)
+    ud(cfg, res, 5, 0)
+    # Control: the L_pose anchor alone (no self-supervised term), to tell what fine-tuning's
+    # extra supervised steps give from what the unlabelled images give.
+    ud(cfg, res, 5, 0, name="anchor_s0", **{"finetune.w_image": 0.0})
+
+
 def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     run_dir = out / scene
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    over = [f"data.root={DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
-            f"run_dir={run_dir}", *SCENES[scene], *COMMON, *budget(quick)]
-    cfg = load_config(None, preset="quick", overrides=over)
+    cfg = scene_config(scene, quick, out)
     res: dict = {"scene": scene, "budget": budget(quick), "common": COMMON, "runs": {}}
     t0 = time.perf_counter()
     s = train(cfg, progress=False)
@@ -168,26 +198,12 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
         print(f"  {scene}: {name} {res['runs'][name]['t']:.3f} / {res['runs'][name]['r']:.2f} "
               f"deg ({res['runs'][name]['s']:.0f} s)", flush=True)
 
-    def ud(exp: int, seed: int) -> None:
-        name, init = f"exp{exp}_s{seed}", f"exp4_s{seed}"
-        c = replace(cfg, **{"finetune.experiment": exp, "finetune.init": init,
-                            "finetune.run_name": name, "apr.seed": seed})
-        t = time.perf_counter()
-        r = finetune_apr(c, progress=False)
-        res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
-                             "moved": moved(run_dir / name, run_dir / init),
-                             "best_step": r["best_val"]["step"]}
-        print(f"  {scene}: {name} {res['runs'][name]['t']:.3f} / {res['runs'][name]['r']:.2f} "
-              f"deg (weights moved {res['runs'][name]['moved']:.2e}; "
-              f"{res['runs'][name]['s']:.0f} s)", flush=True)
-
     for seed in range(seeds):
         apr(1, seed)
         apr(4, seed)
-        ud(6, seed)
     apr(2, 0)
     apr(3, 0)
-    ud(5, 0)
+    finetune_runs(cfg, res, seeds)
     return res
 
 
@@ -232,6 +248,10 @@ def markdown(results: list[dict]) -> str:
                 if m["n_seeds"] > 1 else ""
             lines.append(f"| {NAMES[exp]} | {m['n_seeds']} | {m['t']:.3f} | {m['r']:.2f} | "
                          f"{per} | {m['s']:.0f} |")
+        a = r["runs"].get("anchor_s0")
+        if a:
+            lines.append(f"| control: Exp. 4 fine-tuned with the L_pose anchor alone | 1 | "
+                         f"{a['t']:.3f} | {a['r']:.2f} | | {a['s']:.0f} |")
         e1, e4, e6 = _mean_of(r, 1), _mean_of(r, 4), _mean_of(r, 6)
         if e1 and e4:
             lines += ["", f"Exp. 4 / Exp. 1: translation {e4['t'] / e1['t']:.2f}x, rotation "
@@ -259,9 +279,24 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", default="out/bench_accuracy")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--finetune-only", action="store_true",
+                    help="re-run only the PMNet_ud runs of an earlier run's --out and --json "
+                         "(its NeRF-P and Exp. 1-4 models are kept)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.finetune_only:
+        results = json.loads(Path(args.json).read_text())
+        for res in results:
+            t0 = time.perf_counter()
+            res["runs"] = {k: v for k, v in res["runs"].items()
+                           if not k.startswith(("exp5_", "exp6_", "anchor_"))}
+            finetune_runs(scene_config(res["scene"], args.quick, out), res,
+                          1 if args.quick else args.seeds)
+            res["finetune_rerun_s"] = time.perf_counter() - t0
+            Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+        print(markdown(results))
+        return
     results = []
     for scene in args.scenes.split(","):
         if not (DATA / scene / "transforms_train.json").exists():

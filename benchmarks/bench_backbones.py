@@ -5,7 +5,7 @@ schedule for each. The curve is the median error on the *training-split validati
 (every 10th training frame: what model selection sees; the test split is not looked at), at
 each validation step, against the training time so far (steps x the run's mean step time).
 
-    python benchmarks/bench_backbones.py [--quick] [--steps 400] [--out out/bench_backbones]
+    python benchmarks/bench_backbones.py [--quick] [--steps 700] [--out out/bench_backbones]
                                          [--json FILE]
 """
 
@@ -32,8 +32,11 @@ def run(steps: int, quick: bool, out: Path) -> dict:
         shutil.rmtree(run_dir)
     over = [f"data.root={BA.DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
             f"run_dir={run_dir}", *BA.SCENES[scene], *BA.COMMON, *BA.budget(quick),
-            f"apr.steps={steps}", f"apr.eval_every={max(1, steps // 8)}",
-            f"apr.checkpoint_every={steps}"]
+            f"apr.steps={steps}", f"apr.eval_every={max(1, steps // 14)}",
+            f"apr.checkpoint_every={steps}",
+            # Exp. 1 with the accuracy section's weights reads no NeRF render and no PoseMap:
+            # a short stage 2 only completes the NeRF run that the APR trainer expects.
+            "stage2.steps=10", "stage2.eval_every=10"]
     cfg = load_config(None, preset="quick", overrides=over)
     t0 = time.perf_counter()
     train(cfg, progress=False)
@@ -57,7 +60,7 @@ def run(steps: int, quick: bool, out: Path) -> dict:
 def markdown(r: dict) -> str:
     lines = [f"Exp. 1 on lego (50x50), {r['steps']} steps each, batch 8; median error on the "
              "training-split validation frames (10 frames) at each validation step, against "
-             "training time. NeRF-P and settings of the *accuracy* section "
+             "training time. Settings of the *accuracy* section "
              f"(`{' '.join(r['budget'])}`).", "",
              "| backbone | parameters | s / step | val error along training (t / r deg @ s) | "
              "best val (step: t / r deg) |", "|---|---:|---:|---|---|"]
@@ -72,7 +75,7 @@ def markdown(r: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--steps", type=int, default=700)
     ap.add_argument("--out", default="out/bench_backbones")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()

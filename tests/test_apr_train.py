@@ -230,7 +230,7 @@ def trained_nerf(tmp_path_factory) -> cfgmod.TrainConfig:
         "render.n_fine=8", "stage1.steps=60", "stage1.batch_rays=256", "stage1.lr=1e-2",
         "stage1.eval_every=60", "stage2.steps=10", "stage2.eval_every=10",
         "apr.steps=150", "apr.batch_size=8", "apr.lr=1e-3", "apr.lr_final=1e-4",
-        "apr.image_pairs=2", "apr.rvs_batch=1",
+        "apr.image_pairs=2", "apr.rvs_batch=1", "apr.w_image=0.1", "apr.w_rvs=1.0",
         "apr.feature_dim=16", "apr.feature_stride=4", "apr.rvs_pool=4", "apr.rvs_batch=2",
         "apr.rvs_refresh_every=50", "apr.eval_every=50", "apr.checkpoint_every=50",
         "apr.val_stride=8", "apr.unlabelled_fraction=0.2", "finetune.steps=4",

@@ -99,11 +99,13 @@ def test_presets_apply_their_values():
     assert (m.transient, m.pose_feature_dim) == (False, 64)
     assert (quick.render.n_coarse, quick.render.n_fine, quick.render.chunk) == (32, 32, 4096)
     assert (quick.stage1.steps, quick.stage1.lr, quick.stage1.lr_final) == (1000, 5e-3, 5e-4)
-    assert (quick.apr.steps, quick.apr.batch_size, quick.apr.image_pairs) == (200, 8, 2)
+    assert (quick.apr.steps, quick.apr.batch_size, quick.apr.image_pairs) == (600, 8, 2)
+    assert (quick.apr.backbone, quick.apr.w_image, quick.apr.w_rvs) == ("compact", 0.0, 0.0)
+    assert quick.stage2.steps == 1000 and quick.render.posemap_stride == 0
     assert (quick.stage1.log_every, quick.stage1.eval_every, quick.stage1.checkpoint_every) == (
         25, 500, 500)
-    assert (quick.stage2.steps, quick.stage2.lr, quick.stage2.lr_final) == (300, 1e-3, 1e-4)
-    assert (quick.stage2.eval_every, quick.stage2.checkpoint_every) == (150, 150)
+    assert (quick.stage2.steps, quick.stage2.lr, quick.stage2.lr_final) == (1000, 1e-3, 1e-4)
+    assert (quick.stage2.eval_every, quick.stage2.checkpoint_every) == (500, 500)
     # untouched values keep their defaults
     assert quick.stage1.lambda_u == 0.01 and quick.model.histogram_bins == 10
 

@@ -48,7 +48,10 @@ at the APR resolution divided by ``apr.render_downsample`` (default 1: full reso
 PMNet_ud (``finetune``), batch of unlabelled images ``U``: ``pred = APR(U)``, ``R = NeRF(pred)``
 rendered *with* gradients with respect to the pose,
 ``L = w_image |F0(U) - F0(R)|^2 + w_posemap (1 - cos(PoseMap(pred), PoseMap(APR(R))))``
-(experiment 6; experiment 5 drops the PoseMap term), where ``F0`` are the DFNet features of a
+(experiment 6; experiment 5 drops the PoseMap term), plus ``finetune.w_pose * L_pose`` on
+``finetune.pose_batch`` labelled training images, against whose gradient the other two are
+bounded as in APR training (without that anchor, 40 Adam steps at lr 1e-4 took PMNet from 0.3
+to 2-2.6 units on lego); ``F0`` are the DFNet features of a
 frozen copy of the starting model (DFNet keeps its feature extractor fixed in this stage: with
 the APR's own features the loss could fall by making the two feature maps alike instead of by
 moving the pose). Batch norm stays in evaluation mode (batch 1). ``finetune.select`` keeps the
@@ -451,8 +454,16 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap},
-                     cfg.apr.grad_clip, 0.0)
+    if f.w_pose > 0:
+        # The L_pose anchor: labelled training images (batch norm in evaluation mode, as for
+        # the unlabelled ones) keep the model where its labels are while the self-supervised
+        # terms, bounded against it, adapt it to the unlabelled views.
+        n = data.train_images.shape[0]
+        j = torch.randperm(n, generator=gen)[:f.pose_batch].tolist()
+        lab = apr(_f32(data.train_images[j]).to(device), train=False)
+        terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
+    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
+                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio)
 
 
 def _norm(grads) -> torch.Tensor:

@@ -582,6 +582,13 @@ class FinetuneConfig(_Section):
     w_posemap: float = 1.0
     """Weight of the self-supervised L_posemap (PoseMap at the predicted pose vs at the pose
     re-predicted from the render), >= 0."""
+    w_pose: float = 1.0
+    """Weight of an L_pose anchor on labelled training images during fine-tuning (>= 0; 0:
+    unlabelled images only). With it, the self-supervised terms are bounded against L_pose's
+    gradient by ``apr.max_grad_ratio``, as in APR training: measured on lego, 40 Adam steps
+    at lr 1e-4 on the self-supervised terms alone took PMNet from 0.3 to 2-2.6 units."""
+    pose_batch: int = 8
+    """Labelled training images per step for the L_pose anchor (>= 1)."""
     init: str = "apr"
     """The APR run (sub-folder of ``run_dir``) to start from (its best validation model)."""
     select: str = "last"
@@ -693,6 +700,8 @@ _RULES: dict[type, dict[str, _Rule]] = {
         "lr": _gt(0),
         "w_image": _ge(0, "a number"),
         "w_posemap": _ge(0, "a number"),
+        "w_pose": _ge(0, "a number"),
+        "pose_batch": _ge(1),
         "init": _NON_EMPTY,
         "select": _one_of(("last", "val")),
         "log_every": _ge(1),
@@ -844,30 +853,36 @@ PRESETS: dict[str, dict[str, Any]] = {
             "checkpoint_every": 500,
         },
         "stage2": {
-            "steps": 300,
+            "steps": 1000,
             "batch_poses": 8,
             "lr": 1e-3,
             "lr_final": 1e-4,
             "log_every": 25,
-            "eval_every": 150,
-            "checkpoint_every": 150,
+            "eval_every": 500,
+            "checkpoint_every": 500,
         },
+        # The compact backbone, L_pose alone in Exp. 1: on lego's training-split validation
+        # frames L_image and L_rvs's pose term made the APR worse at CPU budgets
+        # (BENCHMARKS.md); the RVS views still feed L_rvs's PoseMap term (Exp. 3, 4).
         "apr": {
-            "steps": 200,
+            "steps": 600,
             "batch_size": 8,
             "lr": 1e-3,
             "lr_final": 1e-4,
             "image_pairs": 2,
             "feature_dim": 64,
+            "w_image": 0.0,
+            "w_rvs": 0.0,
             "rvs_pool": 16,
             "rvs_refresh_every": 100,
             "rvs_batch": 2,
             "log_every": 10,
             "eval_every": 50,
-            "checkpoint_every": 100,
+            "checkpoint_every": 200,
         },
         "finetune": {
             "steps": 60,
+            "lr": 1e-4,
             "log_every": 10,
             "eval_every": 20,
             "checkpoint_every": 30,
