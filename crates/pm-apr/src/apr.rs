@@ -1027,7 +1027,10 @@ mod tests {
                 loss.backward();
                 for (name, var) in net.trainable_variables() {
                     let g = var.grad();
-                    assert!(g.defined(), "{backbone} {name}: no gradient (train={train})");
+                    assert!(
+                        g.defined(),
+                        "{backbone} {name}: no gradient (train={train})"
+                    );
                     assert!(
                         g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
                         "{backbone} {name}: zero gradient (train={train})"
