@@ -74,8 +74,9 @@ py-test: build
 bench-render: $(DEPS_STAMP)
 	$(CARGO) bench --locked -p pm-render $(BENCH_ARGS)
 
-# Every benchmark, written into BENCHMARKS.md (60-100 min, as the machine's speed drifts;
-# BENCH_ARGS=--quick: under 15 min; BENCH_ARGS="--only fields,render" for some sections).
+# Every benchmark, written into BENCHMARKS.md (about 2.5 hours since the accuracy section's
+# 3 seeds, not yet timed whole; BENCH_ARGS=--quick: much shorter; BENCH_ARGS="--only
+# fields,render" for some sections).
 bench: build
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 

@@ -17,8 +17,9 @@ command, the date and the section's wall time; the rest of the file is left alon
     python benchmarks/run_all.py [--quick] [--only composite,render,...] [--file BENCHMARKS.md]
 
 Budgets: the full run took 59 minutes on 2 cores (2026-12-12 09:02, a fast stretch of the
-machine); on a slow stretch its *fields* section alone took 77 minutes (11:45 the same day), so
-about 95 in all, within 2 hours; ``--quick`` about 10.
+machine); on a slow stretch its *fields* section alone took 77 minutes (11:45 the same day).
+Since issue 14 the *accuracy* section runs the whole ablation with 3 seeds (lego alone about
+30 minutes, fox more) and *backbones* was added: about 2.5 hours in all, not yet timed whole.
 """
 
 from __future__ import annotations
