@@ -496,8 +496,9 @@ class AprConfig(_Section):
     backbone: str = "compact"
     """APR backbone: ``"compact"`` (10 conv + batch-norm layers, 32 -> 256 channels; trains
     from scratch on a CPU budget), ``"vgg16_bn"`` (torchvision's VGG-16 with batch norm; its
-    ImageNet weights import) or ``"vgg16"`` (plain VGG-16, the paper's, for users who import
-    ImageNet weights: it does not train from scratch in a CPU budget). See BENCHMARKS.md."""
+    ImageNet weights import) or ``"vgg16"`` (plain VGG-16, the paper's). The VGGs also train
+    from scratch, at about 7.5x the time per step of ``compact`` on 50x50 images (BENCHMARKS.md,
+    *backbones*)."""
     backbone_weights: str | None = None
     """A VGG-16 backbone written by ``pmrs weights import-vgg16``; None: train from scratch."""
     w_pose: float = 1.0
