@@ -84,11 +84,11 @@ def _errors(e: dict) -> dict:
 
 
 @torch.no_grad()
-def decoder_errors(cfg, data: T.AprData, images_u8: torch.Tensor, c2w: torch.Tensor) -> dict:
+def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
+                   c2w: torch.Tensor) -> dict:
     """NeRF-P's pose decoder on PoseMaps rendered at the true poses ``c2w`` (NeRF world; the
     appearance histogram of each frame's own image, as the APR's PoseMaps are rendered):
     median errors in dataset units / degrees."""
-    nerf = T.load_nerf(cfg, "cpu")
     hist = T.luminance_histogram(T._f32(images_u8), cfg.model.histogram_bins)
     pm = T._posemap(nerf, cfg, data, c2w, hist, grad=False)
     pred = nerf.decode_pose(pm).double()
@@ -175,8 +175,9 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     data = T.load_apr_data(cfg)
     k = data.intrinsics
     res["posemap_stride"] = posemap_stride_for(cfg.render.posemap_stride, k.height, k.width)
-    res["decoder_test"] = decoder_errors(cfg, data, data.test_images, data.test_c2w)
-    res["decoder_val"] = decoder_errors(cfg, data, data.val_images, data.val_c2w)
+    nerf = T.load_nerf(cfg, "cpu")
+    res["decoder_test"] = decoder_errors(cfg, nerf, data, data.test_images, data.test_c2w)
+    res["decoder_val"] = decoder_errors(cfg, nerf, data, data.val_images, data.val_c2w)
     t0 = time.perf_counter()
     res["retrieval"] = {**retrieval_errors(data), "s": time.perf_counter() - t0}
     res["mean_pose"] = _errors(T.mean_pose_baseline(data) | {"n": data.test_images.shape[0]})

@@ -229,13 +229,18 @@ def _upsampled(x: torch.Tensor, k: Intrinsics) -> torch.Tensor:
     return x.clamp(0, 1).contiguous()
 
 
+def _render_intrinsics(cfg: TrainConfig, data: AprData) -> Intrinsics:
+    """The camera of the NeRF renders: the APR's divided by ``apr.render_downsample``."""
+    k = data.intrinsics
+    return k.scaled(cfg.apr.render_downsample) if cfg.apr.render_downsample > 1 else k
+
+
 def _render_small(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Tensor,
                   hist: torch.Tensor) -> torch.Tensor:
     """NeRF renders ``[B, H, W, 3]`` (no gradient) at the APR resolution divided by
     ``apr.render_downsample`` (1: full resolution), upsampled bilinearly to the APR input
     size."""
-    k = data.intrinsics
-    small = k.scaled(cfg.apr.render_downsample) if cfg.apr.render_downsample > 1 else k
+    k, small = data.intrinsics, _render_intrinsics(cfg, data)
     s = _settings(cfg, data)
     out = []
     for i in range(c2w.shape[0]):
@@ -248,8 +253,7 @@ def _render_grad(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Te
                  hist: torch.Tensor) -> torch.Tensor:
     """One render ``[1, H, W, 3]`` differentiable with respect to ``c2w`` ``[1, 3, 4]`` (at the
     resolution of :func:`_render_small`)."""
-    k = data.intrinsics
-    small = k.scaled(cfg.apr.render_downsample) if cfg.apr.render_downsample > 1 else k
+    k, small = data.intrinsics, _render_intrinsics(cfg, data)
     rays = image_rays(c2w, small)
     out = nerf.render_rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), hist,
                            _settings(cfg, data))
