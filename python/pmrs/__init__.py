@@ -28,7 +28,7 @@ from .errors import (
     TorchError,
 )
 from . import camera, data, metrics, retrieval, rvs, sampling, se3, synthetic
-from . import apr, nerf
+from . import apr, nerf, refine
 from .localize import Localizer, Pose
 from .render import Composited, composite
 
@@ -45,6 +45,7 @@ __all__ = [
     "synthetic",
     "nerf",
     "apr",
+    "refine",
     "Localizer",
     "Pose",
     "composite",

@@ -114,6 +114,15 @@ def rvs_perturb_poses(
     margin_m: float | None = None,
 ) -> Tensor: ...
 
+# --- refinement (pm_apr::refine) ---------------------------------------------------------------
+def refine_poses(model: NerfModel, images: Tensor, intrinsics: Intrinsics, c2w: Tensor,
+                 settings: Any, *, histograms: Tensor | None = None, apr: AprNet | None = None,
+                 method: str = "lm", iterations: int = 100, levels: int = 3, lr: float = 0.02,
+                 lr_final: float = 0.002, pixels: int = 512, blur_sigma: float = 1.0,
+                 robust: str = "huber", robust_scale: float = 0.1, seed: int = 0,
+                 tol_t: float = 2e-4, tol_r_deg: float = 0.01, patience: int = 8,
+                 chunk: int = 16384, feature_weight: float = 0.0) -> dict[str, Any]: ...
+
 # --- retrieval (pm_render::retrieval) ---------------------------------------------------------
 def retrieval_thumbnail_descriptors(images: Tensor, size: int = 32) -> Tensor: ...
 def retrieval_nearest(query: Tensor, database: Tensor, k: int = 1) -> tuple[Tensor, Tensor]: ...

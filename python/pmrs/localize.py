@@ -7,6 +7,12 @@ Example::
     pose.c2w                                  # [4, 4] float64, camera-to-world
     pose.quaternion_wxyz, pose.translation    # [4], [3]
     poses = loc.localize_batch(images)        # [B, H, W, 3] -> list of Pose
+    pose = loc.localize("photo.png", refine=True)   # then refined against the run's NeRF-P
+
+``refine=True`` (or a number of iterations) refines the APR's poses with
+:func:`pmrs.refine.refine` against the NeRF-P of the run the checkpoint belongs to (found by
+:func:`pmrs.refine.load_nerf_beside`, or given as ``Localizer.load(..., nerf=PATH)``);
+``Pose.converged`` then says whether each met the stopping rule.
 
 Poses are camera-to-world in the **dataset's frame and units** (metres for 7-Scenes and
 Cambridge), with pmrs's **OpenGL** camera axes (x right, y up, looking along -z); use
@@ -38,6 +44,8 @@ class Pose:
     """A camera pose: ``c2w`` ``[4, 4]`` float64 (dataset frame, OpenGL camera axes)."""
 
     c2w: torch.Tensor
+    converged: bool | None = None
+    """Refined poses: whether the refinement met its stopping rule (``None``: not refined)."""
 
     @property
     def rotation(self) -> torch.Tensor:
@@ -81,20 +89,27 @@ def _read_image(x) -> torch.Tensor:
 class Localizer:
     """A trained APR with its world set-up; build it with :meth:`load`."""
 
-    def __init__(self, apr, state: dict, device: str) -> None:
+    def __init__(self, apr, state: dict, device: str, checkpoint: str | os.PathLike | None = None,
+                 nerf: str | os.PathLike | None = None) -> None:
         from .apr import pose12_to_c2w
 
         self.apr = apr
         self.state = state
         self.device = device
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self._nerf_path = nerf
+        self._nerf = None
         self._pose12_to_c2w = pose12_to_c2w
         w, h = state["image_size"]
         self.image_size = (int(w), int(h))
         """``(width, height)`` the APR was trained at."""
 
     @classmethod
-    def load(cls, checkpoint: str | os.PathLike, *, device: str = "cpu") -> "Localizer":
+    def load(cls, checkpoint: str | os.PathLike, *, device: str = "cpu",
+             nerf: str | os.PathLike | None = None) -> "Localizer":
         """Load an APR checkpoint (``best.safetensors`` of ``pmrs apr train|finetune``).
+        ``nerf``: the NeRF-P checkpoint used by ``refine=`` (default: the run's own, loaded on
+        first use).
 
         Raises:
             pmrs.PmFileNotFoundError: no such file.
@@ -125,7 +140,7 @@ class Localizer:
             apr.load_state_dict(tensors)
         except Exception as e:  # a ConfigError naming the tensor
             raise CheckpointError(f"{checkpoint}: {e}") from e
-        return cls(apr, state, device)
+        return cls(apr, state, device, checkpoint, nerf)
 
     def _prepare(self, images: torch.Tensor) -> torch.Tensor:
         w, h = self.image_size
@@ -136,10 +151,30 @@ class Localizer:
             images = x.permute(0, 2, 3, 1).clamp(0, 1).contiguous()
         return images.to(self.device)
 
-    @torch.no_grad()
-    def localize_batch(self, images: torch.Tensor | Sequence) -> list[Pose]:
+    def _refiner(self):
+        if self._nerf is None:
+            from .refine import load_nerf_beside
+
+            if self.checkpoint is None:
+                raise ConfigError("refine: this Localizer was not loaded from a checkpoint; "
+                                  "use Localizer.load(..., nerf=PATH)")
+            self._nerf = load_nerf_beside(self.checkpoint, self.state, nerf=self._nerf_path,
+                                          device=self.device)
+        return self._nerf
+
+    def localize_batch(self, images: torch.Tensor | Sequence, *, refine: bool | int = False,
+                       refine_options=None) -> list[Pose]:
         """Poses of a batch: a tensor ``[B, H, W, 3]`` (float in [0, 1] or uint8) or a sequence
-        of paths / ``[H, W, 3]`` tensors (any sizes)."""
+        of paths / ``[H, W, 3]`` tensors (any sizes). ``refine``: ``True`` (default budget) or
+        a number of iterations of :func:`pmrs.refine.refine` against the run's NeRF-P;
+        ``refine_options``: a :class:`pmrs.refine.RefineOptions`."""
+        if isinstance(refine, bool):
+            iters = 0 if not refine else None
+        elif isinstance(refine, int) and refine >= 0:
+            iters = refine
+        else:
+            raise ConfigError(f"refine: expected a bool or an int >= 0 iterations, got "
+                              f"{refine!r}")
         if isinstance(images, torch.Tensor):
             if images.dim() != 4 or images.shape[-1] != 3:
                 raise ShapeError(f"images: expected shape [B, H, W, 3], got "
@@ -148,13 +183,29 @@ class Localizer:
             batch = self._prepare(batch)
         else:
             batch = torch.cat([self._prepare(_read_image(x)[None]) for x in images], 0)
-        pose12 = self.apr(batch).pose.double().cpu()
+        with torch.no_grad():
+            pose12 = self.apr(batch).pose.double().cpu()
         c2w = self._pose12_to_c2w(pose12)
+        converged: list[bool | None] = [None] * c2w.shape[0]
+        if iters != 0:
+            from .camera import Intrinsics
+            from .refine import RefineOptions
+            from .refine import refine as _refine
+
+            model, settings = self._refiner()
+            fx, fy, cx, cy = self.state["intrinsics"]
+            w, h = self.image_size
+            opts = refine_options if refine_options is not None else RefineOptions()
+            kw = {} if iters is None else {"iterations": iters}
+            out = _refine(model, batch, Intrinsics(fx, fy, cx, cy, w, h), c2w.float(),
+                          settings, options=opts, **kw)
+            c2w, converged = out.c2w.double().cpu(), out.converged
         world = self.state["world"]
         dataset = _core.data_world_map(c2w, world["average_c2w"], world["scale"],
                                        to_dataset=True)
-        return [Pose(p) for p in dataset]
+        return [Pose(p, converged=c) for p, c in zip(dataset, converged)]
 
-    def localize(self, image) -> Pose:
-        """The pose of one image: a path or a tensor ``[H, W, 3]``."""
-        return self.localize_batch([image])[0]
+    def localize(self, image, *, refine: bool | int = False, refine_options=None) -> Pose:
+        """The pose of one image: a path or a tensor ``[H, W, 3]`` (``refine``: as
+        :meth:`localize_batch`)."""
+        return self.localize_batch([image], refine=refine, refine_options=refine_options)[0]

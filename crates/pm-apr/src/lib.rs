@@ -12,6 +12,7 @@ pub mod eval;
 pub mod hashgrid;
 pub mod model;
 pub mod nerf;
+pub mod refine;
 pub mod render;
 
 pub use apr::{AprConfig, AprNet, AprOutput, Backbone};
@@ -22,6 +23,7 @@ pub use nerf::{
     luminance_histogram, nerfw_loss, FieldOutput, NerfH, NerfHConfig, NerfP, NerfPOutput,
     PoseBranch, PoseDecoder, TransientOutput,
 };
+pub use refine::{loss_and_grad, refine, Method, RefineConfig, RefineOutput, Robust};
 pub use render::{RenderSettings, RenderedRays, TransientRender};
 
 /// Errors of the network crate.

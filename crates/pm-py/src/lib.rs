@@ -9,6 +9,7 @@ mod py_data;
 mod py_metrics;
 mod py_nerf;
 mod py_render;
+mod py_refine;
 mod py_retrieval;
 mod py_se3;
 mod py_synthetic;
@@ -188,5 +189,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     py_nerf::register(m)?;
     py_apr::register(m)?;
     py_retrieval::register(m)?;
+    py_refine::register(m)?;
     Ok(())
 }

@@ -19,7 +19,7 @@ pub struct PyAprNet {
 }
 
 impl PyAprNet {
-    fn lock(&self) -> Result<MutexGuard<'_, AprNet>, BindError> {
+    pub(crate) fn lock(&self) -> Result<MutexGuard<'_, AprNet>, BindError> {
         lock(&self.inner, "network")
     }
 }

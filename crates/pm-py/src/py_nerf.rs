@@ -86,7 +86,7 @@ pub fn device_name(device: Device) -> String {
 }
 
 /// Read a `pmrs.nerf.RenderSettings` (any object with those attributes).
-fn settings_arg(obj: &Bound<'_, PyAny>) -> PyResult<RenderSettings> {
+pub(crate) fn settings_arg(obj: &Bound<'_, PyAny>) -> PyResult<RenderSettings> {
     let py = obj.py();
     let get = |name: &str| -> PyResult<Bound<'_, PyAny>> {
         obj.getattr(name).map_err(|_| {
@@ -150,7 +150,7 @@ pub struct PyNerfModel {
 }
 
 impl PyNerfModel {
-    fn lock(&self) -> Result<MutexGuard<'_, NerfModel>, BindError> {
+    pub(crate) fn lock(&self) -> Result<MutexGuard<'_, NerfModel>, BindError> {
         lock(&self.inner, "model")
     }
 }

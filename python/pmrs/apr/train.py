@@ -547,7 +547,21 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
             "world": data.world, "image_size": [k.width, k.height],
             "intrinsics": [k.fx, k.fy, k.cx, k.cy],
             "data": config_to_dict(cfg)["data"], "pose_format": "c2w 3x4 row-major, NeRF world, "
-            "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose"}
+            "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
+            # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
+            # folder of this one, and the render settings the APR was trained with.
+            "nerf": {"checkpoint": _relative_nerf(cfg),
+                     "render": {"near": data.near, "far": data.far,
+                                "n_coarse": cfg.render.n_coarse, "n_fine": cfg.render.n_fine,
+                                "background": cfg.render.background,
+                                "march_steps": cfg.render.march_steps,
+                                "min_transmittance": cfg.render.min_transmittance}}}
+
+
+def _relative_nerf(cfg: TrainConfig) -> str | None:
+    """The run's newest NeRF checkpoint as seen from ``<run_dir>/<run_name>/``."""
+    path = ckpt.latest_checkpoint(cfg.run_dir)
+    return None if path is None else f"../{path.parent.name}/{path.name}"
 
 
 def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,

@@ -1,0 +1,1241 @@
+//! Test-time pose refinement against a trained NeRF-P: from an initial guess (an APR's
+//! prediction, retrieval, another tool's pose) to the pose whose render matches the image.
+//!
+//! ```text
+//! c2w(xi) = c2w_0 . exp(xi^)        xi = [rho, omega] in R^6, a RIGHT increment: rho and omega
+//!                                   are in the frame of the initial camera (OpenGL axes:
+//!                                   x right, y up, looking down -z), rho in NeRF-world units,
+//!                                   omega an axis-angle in radians
+//! L(xi)   = mean_pixels rho_robust(render(c2w(xi))[p] - image[p])   (+ w_f L_feature)
+//! ```
+//!
+//! Optimised with Adam on `xi` (one per image, all images of a batch at once), coarse to fine:
+//! `levels` pyramid levels, level `l` at `2^(levels - 1 - l)` times lower resolution. A coarse
+//! level renders its whole (small) image and compares it with the area-downsampled query image,
+//! both blurred by a Gaussian of `blur_sigma` level pixels, which widens the basin to the
+//! errors of an APR; the finest level compares `pixels` pixels drawn at random per image and
+//! iteration, unblurred, for precision. Each level starts a fresh Adam state and decays the
+//! learning rate exponentially from `lr` to `lr_final`.
+//!
+//! Stopping rule (finest level only): an image stops, *converged*, once its update has stayed
+//! below `tol_t` (NeRF-world units) and `tol_r_deg` for `patience` consecutive iterations; the
+//! others run the whole budget. An image whose loss or gradient becomes non-finite stops
+//! where it was, not converged (its last finite pose is returned).
+//!
+//! The optional feature term (`feature_weight`, with an [`AprNet`]) adds, at the coarse
+//! levels, `1 - cos` between the APR's DFNet features of the query image and of the level's
+//! render (bilinearly resized to the APR's input), averaged over positions and scales.
+//!
+//! Determinism: pixel draws come from a ChaCha8 stream keyed by `(seed, level, iteration,
+//! image)`; renders use deterministic sample positions; so a run is bit-identical for the same
+//! inputs and configuration. Memory is bounded by `chunk`: images are rendered in groups of at
+//! most `chunk` rays (at least one image), each group's loss back-propagated on its own (the
+//! images' increments are independent, so grouping does not change the result's mathematics).
+
+use crate::apr::AprNet;
+use crate::model::NerfModel;
+use crate::nerf::luminance_histogram;
+use crate::render::RenderSettings;
+use crate::{AprError, Result};
+use pm_render::camera::{camera_directions, check_c2w, image_rays, Intrinsics};
+use pm_render::{check, se3, RenderError};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Reduction, Tensor};
+
+/// The robust penalty of a colour residual `r` (per channel).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Robust {
+    /// `r^2 / 2`.
+    L2,
+    /// Huber: `r^2 / 2` for `|r| <= delta`, `delta (|r| - delta / 2)` beyond.
+    Huber(f64),
+    /// Cauchy (Lorentzian): `c^2 / 2 log(1 + (r / c)^2)`.
+    Cauchy(f64),
+}
+
+impl Robust {
+    /// Parse `"l2"`, `"huber"` or `"cauchy"` with its scale.
+    pub fn from_name(name: &str, scale: f64) -> Result<Self> {
+        match name {
+            "l2" => Ok(Self::L2),
+            "huber" => Ok(Self::Huber(scale)),
+            "cauchy" => Ok(Self::Cauchy(scale)),
+            other => Err(config(
+                "robust",
+                format!("expected \"l2\", \"huber\" or \"cauchy\", got {other:?}"),
+            )),
+        }
+    }
+
+    /// The name ([`from_name`](Self::from_name)'s first argument).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::L2 => "l2",
+            Self::Huber(_) => "huber",
+            Self::Cauchy(_) => "cauchy",
+        }
+    }
+
+    /// IRLS weights `rho'(r) / r` (Gauss-Newton on the robust loss).
+    fn weight(&self, r: &Tensor) -> Result<Tensor> {
+        Ok(match *self {
+            Self::L2 => r.f_ones_like()?,
+            Self::Huber(delta) => r.f_abs()?.f_clamp_min(delta)?.f_reciprocal()?.f_mul_scalar(delta)?,
+            Self::Cauchy(c) => r.f_div_scalar(c)?.f_square()?.f_add_scalar(1.0)?.f_reciprocal()?,
+        })
+    }
+
+    fn apply(&self, r: &Tensor) -> Result<Tensor> {
+        Ok(match *self {
+            Self::L2 => r.f_square()?.f_mul_scalar(0.5)?,
+            Self::Huber(delta) => {
+                let zeros = r.f_zeros_like()?;
+                r.f_huber_loss(&zeros, Reduction::None, delta)?
+            }
+            Self::Cauchy(c) => r
+                .f_div_scalar(c)?
+                .f_square()?
+                .f_log1p()?
+                .f_mul_scalar(0.5 * c * c)?,
+        })
+    }
+}
+
+/// The optimiser of [`refine`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// Levenberg-Marquardt on the IRLS-weighted residuals, with the 6 columns of the Jacobian
+    /// from forward differences of renders without gradients (8 renders per iteration: the
+    /// residual, 6 columns, the candidate step, which is kept only if it lowers the loss).
+    Lm,
+    /// Adam on the increment, gradients by autograd through the renderer.
+    Adam,
+}
+
+impl Method {
+    /// Parse `"lm"` or `"adam"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "lm" => Ok(Self::Lm),
+            "adam" => Ok(Self::Adam),
+            other => Err(config("method", format!("expected \"lm\" or \"adam\", got {other:?}"))),
+        }
+    }
+}
+
+/// Settings of [`refine`] (defaults measured on lego in BENCHMARKS.md, *refinement*).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineConfig {
+    /// The optimiser.
+    pub method: Method,
+    /// Iterations per image in all (split evenly over the levels, the remainder to the finest).
+    pub iterations: i64,
+    /// Pyramid levels (1 = full resolution only), at most 6.
+    pub levels: i64,
+    /// Adam's learning rate on the increment at the start of each level.
+    pub lr: f64,
+    /// The learning rate at the end of each level (exponential decay), `0 < lr_final <= lr`.
+    pub lr_final: f64,
+    /// Pixels drawn per image and iteration at the finest level (all when the image has
+    /// fewer).
+    pub pixels: i64,
+    /// Gaussian blur of the coarse levels (standard deviation in level pixels; 0: none).
+    pub blur_sigma: f64,
+    /// Robust penalty of the colour residuals.
+    pub robust: Robust,
+    /// Seed of the pixel draws.
+    pub seed: u64,
+    /// Stopping rule: translation update below this (NeRF-world units) ...
+    pub tol_t: f64,
+    /// ... and rotation update below this (degrees) ...
+    pub tol_r_deg: f64,
+    /// ... for this many consecutive iterations of the finest level.
+    pub patience: i64,
+    /// Most rays rendered at once (memory bound; at least one image per group).
+    pub chunk: i64,
+    /// Weight of the feature term (coarse levels; needs an APR), 0: off.
+    pub feature_weight: f64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::Lm,
+            iterations: 100,
+            levels: 3,
+            lr: 0.02,
+            lr_final: 0.002,
+            pixels: 512,
+            blur_sigma: 1.0,
+            robust: Robust::Huber(0.1),
+            seed: 0,
+            tol_t: 2e-4,
+            tol_r_deg: 0.01,
+            patience: 8,
+            chunk: 16384,
+            feature_weight: 0.0,
+        }
+    }
+}
+
+impl RefineConfig {
+    /// Check every setting; the error names it and the accepted range.
+    pub fn validate(&self) -> Result<()> {
+        if self.iterations < 1 {
+            return Err(config("iterations", format!("expected >= 1, got {}", self.iterations)));
+        }
+        if !(1..=6).contains(&self.levels) {
+            return Err(config("levels", format!("expected 1..=6, got {}", self.levels)));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(config("lr", format!("expected a finite value > 0, got {}", self.lr)));
+        }
+        if !(self.lr_final.is_finite() && self.lr_final > 0.0 && self.lr_final <= self.lr) {
+            return Err(config(
+                "lr_final",
+                format!("expected 0 < lr_final <= lr = {}, got {}", self.lr, self.lr_final),
+            ));
+        }
+        if self.pixels < 1 {
+            return Err(config("pixels", format!("expected >= 1, got {}", self.pixels)));
+        }
+        for (arg, v) in [
+            ("blur_sigma", self.blur_sigma),
+            ("tol_t", self.tol_t),
+            ("tol_r_deg", self.tol_r_deg),
+            ("feature_weight", self.feature_weight),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(config(arg, format!("expected a finite value >= 0, got {v}")));
+            }
+        }
+        if self.blur_sigma > 8.0 {
+            return Err(config(
+                "blur_sigma",
+                format!("expected at most 8 level pixels, got {}", self.blur_sigma),
+            ));
+        }
+        match self.robust {
+            Robust::Huber(s) | Robust::Cauchy(s) if !(s.is_finite() && s > 0.0) => {
+                return Err(config(
+                    "robust",
+                    format!("{}: expected a finite scale > 0, got {s}", self.robust.name()),
+                ))
+            }
+            _ => {}
+        }
+        if self.patience < 1 {
+            return Err(config("patience", format!("expected >= 1, got {}", self.patience)));
+        }
+        if self.chunk < 1 {
+            return Err(config("chunk", format!("expected >= 1 rays, got {}", self.chunk)));
+        }
+        Ok(())
+    }
+
+    /// The downsampling factor and iteration count of each level, coarsest first.
+    pub fn schedule(&self) -> Vec<(i64, i64)> {
+        let per = self.iterations / self.levels;
+        (0..self.levels)
+            .map(|l| {
+                let factor = 1i64 << (self.levels - 1 - l);
+                let n = if l == self.levels - 1 {
+                    self.iterations - per * (self.levels - 1)
+                } else {
+                    per
+                };
+                (factor, n)
+            })
+            .filter(|&(_, n)| n > 0)
+            .collect()
+    }
+}
+
+/// What [`refine`] returns.
+#[derive(Debug)]
+pub struct RefineOutput {
+    /// Refined poses, the layout (`[B, 3, 4]` / `[B, 4, 4]`), dtype and device of the input.
+    pub c2w: Tensor,
+    /// The increments `xi = [rho, omega]` `[B, 6]` (float64) with `c2w = c2w_0 . exp(xi^)`.
+    pub twist: Tensor,
+    /// Loss of each image at each iteration `[B, iterations]` (float64; NaN once it stopped).
+    pub losses: Tensor,
+    /// Iterations each image ran.
+    pub iterations: Vec<i64>,
+    /// Whether each image met the stopping rule.
+    pub converged: Vec<bool>,
+}
+
+/// Refine the poses `c2w` (`[B, 3, 4]` or `[B, 4, 4]`, NeRF world, OpenGL axes; rotation blocks
+/// must be rotations) of the query `images` (`[B, H, W, 3]`, float in `[0, 1]` or uint8; `H x
+/// W` the size of `intr`) against `model`, with appearance `histograms` (`[B, bins]` or
+/// `[1, bins]`; `None`: each image's own luminance histogram) and render `settings` (its
+/// `seed` is ignored: refinement renders at deterministic sample positions). `apr` is needed
+/// only for the feature term. See the module documentation.
+pub fn refine(
+    model: &NerfModel,
+    images: &Tensor,
+    intr: &Intrinsics,
+    c2w: &Tensor,
+    histograms: Option<&Tensor>,
+    settings: &RenderSettings,
+    config_: &RefineConfig,
+    apr: Option<&AprNet>,
+) -> Result<RefineOutput> {
+    config_.validate()?;
+    if config_.feature_weight > 0.0 && apr.is_none() {
+        return Err(config(
+            "feature_weight",
+            format!("{} needs an APR for its features; none was given", config_.feature_weight),
+        ));
+    }
+    let device = model.device();
+    let kind = model.kind();
+    let (c2w0, images, hist, settings) = prepare(model, images, intr, c2w, histograms, settings)?;
+    let b = c2w0.size()[0];
+    if config_.method == Method::Lm {
+        let (pose, lm) = refine_lm(model, &images, intr, &c2w0, &hist, &settings, config_)?;
+        let twist = se3::se3_log(&se3::se3_compose(&se3::se3_inverse(&c2w0)?, &pose)?)?;
+        return finish(c2w, &pose, &twist, lm, kind, device);
+    }
+    let feat_target = match (apr, config_.feature_weight > 0.0) {
+        (Some(net), true) => Some(tch::no_grad(|| net.features(&images, false))?),
+        _ => None,
+    };
+
+    let total = config_.iterations as usize;
+    let mut twist = Tensor::f_zeros([b, 6], (kind, device))?;
+    let mut losses = vec![vec![f64::NAN; total]; b as usize];
+    let mut ran = vec![0i64; b as usize];
+    let mut converged = vec![false; b as usize];
+    let mut active: Vec<bool> = vec![true; b as usize];
+    let mut quiet = vec![0i64; b as usize];
+    let mut it_global = 0usize;
+    let schedule = config_.schedule();
+    let last_level = schedule.len() - 1;
+
+    for (level, &(factor, n_iter)) in schedule.iter().enumerate() {
+        let finest = factor == 1;
+        let (lk, target) = level_target(&images, intr, factor, config_.blur_sigma)?;
+        let pixels_all = lk.height * lk.width;
+        let full = !finest || config_.pixels >= pixels_all;
+        let per_image = if full { pixels_all } else { config_.pixels };
+        let group = (config_.chunk / per_image.max(1)).max(1);
+        let mut m = Tensor::f_zeros([b, 6], (kind, device))?;
+        let mut v = Tensor::f_zeros([b, 6], (kind, device))?;
+        for it in 0..n_iter {
+            let idx: Vec<i64> = (0..b).filter(|&i| active[i as usize]).collect();
+            if idx.is_empty() {
+                break;
+            }
+            let frac = if n_iter > 1 { it as f64 / (n_iter - 1) as f64 } else { 1.0 };
+            let lr = config_.lr * (config_.lr_final / config_.lr).powf(frac);
+            let leaf = twist.detach().f_set_requires_grad(true)?;
+            let mut grad = Tensor::f_zeros([b, 6], (kind, device))?;
+            let mut step_ok = vec![false; b as usize];
+            for chunk in idx.chunks(group as usize) {
+                let sel = Tensor::from_slice(chunk).f_to_device(device)?;
+                let xi = leaf.f_index_select(0, &sel)?;
+                let level_ref = Level {
+                    intr: &lk,
+                    target: &target,
+                    full,
+                    finest,
+                    seeds: chunk
+                        .iter()
+                        .map(|&i| stream(config_.seed, level as u64, it as u64, i as u64))
+                        .collect(),
+                };
+                let ft = match (apr, feat_target.as_ref()) {
+                    (Some(net), Some(f)) => Some((net, f, intr)),
+                    _ => None,
+                };
+                let per_loss = group_loss(model, &c2w0, &xi, &sel, &hist, &level_ref, &settings,
+                                          config_, ft)?;
+                // One backward per group: the group's images are independent.
+                let sum = per_loss.f_sum(kind)?;
+                let g = Tensor::f_run_backward(&[&sum], &[&leaf], false, false)?
+                    .into_iter()
+                    .next()
+                    .ok_or_else(|| config("twist", "autograd returned no gradient".into()))?;
+                let vals = host(&per_loss)?;
+                let g_rows = g.f_index_select(0, &sel)?;
+                let finite_rows = host(&g_rows.f_isfinite()?.f_all_dim(1, false)?
+                    .f_to_kind(Kind::Double)?)?;
+                grad = grad.f_index_copy(0, &sel, &g_rows.f_nan_to_num(0.0, 0.0, 0.0)?)?;
+                for (j, &i) in chunk.iter().enumerate() {
+                    let iu = i as usize;
+                    losses[iu][it_global] = vals[j];
+                    ran[iu] += 1;
+                    if vals[j].is_finite() && finite_rows[j] > 0.5 {
+                        step_ok[iu] = true;
+                    } else {
+                        active[iu] = false; // stops where it was, not converged
+                    }
+                }
+            }
+            // Adam on the increments of the images that took a step (the others keep their
+            // state: they are done).
+            let mask_v: Vec<f64> = step_ok.iter().map(|&ok| if ok { 1.0 } else { 0.0 }).collect();
+            let mask = Tensor::from_slice(&mask_v)
+                .f_to_kind(kind)?
+                .f_to_device(device)?
+                .f_unsqueeze(1)?;
+            let t = (it + 1) as i32;
+            let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+            let m_new = m.f_mul_scalar(b1)?.f_add(&grad.f_mul_scalar(1.0 - b1)?)?;
+            let v_new = v.f_mul_scalar(b2)?.f_add(&grad.f_square()?.f_mul_scalar(1.0 - b2)?)?;
+            let mhat = m_new.f_div_scalar(1.0 - b1.powi(t))?;
+            let vhat = v_new.f_div_scalar(1.0 - b2.powi(t))?;
+            let step = mhat
+                .f_div(&vhat.f_sqrt()?.f_add_scalar(eps)?)?
+                .f_mul_scalar(-lr)?
+                .f_mul(&mask)?;
+            let keep = mask.f_neg()?.f_add_scalar(1.0)?;
+            m = m_new.f_mul(&mask)?.f_add(&m.f_mul(&keep)?)?;
+            v = v_new.f_mul(&mask)?.f_add(&v.f_mul(&keep)?)?;
+            twist = twist.f_add(&step)?.detach();
+            if level == last_level && finest {
+                let s = host(&step)?;
+                for (iu, ok) in step_ok.iter().enumerate() {
+                    if !ok {
+                        continue;
+                    }
+                    let r = &s[6 * iu..6 * iu + 6];
+                    let st = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+                    let sr = (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]).sqrt().to_degrees();
+                    quiet[iu] = if st < config_.tol_t && sr < config_.tol_r_deg {
+                        quiet[iu] + 1
+                    } else {
+                        0
+                    };
+                    if quiet[iu] >= config_.patience {
+                        converged[iu] = true;
+                        active[iu] = false;
+                    }
+                }
+            }
+            it_global += 1;
+        }
+        // Iterations a level skipped because every image had stopped still count.
+        it_global = schedule[..=level].iter().map(|&(_, n)| n as usize).sum();
+    }
+
+    let refined = c2w0.f_matmul(&se3::se3_exp(&twist)?)?; // [B, 3, 4]
+    let trace = Trace { losses, ran, converged, total };
+    finish(c2w, &refined, &twist, trace, kind, device)
+}
+
+/// Per-image bookkeeping of a run.
+struct Trace {
+    losses: Vec<Vec<f64>>,
+    ran: Vec<i64>,
+    converged: Vec<bool>,
+    total: usize,
+}
+
+/// The output in the caller's layout, dtype and device.
+fn finish(c2w: &Tensor, refined: &Tensor, twist: &Tensor, trace: Trace, kind: Kind,
+          device: Device) -> Result<RefineOutput> {
+    let b = refined.size()[0];
+    let out = if c2w.size()[1] == 4 {
+        let bottom = c2w.f_narrow(1, 3, 1)?.f_to_device(device)?.f_to_kind(kind)?;
+        Tensor::f_cat(&[refined.shallow_clone(), bottom], 1)?
+    } else {
+        refined.shallow_clone()
+    };
+    let flat: Vec<f64> = trace.losses.concat();
+    Ok(RefineOutput {
+        c2w: out.f_to_kind(c2w.f_kind()?)?.f_to_device(c2w.device())?,
+        twist: twist.f_to_kind(Kind::Double)?.f_to_device(Device::Cpu)?,
+        losses: Tensor::from_slice(&flat).f_view([b, trace.total as i64])?,
+        iterations: trace.ran,
+        converged: trace.converged,
+    })
+}
+
+/// Levenberg-Marquardt (see [`Method::Lm`]): the refined poses `[B, 3, 4]` and the trace.
+fn refine_lm(
+    model: &NerfModel,
+    images: &Tensor,
+    intr: &Intrinsics,
+    c2w0: &Tensor,
+    hist: &Tensor,
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+) -> Result<(Tensor, Trace)> {
+    let device = model.device();
+    let kind = model.kind();
+    let b = c2w0.size()[0];
+    let bu = b as usize;
+    let total = cfg.iterations as usize;
+    let mut trace = Trace {
+        losses: vec![vec![f64::NAN; total]; bu],
+        ran: vec![0; bu],
+        converged: vec![false; bu],
+        total,
+    };
+    let mut pose = c2w0.shallow_clone();
+    let mut active = vec![true; bu];
+    let mut quiet = vec![0i64; bu];
+    let schedule = cfg.schedule();
+    let last_level = schedule.len() - 1;
+    // Forward-difference steps of the Jacobian's columns: NeRF-world units, radians.
+    let h = 1e-3;
+    let mut it_global = 0usize;
+    tch::no_grad(|| -> Result<()> {
+        for (level, &(factor, n_iter)) in schedule.iter().enumerate() {
+            let finest = factor == 1;
+            let (lk, target) = level_target(images, intr, factor, cfg.blur_sigma)?;
+            let pixels_all = lk.height * lk.width;
+            let full = !finest || cfg.pixels >= pixels_all;
+            let per_image = if full { pixels_all } else { cfg.pixels };
+            // 8 renders per image and iteration, all within `chunk` rays.
+            let group = (cfg.chunk / (8 * per_image).max(1)).max(1);
+            let mut lambda = vec![1e-3f64; bu];
+            for it in 0..n_iter {
+                let idx: Vec<i64> = (0..b).filter(|&i| active[i as usize]).collect();
+                if idx.is_empty() {
+                    break;
+                }
+                for chunk in idx.chunks(group as usize) {
+                    let g = chunk.len() as i64;
+                    let sel = Tensor::from_slice(chunk).f_to_device(device)?;
+                    let seeds: Vec<u64> = chunk
+                        .iter()
+                        .map(|&i| stream(cfg.seed, level as u64, it as u64, i as u64))
+                        .collect();
+                    let p0 = pose.f_index_select(0, &sel)?; // [g, 3, 4]
+                    // The 8 poses of each image: current, 6 perturbed, (candidate later).
+                    let mut eps = vec![0.0f64; 7 * 6];
+                    for k in 0..6 {
+                        eps[(k + 1) * 6 + k] = h;
+                    }
+                    let e = Tensor::from_slice(&eps).f_to_kind(kind)?.f_to_device(device)?
+                        .f_view([1, 7, 6])?.f_expand([g, 7, 6], false)?.f_reshape([-1, 6])?;
+                    let p7 = p0.f_unsqueeze(1)?.f_expand([g, 7, 3, 4], false)?
+                        .f_reshape([-1, 3, 4])?.f_matmul(&se3::se3_exp(&e)?)?;
+                    let sel7 = sel.f_unsqueeze(1)?.f_expand([g, 7], false)?.f_reshape([-1])?;
+                    let seeds7: Vec<u64> = seeds.iter().flat_map(|&s| [s; 7]).collect();
+                    let res = |poses: &Tensor, sel: &Tensor, seeds: &[u64]| -> Result<Tensor> {
+                        if full {
+                            let (rgb, _) = render_full(model, poses, &lk, hist, sel, settings,
+                                                      if finest { 0.0 } else { cfg.blur_sigma })?;
+                            let tgt = target.f_index_select(0, sel)?;
+                            Ok(rgb.f_sub(&tgt)?.f_flatten(1, -1)?)
+                        } else {
+                            sampled_residual(model, poses, &lk, &target, hist, sel, seeds,
+                                             settings, cfg)
+                        }
+                    };
+                    let r7 = res(&p7, &sel7, &seeds7)?;
+                    let m = r7.size()[1];
+                    let r7 = r7.f_view([g, 7, m])?.f_to_kind(Kind::Double)?;
+                    let r0 = r7.f_select(1, 0)?; // [g, M]
+                    let jac = r7.f_narrow(1, 1, 6)?.f_sub(&r0.f_unsqueeze(1)?)?
+                        .f_div_scalar(h)?; // [g, 6, M]
+                    let w = cfg.robust.weight(&r0)?; // [g, M]
+                    let jw = jac.f_mul(&w.f_unsqueeze(1)?)?;
+                    let a = jw.f_matmul(&jac.f_transpose(1, 2)?)?; // [g, 6, 6]
+                    let grad = jw.f_matmul(&r0.f_unsqueeze(2)?)?; // [g, 6, 1]
+                    let loss0 = host(&cfg.robust.apply(&r0)?.f_mean_dim(1, false, None)?)?;
+                    let lam: Vec<f64> = chunk.iter().map(|&i| lambda[i as usize]).collect();
+                    let lam_t = Tensor::from_slice(&lam).f_to_device(device)?.f_view([g, 1, 1])?;
+                    let diag = a.f_diagonal(0, 1, 2)?.f_diag_embed(0, 1, 2)?;
+                    let eye = Tensor::f_eye(6, (Kind::Double, device))?.f_mul_scalar(1e-9)?;
+                    let damped = a.f_add(&diag.f_add(&eye)?.f_mul(&lam_t)?)?;
+                    let delta = Tensor::f_linalg_solve(&damped, &grad.f_neg()?, true)?
+                        .f_squeeze_dim(2)?; // [g, 6]
+                    let delta = delta.f_nan_to_num(0.0, 0.0, 0.0)?;
+                    let cand = p0.f_matmul(&se3::se3_exp(&delta.f_to_kind(kind)?)?)?;
+                    let rc = res(&cand, &sel, &seeds)?.f_to_kind(Kind::Double)?;
+                    let loss_c = host(&cfg.robust.apply(&rc)?.f_mean_dim(1, false, None)?)?;
+                    let d = host(&delta)?;
+                    let mut accept = vec![0.0f64; chunk.len()];
+                    for (j, &i) in chunk.iter().enumerate() {
+                        let iu = i as usize;
+                        trace.losses[iu][it_global] = loss0[j];
+                        trace.ran[iu] += 1;
+                        if !loss0[j].is_finite() {
+                            active[iu] = false; // stops where it was, not converged
+                            continue;
+                        }
+                        let ok = loss_c[j].is_finite() && loss_c[j] < loss0[j];
+                        let dj = &d[6 * j..6 * j + 6];
+                        let st = (dj[0] * dj[0] + dj[1] * dj[1] + dj[2] * dj[2]).sqrt();
+                        let sr = (dj[3] * dj[3] + dj[4] * dj[4] + dj[5] * dj[5]).sqrt()
+                            .to_degrees();
+                        if ok {
+                            accept[j] = 1.0;
+                            lambda[iu] = (lambda[iu] / 3.0).max(1e-7);
+                        } else {
+                            lambda[iu] = (lambda[iu] * 4.0).min(1e7);
+                        }
+                        if level == last_level && finest {
+                            let small = !ok || (st < cfg.tol_t && sr < cfg.tol_r_deg);
+                            quiet[iu] = if small { quiet[iu] + 1 } else { 0 };
+                            if quiet[iu] >= cfg.patience {
+                                trace.converged[iu] = true;
+                                active[iu] = false;
+                            }
+                        }
+                    }
+                    let acc = Tensor::from_slice(&accept).f_to_kind(kind)?.f_to_device(device)?
+                        .f_view([g, 1, 1])?;
+                    let keep = acc.f_neg()?.f_add_scalar(1.0)?;
+                    let newp = cand.f_mul(&acc)?.f_add(&p0.f_mul(&keep)?)?;
+                    pose = pose.f_index_copy(0, &sel, &newp)?;
+                }
+                it_global += 1;
+            }
+            it_global = schedule[..=level].iter().map(|&(_, n)| n as usize).sum();
+        }
+        Ok(())
+    })?;
+    Ok((pose, trace))
+}
+
+/// One pyramid level as the loss sees it.
+struct Level<'a> {
+    intr: &'a Intrinsics,
+    target: &'a Tensor,
+    full: bool,
+    finest: bool,
+    seeds: Vec<u64>,
+}
+
+/// The per-image loss `[g]` of the images `sel` at increments `xi` `[g, 6]` (differentiable
+/// in `xi`).
+#[allow(clippy::too_many_arguments)]
+fn group_loss(
+    model: &NerfModel,
+    c2w0: &Tensor,
+    xi: &Tensor,
+    sel: &Tensor,
+    hist: &Tensor,
+    level: &Level<'_>,
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+    features: Option<(&AprNet, &Tensor, &Intrinsics)>,
+) -> Result<Tensor> {
+    // [g, 3, 4] @ [g, 4, 4] -> [g, 3, 4]: the right increment.
+    let pose = c2w0.f_index_select(0, sel)?.f_matmul(&se3::se3_exp(xi)?)?;
+    if !level.full {
+        return sampled_loss(model, &pose, level.intr, level.target, hist, sel, &level.seeds,
+                            settings, cfg);
+    }
+    let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
+    let (rgb, plain) = render_full(model, &pose, level.intr, hist, sel, settings, sigma)?;
+    let tgt = level.target.f_index_select(0, sel)?;
+    let mut l = image_loss(&rgb, &tgt, &cfg.robust)?;
+    if let (Some((net, ft, intr)), false) = (features, level.finest) {
+        if cfg.feature_weight > 0.0 {
+            let fl = feature_loss(net, &plain, ft, sel, intr)?;
+            l = l.f_add(&fl.f_mul_scalar(cfg.feature_weight)?)?;
+        }
+    }
+    Ok(l)
+}
+
+/// The loss of whole-image level `factor` (`1`: full resolution, every pixel; `> 1`: the
+/// area-downsampled level, blurred by `cfg.blur_sigma`), per image `[B]`, and its gradient
+/// with respect to the increments `twist` `[B, 6]` (right increments as in [`refine`]), at
+/// `c2w . exp(twist^)`, by autograd through the renderer (the importance samples' positions
+/// are not differentiated: with `n_fine = 0` and no occupancy skipping the loss is smooth and
+/// the gradient exact). Inputs as for [`refine`] (no feature term).
+#[allow(clippy::too_many_arguments)]
+pub fn loss_and_grad(
+    model: &NerfModel,
+    images: &Tensor,
+    intr: &Intrinsics,
+    c2w: &Tensor,
+    twist: &Tensor,
+    histograms: Option<&Tensor>,
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+    factor: i64,
+) -> Result<(Tensor, Tensor)> {
+    cfg.validate()?;
+    if factor < 1 {
+        return Err(config("factor", format!("expected >= 1, got {factor}")));
+    }
+    let (c2w0, images, hist, settings) = prepare(model, images, intr, c2w, histograms, settings)?;
+    let b = c2w0.size()[0];
+    let ts = twist.size();
+    if ts != [b, 6] {
+        return Err(RenderError::Shape {
+            arg: "twist".into(),
+            expected: format!("shape [{b}, 6] (one per pose)"),
+            got: ts,
+        }
+        .into());
+    }
+    let (lk, target) = level_target(&images, intr, factor, cfg.blur_sigma)?;
+    let level = Level { intr: &lk, target: &target, full: true, finest: factor == 1,
+                        seeds: Vec::new() };
+    let leaf = twist
+        .f_to_device(model.device())?
+        .f_to_kind(model.kind())?
+        .f_detach()?
+        .f_set_requires_grad(true)?;
+    let sel = Tensor::f_arange(b, (Kind::Int64, model.device()))?;
+    let l = group_loss(model, &c2w0, &leaf, &sel, &hist, &level, &settings, cfg, None)?;
+    let g = Tensor::f_run_backward(&[&l.f_sum(model.kind())?], &[&leaf], false, false)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| config("twist", "autograd returned no gradient".into()))?;
+    Ok((l.f_detach()?, g))
+}
+
+/// Validated inputs on the model's device and kind: initial poses `[B, 3, 4]`, images
+/// `[B, H, W, 3]`, histograms `[B, bins]` and the render settings of refinement.
+fn prepare(
+    model: &NerfModel,
+    images: &Tensor,
+    intr: &Intrinsics,
+    c2w: &Tensor,
+    histograms: Option<&Tensor>,
+    settings: &RenderSettings,
+) -> Result<(Tensor, Tensor, Tensor, RenderSettings)> {
+    settings.validate()?;
+    let device = model.device();
+    let kind = model.kind();
+    let b = check_c2w("c2w", c2w)?;
+    check_rotations(c2w)?;
+    let images = query_images(images, intr, b, kind, device)?;
+    let bins = model.config().histogram_bins;
+    let hist = match histograms {
+        Some(h) => {
+            check::floating("histograms", h)?;
+            let s = h.size();
+            if !(s.len() == 2 && (s[0] == 1 || s[0] == b) && s[1] == bins) {
+                return Err(RenderError::Shape {
+                    arg: "histograms".into(),
+                    expected: format!("shape [1, {bins}] or [{b}, {bins}] (one per image)"),
+                    got: s,
+                }
+                .into());
+            }
+            check::finite("histograms", h, Some(0.0))?;
+            h.f_to_device(device)?.f_to_kind(kind)?.f_expand([b, bins], false)?.f_contiguous()?
+        }
+        None => luminance_histogram(&images, bins)?,
+    };
+    let settings = RenderSettings {
+        seed: None,
+        transient: false,
+        ..*settings
+    };
+    let c2w0 = c2w
+        .f_to_device(device)?
+        .f_to_kind(kind)?
+        .f_narrow(1, 0, 3)?
+        .f_contiguous()?;
+    Ok((c2w0, images, hist, settings))
+}
+
+/// A tensor's values as float64 on the host.
+fn host(t: &Tensor) -> Result<Vec<f64>> {
+    Vec::<f64>::try_from(t.f_to_kind(Kind::Double)?.f_to_device(Device::Cpu)?.f_reshape([-1])?)
+        .map_err(AprError::Torch)
+}
+
+fn config(arg: &str, message: String) -> AprError {
+    AprError::Config {
+        arg: arg.into(),
+        message,
+    }
+}
+
+/// The pixel stream of one image at one iteration of one level.
+fn stream(seed: u64, level: u64, it: u64, image: u64) -> u64 {
+    let mut h = seed ^ 0x9E37_79B9_7F4A_7C15;
+    for x in [level, it, image] {
+        h = (h ^ x).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        h ^= h >> 31;
+    }
+    h
+}
+
+/// Rotation blocks must be rotations (max |R^T R - I| and |det R - 1| within 1e-3).
+fn check_rotations(c2w: &Tensor) -> Result<()> {
+    let rot = c2w.f_narrow(1, 0, 3)?.f_narrow(2, 0, 3)?.f_to_kind(Kind::Double)?;
+    let flat = Vec::<f64>::try_from(rot.f_reshape([-1])?.f_to_device(Device::Cpu)?)
+        .map_err(AprError::Torch)?;
+    for (i, m) in flat.chunks(9).enumerate() {
+        let r = nalgebra::Matrix3::from_row_slice(m);
+        if !se3::host::is_rotation(&r, 1e-3) {
+            return Err(RenderError::value(
+                "c2w",
+                format!(
+                    "pose {i}: the rotation block is not a rotation (max |R^T R - I| = {:.3e}, \
+                     det = {:.4}); project it onto SO(3) first",
+                    (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max(),
+                    r.determinant()
+                ),
+            )
+            .into());
+        }
+    }
+    Ok(())
+}
+
+/// Query images as `[B, H, W, 3]` floats of the model's kind in `[0, 1]`.
+fn query_images(images: &Tensor, intr: &Intrinsics, b: i64, kind: Kind, device: Device)
+    -> Result<Tensor> {
+    let s = check::ndim("images", images, 4, "[B, H, W, 3]")?;
+    if s != [b, intr.height, intr.width, 3] {
+        return Err(RenderError::Shape {
+            arg: "images".into(),
+            expected: format!(
+                "shape [{b}, {}, {}, 3] (one per pose, the size of the intrinsics)",
+                intr.height, intr.width
+            ),
+            got: s,
+        }
+        .into());
+    }
+    let x = match images.f_kind()? {
+        Kind::Uint8 => images.f_to_kind(kind)?.f_div_scalar(255.0)?,
+        Kind::Float | Kind::Double | Kind::Half | Kind::BFloat16 => {
+            check::finite("images", images, None)?;
+            let lo = f64::try_from(images.f_min()?).map_err(AprError::Torch)?;
+            let hi = f64::try_from(images.f_max()?).map_err(AprError::Torch)?;
+            if lo < -1e-3 || hi > 1.0 + 1e-3 {
+                return Err(RenderError::value(
+                    "images",
+                    format!(
+                        "expected float colours in [0, 1] (or uint8), got values in [{lo}, {hi}]{}",
+                        if hi > 1.5 { "; divide by 255" } else { "" }
+                    ),
+                )
+                .into());
+            }
+            images.f_to_kind(kind)?
+        }
+        other => {
+            return Err(RenderError::value(
+                "images",
+                format!("expected uint8 or floating-point colours, got {other:?}"),
+            )
+            .into())
+        }
+    };
+    Ok(x.f_to_device(device)?.f_contiguous()?)
+}
+
+/// The intrinsics of a level and its target `[B, h, w, 3]`: the query images area-averaged by
+/// `factor` and, at coarse levels, blurred.
+fn level_target(images: &Tensor, intr: &Intrinsics, factor: i64, sigma: f64)
+    -> Result<(Intrinsics, Tensor)> {
+    if factor == 1 {
+        return Ok((*intr, images.shallow_clone()));
+    }
+    let lk = intr.scaled(factor as f64)?;
+    let x = images
+        .f_permute([0, 3, 1, 2])?
+        .f_narrow(2, 0, lk.height * factor)?
+        .f_narrow(3, 0, lk.width * factor)?
+        .f_avg_pool2d([factor, factor], [factor, factor], [0, 0], false, true, None)?;
+    let x = blur(&x, sigma)?;
+    Ok((lk, x.f_permute([0, 2, 3, 1])?.f_contiguous()?))
+}
+
+/// Separable Gaussian blur of `[B, 3, h, w]` (replicated borders); identity for `sigma = 0`.
+fn blur(x: &Tensor, sigma: f64) -> Result<Tensor> {
+    if sigma <= 0.0 {
+        return Ok(x.shallow_clone());
+    }
+    let r = (2.0 * sigma).ceil() as i64;
+    let w: Vec<f64> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp()).collect();
+    let sum: f64 = w.iter().sum();
+    let k = Tensor::from_slice(&w.iter().map(|v| v / sum).collect::<Vec<_>>())
+        .f_to_kind(x.f_kind()?)?
+        .f_to_device(x.device())?;
+    let n = 2 * r + 1;
+    let kh = k.f_view([1, 1, 1, n])?.f_expand([3, 1, 1, n], false)?.f_contiguous()?;
+    let kv = k.f_view([1, 1, n, 1])?.f_expand([3, 1, n, 1], false)?.f_contiguous()?;
+    let p = x.f_replication_pad2d([r, r, r, r])?;
+    let y = p.f_conv2d(&kh, None::<Tensor>, [1, 1], [0, 0], [1, 1], 3)?;
+    Ok(y.f_conv2d(&kv, None::<Tensor>, [1, 1], [0, 0], [1, 1], 3)?)
+}
+
+/// Render the whole level image of each pose of a group: the render blurred by `sigma`
+/// `[g, h, w, 3]` and the unblurred one (for the feature term).
+fn render_full(
+    model: &NerfModel,
+    pose: &Tensor,
+    lk: &Intrinsics,
+    hist: &Tensor,
+    sel: &Tensor,
+    settings: &RenderSettings,
+    sigma: f64,
+) -> Result<(Tensor, Tensor)> {
+    let g = pose.size()[0];
+    let rays = image_rays(pose, lk)?;
+    let o = rays.origins.f_reshape([-1, 3])?;
+    let d = rays.directions.f_reshape([-1, 3])?;
+    let p = lk.height * lk.width;
+    let h = hist
+        .f_index_select(0, sel)?
+        .f_unsqueeze(1)?
+        .f_expand([g, p, hist.size()[1]], false)?
+        .f_reshape([g * p, -1])?;
+    let out = model.render_rays(&o, &d, &h, settings, false)?;
+    let img = out.rgb.f_reshape([g, lk.height, lk.width, 3])?;
+    let blurred = if sigma > 0.0 {
+        blur(&img.f_permute([0, 3, 1, 2])?, sigma)?.f_permute([0, 2, 3, 1])?
+    } else {
+        img.shallow_clone()
+    };
+    Ok((blurred, img))
+}
+
+/// Per-image mean robust penalty `[g]` of renders against targets `[g, h, w, 3]`.
+fn image_loss(rgb: &Tensor, target: &Tensor, robust: &Robust) -> Result<Tensor> {
+    let r = rgb.f_sub(target)?;
+    Ok(robust.apply(&r)?.f_flatten(1, -1)?.f_mean_dim(1, false, None)?)
+}
+
+/// Render `cfg.pixels` random pixels of each image of a group (pixel streams `seeds`) and
+/// return the per-image mean robust penalty `[g]`.
+#[allow(clippy::too_many_arguments)]
+fn sampled_loss(
+    model: &NerfModel,
+    pose: &Tensor,
+    lk: &Intrinsics,
+    target: &Tensor,
+    hist: &Tensor,
+    sel: &Tensor,
+    seeds: &[u64],
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+) -> Result<Tensor> {
+    let r = sampled_residual(model, pose, lk, target, hist, sel, seeds, settings, cfg)?;
+    Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?)
+}
+
+/// The colour residuals `[g, 3 n]` (render - image) of `cfg.pixels` random pixels per image.
+#[allow(clippy::too_many_arguments)]
+fn sampled_residual(
+    model: &NerfModel,
+    pose: &Tensor,
+    lk: &Intrinsics,
+    target: &Tensor,
+    hist: &Tensor,
+    sel: &Tensor,
+    seeds: &[u64],
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+) -> Result<Tensor> {
+    let g = pose.size()[0];
+    let n = cfg.pixels;
+    let device = pose.device();
+    let kind = pose.f_kind()?;
+    let mut rows = Vec::with_capacity((g * n) as usize);
+    let mut cols = Vec::with_capacity((g * n) as usize);
+    for &s in seeds {
+        let mut rng = ChaCha8Rng::seed_from_u64(s);
+        for _ in 0..n {
+            rows.push(rng.gen_range(0..lk.height));
+            cols.push(rng.gen_range(0..lk.width));
+        }
+    }
+    let rows = Tensor::from_slice(&rows).f_to_device(device)?;
+    let cols = Tensor::from_slice(&cols).f_to_device(device)?;
+    let uv = Tensor::f_stack(&[&cols, &rows], -1)?
+        .f_to_kind(kind)?
+        .f_add_scalar(0.5)?
+        .f_view([g, n, 2])?;
+    let dirs = camera_directions(&uv, lk)?; // [g, n, 3]
+    let rot = pose.f_narrow(2, 0, 3)?; // [g, 3, 3]
+    let raw = dirs.f_matmul(&rot.f_transpose(1, 2)?)?; // [g, n, 3]
+    let unit = raw.f_div(&raw.f_square()?.f_sum_dim_intlist(-1, true, None)?.f_sqrt()?)?;
+    let o = pose
+        .f_select(2, 3)?
+        .f_unsqueeze(1)?
+        .f_expand([g, n, 3], false)?
+        .f_reshape([-1, 3])?;
+    let h = hist
+        .f_index_select(0, sel)?
+        .f_unsqueeze(1)?
+        .f_expand([g, n, hist.size()[1]], false)?
+        .f_reshape([g * n, -1])?;
+    let out = model.render_rays(&o, &unit.f_reshape([-1, 3])?, &h, settings, false)?;
+    let img = Tensor::f_arange(g, (Kind::Int64, device))?
+        .f_unsqueeze(1)?
+        .f_expand([g, n], false)?
+        .f_reshape([-1])?;
+    let tgt_all = target.f_index_select(0, sel)?; // [g, H, W, 3]
+    let flat = tgt_all.f_reshape([-1, 3])?;
+    let lin = img
+        .f_mul_scalar(lk.height * lk.width)?
+        .f_add(&rows.f_mul_scalar(lk.width)?)?
+        .f_add(&cols)?;
+    let tgt = flat.f_index_select(0, &lin)?; // [g n, 3]
+    Ok(out.rgb.f_sub(&tgt)?.f_view([g, n * 3])?)
+}
+
+/// `1 - cos` between the APR features of the query images and of the level renders resized to
+/// the query size, mean over positions and taps `[g]`.
+fn feature_loss(
+    apr: &AprNet,
+    render: &Tensor,
+    target: &Tensor,
+    sel: &Tensor,
+    intr: &Intrinsics,
+) -> Result<Tensor> {
+    let x = render
+        .f_permute([0, 3, 1, 2])?
+        .f_upsample_bilinear2d([intr.height, intr.width], false, None, None)?
+        .f_clamp(0.0, 1.0)?
+        .f_permute([0, 2, 3, 1])?
+        .f_contiguous()?;
+    let f = apr.features(&x, false)?; // [g, 3, C, h, w]
+    let t = target.f_index_select(0, sel)?;
+    let cos = Tensor::f_cosine_similarity(&f, &t, 2, 1e-8)?; // [g, 3, h, w]
+    Ok(cos.f_flatten(1, -1)?.f_mean_dim(1, false, None)?.f_neg()?.f_add_scalar(1.0)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nerf::NerfHConfig;
+
+    fn small() -> NerfHConfig {
+        NerfHConfig {
+            width: 32,
+            depth: 3,
+            skip: 1,
+            pos_freqs: 4,
+            dir_freqs: 2,
+            appearance_dim: 4,
+            transient: false,
+            pose_feature_dim: 8,
+            ..NerfHConfig::default()
+        }
+    }
+
+    fn settings() -> RenderSettings {
+        RenderSettings {
+            near: 0.5,
+            far: 3.0,
+            n_coarse: 16,
+            n_fine: 16,
+            background: Some(1.0),
+            ..Default::default()
+        }
+    }
+
+    /// A random field with its weights scaled up: dense, sharp, solid-looking structures
+    /// (the plain initialisation is a faint fog whose look hardly changes with translation).
+    fn model(kind: Kind) -> NerfModel {
+        tch::manual_seed(7);
+        let mut m = NerfModel::new(small(), kind, Device::Cpu).expect("model");
+        let all: Vec<(String, Tensor)> = [crate::model::Group::Color, crate::model::Group::Pose,
+                                          crate::model::Group::State]
+            .into_iter()
+            .flat_map(|g| m.variables(g))
+            .collect();
+        let scaled: Vec<(String, Tensor)> = all
+            .into_iter()
+            .map(|(n, t)| {
+                let f = if n.ends_with("weight") && !n.starts_with("pose") && !n.starts_with("decoder") {
+                    WEIGHT_SCALE
+                } else {
+                    1.0
+                };
+                (n, t.detach() * f)
+            })
+            .collect();
+        m.load_variables(&scaled).expect("load");
+        m
+    }
+
+    const WEIGHT_SCALE: f64 = 2.0;
+
+    /// Camera at z = 1.5 looking down -z (OpenGL), `[1, 3, 4]`.
+    fn pose(kind: Kind) -> Tensor {
+        let p = Tensor::eye(4, (kind, Device::Cpu)).narrow(0, 0, 3).unsqueeze(0);
+        let _ = p.narrow(2, 3, 1).narrow(1, 2, 1).fill_(1.5);
+        p.contiguous()
+    }
+
+    fn intr() -> Intrinsics {
+        // A wide field of view (90 deg): parallax tells rotation from translation.
+        Intrinsics::new(12.0, 12.0, 12.0, 9.0, 24, 18).expect("k")
+    }
+
+    fn hist(kind: Kind) -> Tensor {
+        Tensor::full([1, 10], 0.1, (kind, Device::Cpu))
+    }
+
+    /// The model's own render at `c2w` `[1, 3, 4]` as the query image `[1, H, W, 3]`.
+    fn target(m: &NerfModel, c2w: &Tensor) -> Tensor {
+        m.render_image(c2w, &intr(), &hist(m.kind()), &settings(), 4096)
+            .expect("render")
+            .rgb
+            .unsqueeze(0)
+    }
+
+    fn perturbed(c2w: &Tensor, xi: [f64; 6]) -> Tensor {
+        let t = Tensor::from_slice(&xi).to_kind(c2w.kind()).view([1, 6]);
+        c2w.matmul(&se3::se3_exp(&t).expect("exp"))
+    }
+
+    fn errors(a: &Tensor, b: &Tensor) -> (f64, f64) {
+        let d = a.to_kind(Kind::Double);
+        let e = b.to_kind(Kind::Double);
+        let t = f64::try_from(
+            (d.select(2, 3) - e.select(2, 3)).square().sum(Kind::Double).sqrt(),
+        )
+        .expect("t");
+        let ra = d.narrow(2, 0, 3).get(0);
+        let rb = e.narrow(2, 0, 3).get(0);
+        let tr = f64::try_from(ra.transpose(0, 1).matmul(&rb).trace()).expect("tr");
+        (t, ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees())
+    }
+
+    #[test]
+    fn gradient_matches_central_differences() {
+        let m = model(Kind::Double);
+        let p = pose(Kind::Double);
+        let img = target(&m, &p);
+        // Coarse samples only: importance samples move with the pose but are not
+        // differentiated (as in NeRF), which central differences would see.
+        let settings = || RenderSettings { n_fine: 0, ..settings() };
+        let std = f64::try_from(img.std(false)).expect("std");
+        assert!(std > 0.01, "the test scene is too flat to test with (std {std})");
+        let c0 = perturbed(&p, [0.01, -0.02, 0.015, 0.02, -0.01, 0.015]);
+        let twist = Tensor::from_slice(&[0.003, 0.002, -0.001, -0.002, 0.004, 0.001])
+            .view([1, 6]);
+        for (robust, factor) in [(Robust::L2, 1), (Robust::Huber(0.05), 1), (Robust::L2, 2)] {
+            let cfg = RefineConfig { robust, ..Default::default() };
+            let (l, g) = loss_and_grad(&m, &img, &intr(), &c0, &twist, None, &settings(), &cfg,
+                                       factor)
+                .expect("loss");
+            assert!(f64::try_from(l.sum(Kind::Double)).expect("l") > 0.0);
+            let h = 1e-6;
+            for k in 0..6 {
+                let mut plus = vec![0.0; 6];
+                plus[k] = h;
+                let dp = Tensor::from_slice(&plus).view([1, 6]);
+                let f = |t: &Tensor| {
+                    let (l, _) = loss_and_grad(&m, &img, &intr(), &c0, t, None, &settings(),
+                                               &cfg, factor)
+                        .expect("fd");
+                    f64::try_from(l.sum(Kind::Double)).expect("f")
+                };
+                let fd = (f(&(&twist + &dp)) - f(&(&twist - &dp))) / (2.0 * h);
+                let an = f64::try_from(g.get(0).get(k as i64)).expect("g");
+                let scale = fd.abs().max(an.abs()).max(1e-9);
+                assert!(
+                    (fd - an).abs() / scale < 1e-3,
+                    "{robust:?} factor {factor} coordinate {k}: autograd {an} vs central \
+                     differences {fd}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn recovers_the_pose_of_its_own_render_and_is_deterministic() {
+        let m = model(Kind::Float);
+        let p = pose(Kind::Float);
+        let img = target(&m, &p);
+        let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
+        let (t0, r0) = errors(&init, &p);
+        let cfg = RefineConfig {
+            iterations: 30,
+            levels: 2,
+            pixels: 300,
+            seed: 3,
+            ..Default::default()
+        };
+        let run = || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None)
+            .expect("refine");
+        let a = run();
+        let (t1, r1) = errors(&a.c2w, &p);
+        assert!(t1 < 0.1 * t0 && r1 < 0.1 * r0,
+                "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg");
+        assert_eq!(a.c2w.size(), vec![1, 3, 4]);
+        assert_eq!(a.losses.size(), vec![1, 30]);
+        assert_eq!(a.iterations.iter().sum::<i64>(), a.losses.isfinite().sum(Kind::Int64)
+            .int64_value(&[]));
+        // Bit-identical for the same seed, different for another.
+        let b = run();
+        assert!(a.c2w.equal(&b.c2w));
+        assert!(a.losses.nan_to_num(-1.0, None, None).equal(&b.losses.nan_to_num(-1.0, None,
+                                                                                  None)));
+        assert_eq!(a.converged, b.converged);
+        let c = refine(&m, &img, &intr(), &init, None, &settings(),
+                       &RefineConfig { seed: 4, ..cfg }, None).expect("c");
+        assert!(!a.c2w.equal(&c.c2w));
+        // A 4x4 input comes back 4x4 with its last row.
+        let h = Tensor::cat(&[init.shallow_clone(), Tensor::from_slice(&[0.0f32, 0.0, 0.0, 1.0])
+            .view([1, 1, 4])], 1);
+        let d = refine(&m, &img, &intr(), &h, None, &settings(),
+                       &RefineConfig { iterations: 2, ..cfg }, None).expect("4x4");
+        assert_eq!(d.c2w.size(), vec![1, 4, 4]);
+        assert_eq!(f64::try_from(d.c2w.get(0).get(3).get(3)).expect("w"), 1.0);
+    }
+
+    #[test]
+    fn a_stopping_rule_that_fires_at_once_stops_every_image() {
+        let m = model(Kind::Float);
+        let p = pose(Kind::Float);
+        let img = target(&m, &p);
+        let cfg = RefineConfig {
+            iterations: 20,
+            levels: 1,
+            tol_t: 10.0,
+            tol_r_deg: 1e3,
+            patience: 3,
+            ..Default::default()
+        };
+        let two = Tensor::cat(&[&p, &p], 0);
+        let out = refine(&m, &Tensor::cat(&[&img, &img], 0), &intr(), &two, None, &settings(),
+                         &cfg, None).expect("refine");
+        assert_eq!(out.iterations, vec![3, 3]);
+        assert_eq!(out.converged, vec![true, true]);
+        assert!(f64::try_from(out.losses.get(0).get(3)).expect("nan").is_nan());
+    }
+
+    #[test]
+    fn bad_inputs_are_named_errors() {
+        let m = model(Kind::Float);
+        let p = pose(Kind::Float);
+        let img = target(&m, &p);
+        let cfg = RefineConfig { iterations: 1, ..Default::default() };
+        let err = |images: &Tensor, c2w: &Tensor, cfg: &RefineConfig| {
+            refine(&m, images, &intr(), c2w, None, &settings(), cfg, None)
+                .expect_err("should fail")
+                .to_string()
+        };
+        let scaled = &p * 2.0;
+        assert!(err(&img, &scaled, &cfg).contains("not a rotation"));
+        let small = img.narrow(1, 0, 6);
+        assert!(err(&small, &p, &cfg).contains("images"));
+        let nan = img.copy();
+        let _ = nan.get(0).get(0).get(0).fill_(f64::NAN);
+        assert!(err(&nan, &p, &cfg).contains("images"));
+        assert!(err(&(&img * 255.0), &p, &cfg).contains("divide by 255"));
+        let bad_p = p.copy();
+        let _ = bad_p.get(0).get(0).get(3).fill_(f64::NAN);
+        assert!(err(&img, &bad_p, &cfg).contains("c2w"));
+        for (bad, what) in [
+            (RefineConfig { iterations: 0, ..cfg }, "iterations"),
+            (RefineConfig { levels: 9, ..cfg }, "levels"),
+            (RefineConfig { lr_final: 1.0, ..cfg }, "lr_final"),
+            (RefineConfig { robust: Robust::Huber(0.0), ..cfg }, "robust"),
+            (RefineConfig { feature_weight: 1.0, ..cfg }, "feature_weight"),
+        ] {
+            let e = err(&img, &p, &bad);
+            assert!(e.contains(what), "{what}: {e}");
+        }
+        // uint8 images are accepted (divided by 255).
+        let u8 = (&img * 255.0).round().to_kind(Kind::Uint8);
+        refine(&m, &u8, &intr(), &p, None, &settings(), &cfg, None).expect("uint8");
+    }
+}

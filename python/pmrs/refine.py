@@ -1,0 +1,214 @@
+"""Test-time pose refinement against a trained NeRF-P (``pm-apr``'s ``refine``): from an
+initial guess (the APR's prediction, retrieval, a pose file from another tool) to the pose
+whose render matches the query image.
+
+Each pose is updated by a **right** increment in the frame of the initial camera::
+
+    c2w = c2w_0 @ exp([rho, omega]^)       rho: NeRF-world units, omega: axis-angle (rad),
+                                           both in the initial camera's (OpenGL) axes
+
+chosen to minimise a robust photometric loss (Huber by default) between the NeRF's render and
+the image, with Adam, coarse to fine: ``levels`` pyramid levels at 2^k times lower resolution
+(whole level images, area-downsampled and Gaussian-blurred on both sides, for a basin as wide
+as an APR's errors), then ``pixels`` random pixels per image and iteration at full resolution
+(for precision). Images of a batch are refined together; each stops once its updates stay
+below ``tol_t`` / ``tol_r_deg`` for ``patience`` iterations (``converged``) or at the budget.
+Deterministic for a seed. The optional feature term (``feature_weight`` with an ``apr``) adds
+``1 - cos`` of the APR's DFNet features of image and render at the coarse levels.
+
+Example::
+
+    out = pmrs.refine.refine(nerf, images, intrinsics, c2w_init, settings, iterations=100)
+    out.c2w, out.converged, out.losses    # [B, 3|4, 4], [B] bool, [B, iterations]
+
+Poses and images are in the NeRF's world (as the APR predicts them); use
+:func:`pmrs.localize.Localizer` to refine poses in a dataset's own frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ._core import refine_poses as _refine_poses
+from .camera import Intrinsics
+from .errors import ArgumentTypeError, CheckpointError, PmError, PmFileNotFoundError
+
+__all__ = ["RefineOptions", "RefineResult", "refine", "load_nerf_beside"]
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Settings of :func:`refine` (defaults: BENCHMARKS.md, *refinement*).
+
+    Attributes:
+        method: ``"lm"`` (Levenberg-Marquardt, Jacobian by forward differences of renders
+            without gradients; the default) or ``"adam"`` (Adam, autograd gradients).
+        iterations: iterations per image in all, split evenly over the levels (the remainder
+            to the finest).
+        levels: pyramid levels (1: full resolution only; at most 6).
+        lr: Adam's learning rate on ``[rho, omega]`` at the start of each level.
+        lr_final: at the end of each level (exponential decay; ``0 < lr_final <= lr``).
+        pixels: random pixels per image and iteration at full resolution.
+        blur_sigma: Gaussian blur of the coarse levels, in level pixels (0: none).
+        robust: ``"huber"``, ``"cauchy"`` or ``"l2"`` on the colour residuals.
+        robust_scale: Huber's delta / Cauchy's scale (colour units).
+        seed: seed of the pixel draws.
+        tol_t: stopping rule: translation update per iteration below this (NeRF-world units)
+        tol_r_deg: ... and rotation update below this (degrees) ...
+        patience: ... for this many consecutive full-resolution iterations.
+        chunk: most rays rendered at once (memory bound; at least one image at a time).
+        feature_weight: weight of the APR feature term (needs ``apr``); 0: off.
+    """
+
+    method: str = "lm"
+    iterations: int = 100
+    levels: int = 3
+    lr: float = 0.02
+    lr_final: float = 0.002
+    pixels: int = 512
+    blur_sigma: float = 1.0
+    robust: str = "huber"
+    robust_scale: float = 0.1
+    seed: int = 0
+    tol_t: float = 2e-4
+    tol_r_deg: float = 0.01
+    patience: int = 8
+    chunk: int = 16384
+    feature_weight: float = 0.0
+
+    def asdict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class RefineResult:
+    """What :func:`refine` returns."""
+
+    c2w: torch.Tensor
+    """Refined poses, the layout, dtype and device of the initial ones."""
+    twist: torch.Tensor
+    """The increments ``[B, 6]`` = ``[rho, omega]`` (float64): ``c2w = c2w_0 @ exp(twist^)``."""
+    losses: torch.Tensor
+    """Loss of each image at each iteration ``[B, iterations]`` (float64; NaN once stopped)."""
+    iterations: list[int]
+    """Iterations each image ran."""
+    converged: list[bool]
+    """Whether each image met the stopping rule."""
+
+
+def refine(model, images: torch.Tensor, intrinsics: Intrinsics, c2w: torch.Tensor, settings,
+           *, histograms: torch.Tensor | None = None, apr=None,
+           options: RefineOptions | None = None, **changes: Any) -> RefineResult:
+    """Refine the poses ``c2w`` of query ``images`` against a NeRF-P ``model``.
+
+    Args:
+        model: a :class:`pmrs.nerf.NerfModel` (its variables are not changed).
+        images: ``[B, H, W, 3]``, float in ``[0, 1]`` or ``uint8``; ``H x W`` as
+            ``intrinsics``.
+        intrinsics: the query camera (:class:`pmrs.camera.Intrinsics`).
+        c2w: initial poses ``[B, 3, 4]`` or ``[B, 4, 4]`` (NeRF world, OpenGL axes; rotation
+            blocks must be rotations: project an APR's output first).
+        settings: :class:`pmrs.nerf.RenderSettings` of the renders (``seed`` is ignored:
+            refinement renders deterministically).
+        histograms: appearance ``[B, bins]`` or ``[1, bins]``; ``None``: each image's own
+            luminance histogram.
+        apr: a :class:`pmrs.apr.AprNet`, for the feature term only.
+        options: :class:`RefineOptions`; keyword arguments override its fields.
+
+    Raises:
+        pmrs.ShapeError, pmrs.InvalidValueError, pmrs.ConfigError: bad inputs or settings,
+        naming the argument.
+    """
+    opts = options if options is not None else RefineOptions()
+    if not isinstance(opts, RefineOptions):
+        raise ArgumentTypeError(f"options: expected a RefineOptions, got {type(opts).__name__}")
+    known = {f.name for f in fields(RefineOptions)}
+    bad = sorted(set(changes) - known)
+    if bad:
+        raise ArgumentTypeError(f"refine: unknown option(s) {bad}; expected some of "
+                                f"{sorted(known)}")
+    kw = {**opts.asdict(), **changes}
+    m = getattr(model, "_m", None)
+    if m is None:
+        raise ArgumentTypeError(f"model: expected a pmrs.nerf.NerfModel, got "
+                                f"{type(model).__name__}")
+    a = None
+    if apr is not None:
+        a = getattr(apr, "_m", None)
+        if a is None:
+            raise ArgumentTypeError(f"apr: expected a pmrs.apr.AprNet, got {type(apr).__name__}")
+    d = _refine_poses(m, images, intrinsics, c2w, settings, histograms=histograms, apr=a, **kw)
+    return RefineResult(c2w=d["c2w"], twist=d["twist"], losses=d["losses"],
+                        iterations=list(d["iterations"]), converged=list(d["converged"]))
+
+
+def load_nerf_beside(apr_checkpoint: str | os.PathLike, state: dict | None = None, *,
+                     nerf: str | os.PathLike | None = None, device: str = "cpu"):
+    """The NeRF-P of the run an APR checkpoint belongs to, and its render settings.
+
+    ``nerf`` names the NeRF checkpoint; by default the one recorded in the APR checkpoint's
+    state (``nerf.checkpoint``, relative to its folder), else the newest checkpoint of
+    ``<folder>/../checkpoints`` (the layout ``pmrs apr train`` writes). Render settings
+    (near, far, samples, background) come from the APR state's ``nerf.render``, else from the
+    NeRF's configuration and its world set-up file.
+
+    Returns:
+        ``(NerfModel, RenderSettings)``.
+
+    Raises:
+        pmrs.PmFileNotFoundError: no NeRF checkpoint there.
+        pmrs.CheckpointError: not a NeRF checkpoint, or its near / far cannot be found.
+    """
+    from .nerf import NerfModel, RenderSettings
+    from .nerf import checkpoint as ckpt
+
+    apr_checkpoint = Path(apr_checkpoint)
+    if state is None:
+        state = ckpt.read_state(apr_checkpoint)
+    info = state.get("nerf") or {}
+    if nerf is None and info.get("checkpoint"):
+        nerf = apr_checkpoint.parent / info["checkpoint"]
+    if nerf is None:
+        nerf = ckpt.latest_checkpoint(apr_checkpoint.parent.parent)
+        if nerf is None:
+            raise PmFileNotFoundError(2, f"{apr_checkpoint}: no NeRF-P checkpoint in "
+                                      f"{apr_checkpoint.parent.parent / 'checkpoints'}; pass "
+                                      "nerf=", str(apr_checkpoint.parent.parent))
+    nerf = Path(nerf)
+    if not nerf.is_file():
+        raise PmFileNotFoundError(2, f"NeRF-P checkpoint not found: {nerf}", str(nerf))
+    nstate = ckpt.read_state(nerf)
+    cfg = nstate.get("config")
+    if not isinstance(cfg, dict) or "model" not in cfg:
+        raise CheckpointError(f"{nerf}: not a NeRF-P checkpoint (no model configuration in "
+                              "its state)")
+    try:
+        model = NerfModel(**cfg["model"], device=device)
+        model.load_state_dict(ckpt.read_tensors(nerf))
+    except (TypeError, PmError) as e:
+        raise CheckpointError(f"{nerf}: cannot build its NeRF-P: {e}") from e
+    r = dict(info.get("render") or {})
+    if not r:
+        rc = cfg.get("render", {})
+        r = {k: rc.get(k) for k in ("n_coarse", "n_fine", "background", "march_steps",
+                                     "min_transmittance")}
+        near, far = rc.get("near"), rc.get("far")
+        if near is None or far is None:
+            data = cfg.get("data", {})
+            world_dir = Path(data.get("world_dir") or nerf.parent.parent)
+            wf = world_dir / "pmrs_world.json"
+            if not wf.is_file():
+                raise CheckpointError(f"{nerf}: near / far not in its configuration and no "
+                                      f"world set-up file {wf}")
+            w = json.loads(wf.read_text(encoding="utf-8"))
+            near = w["near"] if near is None else near
+            far = w["far"] if far is None else far
+        r["near"], r["far"] = near, far
+    r = {k: v for k, v in r.items() if v is not None}
+    return model, RenderSettings(**r)
