@@ -43,6 +43,16 @@ def _parser() -> argparse.ArgumentParser:
             a.add_argument("--train-fraction", type=float, metavar="F",
                            help="train on this share of the training images (the paper's "
                                 "100/50/25 %% study: 1, 0.5, 0.25); sets apr.train_fraction")
+    r = sub.add_parser("refine", help="refine the poses of a pose file against a run's NeRF-P")
+    r.add_argument("checkpoint", type=Path,
+                   help="an APR checkpoint of the run (<run_dir>/<run_name>/best.safetensors)")
+    r.add_argument("poses", type=Path,
+                   help="input: `name qw qx qy qz tx ty tz ...` lines (e.g. pm-eval --poses)")
+    r.add_argument("out", type=Path, help="output pose file (adds converged and iterations)")
+    r.add_argument("--nerf", type=Path, help="the NeRF-P checkpoint [default: the run's]")
+    r.add_argument("--iterations", type=int, default=None, help="refinement iterations")
+    r.add_argument("--method", choices=["lm", "adam"], default=None)
+    r.add_argument("--device", default="cpu")
     w = sub.add_parser("weights", help="pretrained weights")
     wsub = w.add_subparsers(dest="weights_command", required=True)
     imp = wsub.add_parser("import-vgg16",
@@ -137,6 +147,16 @@ def main(argv: list[str] | None = None) -> int:
                 args.overrides.append(f"apr.train_fraction={args.train_fraction}")
             return _print_apr(fn(_load_cfg(args), resume=args.resume,
                                  progress=not args.no_progress))
+        if args.command == "refine":
+            from .refine import RefineOptions, refine_pose_file
+
+            changes = {k: v for k, v in (("iterations", args.iterations),
+                                         ("method", args.method)) if v is not None}
+            r = refine_pose_file(args.checkpoint, args.poses, args.out, nerf=args.nerf,
+                                 options=RefineOptions(**changes), device=args.device)
+            print(f"refined {r['frames']} poses ({r['converged']} converged) in {r['s']:.1f} s "
+                  f"-> {args.out}")
+            return 0
         if args.command == "weights":
             from .weights import import_vgg16
 

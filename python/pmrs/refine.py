@@ -212,3 +212,115 @@ def load_nerf_beside(apr_checkpoint: str | os.PathLike, state: dict | None = Non
         r["near"], r["far"] = near, far
     r = {k: v for k, v in r.items() if v is not None}
     return model, RenderSettings(**r)
+
+
+POSES_HEADER = ("# pmrs refine: one line per frame: name qw qx qy qz tx ty tz converged iterations "
+                "(camera-to-world, dataset frame and units, quaternion wxyz, OpenGL axes)")
+
+
+def read_pose_file(path: str | os.PathLike) -> list[tuple[str, torch.Tensor]]:
+    """``name qw qx qy qz tx ty tz [anything else]`` lines (``#`` comments and blank lines
+    skipped; the format of ``pm-eval --poses``): ``(name, c2w [4, 4] float64)`` pairs.
+
+    Raises:
+        pmrs.PmFileNotFoundError: no such file.
+        pmrs.DatasetError: a malformed line (file and line named) or a zero quaternion.
+    """
+    from . import se3
+    from .errors import DatasetError
+
+    p = Path(path)
+    if not p.is_file():
+        raise PmFileNotFoundError(2, f"pose file not found: {p}", str(p))
+    out = []
+    for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        try:
+            vals = [float(x) for x in parts[1:8]]
+        except ValueError:
+            vals = []
+        if len(vals) != 7 or not all(torch.isfinite(torch.tensor(vals))):
+            raise DatasetError(f"{p}:{n}: expected `name qw qx qy qz tx ty tz` with finite "
+                               f"numbers, got {s[:80]!r}")
+        q = torch.tensor(vals[:4], dtype=torch.float64)
+        if float(q.norm()) < 1e-9:
+            raise DatasetError(f"{p}:{n}: the quaternion is zero")
+        c2w = torch.eye(4, dtype=torch.float64)
+        c2w[:3, :3] = se3.quat_to_matrix((q / q.norm())[None])[0]
+        c2w[:3, 3] = torch.tensor(vals[4:7], dtype=torch.float64)
+        out.append((parts[0], c2w))
+    return out
+
+
+def refine_pose_file(checkpoint: str | os.PathLike, poses_in: str | os.PathLike,
+                     poses_out: str | os.PathLike, *, nerf: str | os.PathLike | None = None,
+                     options: RefineOptions | None = None, batch: int = 16,
+                     device: str = "cpu") -> dict[str, Any]:
+    """``pmrs refine``: refine the poses of a pose file (from ``pm-eval``, retrieval or any other
+    tool; dataset frame and units) of frames of the dataset an APR run was trained on, against
+    that run's NeRF-P, and write them in the same format with a converged flag.
+
+    The frames are looked up by name in the run's test, then training split (its
+    ``config.toml``: dataset kind, root, downsampling, world set-up).
+
+    Returns:
+        ``{"frames", "converged", "s"}``.
+    """
+    import time
+
+    from . import se3
+    from .errors import DatasetError
+    from .nerf.config import load_config
+    from .nerf.train import load_scene
+
+    t0 = time.perf_counter()
+    opts = options if options is not None else RefineOptions()
+    checkpoint = Path(checkpoint)
+    out_path = Path(poses_out)
+    if not out_path.parent.is_dir():
+        raise PmFileNotFoundError(2, f"poses_out: folder {out_path.parent} does not exist",
+                                  str(out_path.parent))
+    entries = read_pose_file(poses_in)
+    from .nerf import checkpoint as ckpt
+
+    state = ckpt.read_state(checkpoint)
+    model, settings = load_nerf_beside(checkpoint, state, nerf=nerf, device=device)
+    run_dir = checkpoint.parent.parent
+    cfg_file = run_dir / "config.toml"
+    if not cfg_file.is_file():
+        raise PmFileNotFoundError(2, f"{checkpoint}: no run configuration {cfg_file}",
+                                  str(cfg_file))
+    cfg = load_config(cfg_file)
+    world_dir = Path(cfg.data.world_dir) if cfg.data.world_dir else run_dir
+    scene = load_scene(cfg, world_dir)
+    where = {}
+    for split in (scene.train, scene.test):  # test names win
+        for i, name in enumerate(split.names):
+            where[name] = (split, i)
+    missing = [n for n, _ in entries if n not in where]
+    if missing:
+        raise DatasetError(f"{poses_in}: {len(missing)} frame(s) not in {cfg.data.root}, e.g. "
+                           f"{missing[0]!r}")
+    lines = [POSES_HEADER]
+    n_conv = 0
+    for start in range(0, len(entries), batch):
+        part = entries[start:start + batch]
+        images = torch.stack([where[n][0][where[n][1]]["image"] for n, _ in part])
+        split, i = where[part[0][0]]
+        k = split.intrinsics(i)
+        c2w = scene.to_nerf(torch.stack([c for _, c in part])).float()
+        out = refine(model, images, k, c2w, settings, options=opts)
+        ds = scene.to_dataset(out.c2w.double())
+        q = se3.matrix_to_quat(ds[:, :3, :3])
+        for j, (name, _) in enumerate(part):
+            qq = q[j] if q[j, 0] >= 0 else -q[j]
+            nums = " ".join(repr(float(v)) for v in [*qq.tolist(), *ds[j, :3, 3].tolist()])
+            lines.append(f"{name} {nums} {int(out.converged[j])} {out.iterations[j]}")
+            n_conv += int(out.converged[j])
+    tmp = out_path.with_name(out_path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    os.replace(tmp, out_path)
+    return {"frames": len(entries), "converged": n_conv, "s": time.perf_counter() - t0}
