@@ -24,6 +24,9 @@ message starts with the argument name, e.g.
   per-channel min / max) can be passed back to colour other maps with the same mapping.
 - :func:`plot_posemap_panel`: query image | NeRF render at the predicted pose | PoseMap PCA
   | PoseMap at the true pose (same colours) | APR feature PCA, side by side.
+- :func:`basin_rates` / :func:`plot_basin`: test-time refinement's basin of convergence: the
+  share of refinements ending under an error threshold against the initial error (true poses
+  perturbed at growing magnitudes), with the APR's own median error marked.
 - :func:`write_table`: a fixed-width text (or Markdown) table of result rows;
   :func:`row_from_summary` builds a row from a :class:`pmrs.metrics.PoseSummary`.
 
@@ -66,6 +69,8 @@ __all__ = [
     "features_to_rgb",
     "plot_posemap_panel",
     "write_table",
+    "basin_rates",
+    "plot_basin",
     "row_from_summary",
 ]
 
@@ -558,6 +563,91 @@ def row_from_summary(name: str, summary: Any, note: str | None = None) -> dict[s
     if note is not None:
         row["note"] = note
     return row
+
+
+def basin_rates(
+    group: ArrayLike,
+    final_t_err: ArrayLike,
+    final_r_err_deg: ArrayLike,
+    *,
+    t_threshold: float,
+    r_threshold_deg: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per magnitude group (integers ``0..G-1``, one per trial): the groups, the share of trials
+    whose final errors are both under the thresholds, and the trial counts."""
+    g = _to_numpy(group, "group").astype(np.int64).reshape(-1)
+    t = _to_numpy(final_t_err, "final_t_err").reshape(-1)
+    r = _to_numpy(final_r_err_deg, "final_r_err_deg").reshape(-1)
+    if not (g.shape == t.shape == r.shape) or g.size == 0:
+        raise ShapeError(f"group, final_t_err, final_r_err_deg: expected the same non-zero "
+                         f"length, got {g.size}, {t.size}, {r.size}")
+    if (g < 0).any():
+        raise InvalidValueError("group: expected integers >= 0")
+    ok = (t < t_threshold) & (r < r_threshold_deg)
+    groups = np.unique(g)
+    rates = np.array([ok[g == k].mean() for k in groups])
+    counts = np.array([(g == k).sum() for k in groups])
+    return groups, rates, counts
+
+
+def plot_basin(
+    magnitudes: Sequence[tuple[float, float]],
+    success_rate: Sequence[float],
+    path: PathLike,
+    *,
+    counts: Sequence[int] | None = None,
+    threshold: tuple[float, float] | None = None,
+    apr_error: tuple[float, float] | None = None,
+    title: str | None = None,
+    t_unit: str = "m",
+) -> Path:
+    """Plot refinement's basin of convergence and save a PNG: the success rate (share of
+    refinements ending under ``threshold`` = (translation, degrees)) against the initial
+    perturbation ``magnitudes`` [(translation, degrees), ...] (increasing). ``apr_error``
+    (translation, degrees) marks the APR's median error on the axis, so a user sees at a glance
+    whether refinement recovers from the errors it will meet.
+
+    Raises:
+        pmrs.ShapeError: ``magnitudes`` and ``success_rate`` (or ``counts``) differ in length.
+        pmrs.InvalidValueError: a rate outside ``[0, 1]`` or a non-finite magnitude.
+    """
+    m = np.asarray(magnitudes, dtype=np.float64)
+    rate = _to_numpy(success_rate, "success_rate").reshape(-1)
+    if m.ndim != 2 or m.shape[1] != 2 or m.shape[0] != rate.size or rate.size == 0:
+        raise ShapeError(f"magnitudes: expected [(t, r_deg), ...] matching success_rate "
+                         f"({rate.size}), got shape {_shape_str(m.shape)}")
+    _check_finite(m, "magnitudes")
+    if ((rate < 0) | (rate > 1) | ~np.isfinite(rate)).any():
+        raise InvalidValueError("success_rate: expected values in [0, 1]")
+    if counts is not None and len(counts) != rate.size:
+        raise ShapeError(f"counts: expected {rate.size} entries, got {len(counts)}")
+    fig = _new_figure((6.0, 3.6))
+    ax = fig.add_subplot(1, 1, 1)
+    x = m[:, 1]
+    ax.plot(x, rate * 100.0, "o-", color="tab:blue", label="refined under threshold")
+    if counts is not None:
+        for xi, yi, c in zip(x, rate * 100.0, counts):
+            ax.annotate(f"n={c}", (xi, yi), textcoords="offset points", xytext=(0, 6),
+                        ha="center", fontsize=7)
+    if apr_error is not None:
+        ax.axvline(apr_error[1], color="tab:red", ls="--",
+                   label=f"APR median {apr_error[0]:.3g} {t_unit} / {apr_error[1]:.3g} deg")
+    ax.set_xscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{t:.3g} {t_unit}\n{r:.3g} deg" for t, r in m], fontsize=7)
+    ax.minorticks_off()
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel("initial perturbation (translation, rotation)")
+    ax.set_ylabel("success rate (%)")
+    if threshold is not None:
+        ax.set_title((title + "\n" if title else "") +
+                     f"success: under {threshold[0]:.3g} {t_unit} and {threshold[1]:.3g} deg",
+                     fontsize=9)
+    elif title:
+        ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    return _save(fig, path)
 
 
 def write_table(

@@ -81,8 +81,16 @@ impl Robust {
     fn weight(&self, r: &Tensor) -> Result<Tensor> {
         Ok(match *self {
             Self::L2 => r.f_ones_like()?,
-            Self::Huber(delta) => r.f_abs()?.f_clamp_min(delta)?.f_reciprocal()?.f_mul_scalar(delta)?,
-            Self::Cauchy(c) => r.f_div_scalar(c)?.f_square()?.f_add_scalar(1.0)?.f_reciprocal()?,
+            Self::Huber(delta) => r
+                .f_abs()?
+                .f_clamp_min(delta)?
+                .f_reciprocal()?
+                .f_mul_scalar(delta)?,
+            Self::Cauchy(c) => r
+                .f_div_scalar(c)?
+                .f_square()?
+                .f_add_scalar(1.0)?
+                .f_reciprocal()?,
         })
     }
 
@@ -119,7 +127,10 @@ impl Method {
         match name {
             "lm" => Ok(Self::Lm),
             "adam" => Ok(Self::Adam),
-            other => Err(config("method", format!("expected \"lm\" or \"adam\", got {other:?}"))),
+            other => Err(config(
+                "method",
+                format!("expected \"lm\" or \"adam\", got {other:?}"),
+            )),
         }
     }
 }
@@ -183,22 +194,37 @@ impl RefineConfig {
     /// Check every setting; the error names it and the accepted range.
     pub fn validate(&self) -> Result<()> {
         if self.iterations < 1 {
-            return Err(config("iterations", format!("expected >= 1, got {}", self.iterations)));
+            return Err(config(
+                "iterations",
+                format!("expected >= 1, got {}", self.iterations),
+            ));
         }
         if !(1..=6).contains(&self.levels) {
-            return Err(config("levels", format!("expected 1..=6, got {}", self.levels)));
+            return Err(config(
+                "levels",
+                format!("expected 1..=6, got {}", self.levels),
+            ));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err(config("lr", format!("expected a finite value > 0, got {}", self.lr)));
+            return Err(config(
+                "lr",
+                format!("expected a finite value > 0, got {}", self.lr),
+            ));
         }
         if !(self.lr_final.is_finite() && self.lr_final > 0.0 && self.lr_final <= self.lr) {
             return Err(config(
                 "lr_final",
-                format!("expected 0 < lr_final <= lr = {}, got {}", self.lr, self.lr_final),
+                format!(
+                    "expected 0 < lr_final <= lr = {}, got {}",
+                    self.lr, self.lr_final
+                ),
             ));
         }
         if self.pixels < 1 {
-            return Err(config("pixels", format!("expected >= 1, got {}", self.pixels)));
+            return Err(config(
+                "pixels",
+                format!("expected >= 1, got {}", self.pixels),
+            ));
         }
         for (arg, v) in [
             ("blur_sigma", self.blur_sigma),
@@ -207,7 +233,10 @@ impl RefineConfig {
             ("feature_weight", self.feature_weight),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(config(arg, format!("expected a finite value >= 0, got {v}")));
+                return Err(config(
+                    arg,
+                    format!("expected a finite value >= 0, got {v}"),
+                ));
             }
         }
         if self.blur_sigma > 8.0 {
@@ -220,16 +249,25 @@ impl RefineConfig {
             Robust::Huber(s) | Robust::Cauchy(s) if !(s.is_finite() && s > 0.0) => {
                 return Err(config(
                     "robust",
-                    format!("{}: expected a finite scale > 0, got {s}", self.robust.name()),
+                    format!(
+                        "{}: expected a finite scale > 0, got {s}",
+                        self.robust.name()
+                    ),
                 ))
             }
             _ => {}
         }
         if self.patience < 1 {
-            return Err(config("patience", format!("expected >= 1, got {}", self.patience)));
+            return Err(config(
+                "patience",
+                format!("expected >= 1, got {}", self.patience),
+            ));
         }
         if self.chunk < 1 {
-            return Err(config("chunk", format!("expected >= 1 rays, got {}", self.chunk)));
+            return Err(config(
+                "chunk",
+                format!("expected >= 1 rays, got {}", self.chunk),
+            ));
         }
         Ok(())
     }
@@ -287,7 +325,10 @@ pub fn refine(
     if config_.feature_weight > 0.0 && apr.is_none() {
         return Err(config(
             "feature_weight",
-            format!("{} needs an APR for its features; none was given", config_.feature_weight),
+            format!(
+                "{} needs an APR for its features; none was given",
+                config_.feature_weight
+            ),
         ));
     }
     let device = model.device();
@@ -329,7 +370,11 @@ pub fn refine(
             if idx.is_empty() {
                 break;
             }
-            let frac = if n_iter > 1 { it as f64 / (n_iter - 1) as f64 } else { 1.0 };
+            let frac = if n_iter > 1 {
+                it as f64 / (n_iter - 1) as f64
+            } else {
+                1.0
+            };
             let lr = config_.lr * (config_.lr_final / config_.lr).powf(frac);
             let leaf = twist.detach().f_set_requires_grad(true)?;
             let mut grad = Tensor::f_zeros([b, 6], (kind, device))?;
@@ -351,8 +396,9 @@ pub fn refine(
                     (Some(net), Some(f)) => Some((net, f, intr)),
                     _ => None,
                 };
-                let per_loss = group_loss(model, &c2w0, &xi, &sel, &hist, &level_ref, &settings,
-                                          config_, ft)?;
+                let per_loss = group_loss(
+                    model, &c2w0, &xi, &sel, &hist, &level_ref, &settings, config_, ft,
+                )?;
                 // One backward per group: the group's images are independent.
                 let sum = per_loss.f_sum(kind)?;
                 let g = Tensor::f_run_backward(&[&sum], &[&leaf], false, false)?
@@ -361,8 +407,12 @@ pub fn refine(
                     .ok_or_else(|| config("twist", "autograd returned no gradient".into()))?;
                 let vals = host(&per_loss)?;
                 let g_rows = g.f_index_select(0, &sel)?;
-                let finite_rows = host(&g_rows.f_isfinite()?.f_all_dim(1, false)?
-                    .f_to_kind(Kind::Double)?)?;
+                let finite_rows = host(
+                    &g_rows
+                        .f_isfinite()?
+                        .f_all_dim(1, false)?
+                        .f_to_kind(Kind::Double)?,
+                )?;
                 grad = grad.f_index_copy(0, &sel, &g_rows.f_nan_to_num(0.0, 0.0, 0.0)?)?;
                 for (j, &i) in chunk.iter().enumerate() {
                     let iu = i as usize;
@@ -377,7 +427,10 @@ pub fn refine(
             }
             // Adam on the increments of the images that took a step (the others keep their
             // state: they are done).
-            let mask_v: Vec<f64> = step_ok.iter().map(|&ok| if ok { 1.0 } else { 0.0 }).collect();
+            let mask_v: Vec<f64> = step_ok
+                .iter()
+                .map(|&ok| if ok { 1.0 } else { 0.0 })
+                .collect();
             let mask = Tensor::from_slice(&mask_v)
                 .f_to_kind(kind)?
                 .f_to_device(device)?
@@ -385,7 +438,9 @@ pub fn refine(
             let t = (it + 1) as i32;
             let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
             let m_new = m.f_mul_scalar(b1)?.f_add(&grad.f_mul_scalar(1.0 - b1)?)?;
-            let v_new = v.f_mul_scalar(b2)?.f_add(&grad.f_square()?.f_mul_scalar(1.0 - b2)?)?;
+            let v_new = v
+                .f_mul_scalar(b2)?
+                .f_add(&grad.f_square()?.f_mul_scalar(1.0 - b2)?)?;
             let mhat = m_new.f_div_scalar(1.0 - b1.powi(t))?;
             let vhat = v_new.f_div_scalar(1.0 - b2.powi(t))?;
             let step = mhat
@@ -404,7 +459,9 @@ pub fn refine(
                     }
                     let r = &s[6 * iu..6 * iu + 6];
                     let st = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-                    let sr = (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]).sqrt().to_degrees();
+                    let sr = (r[3] * r[3] + r[4] * r[4] + r[5] * r[5])
+                        .sqrt()
+                        .to_degrees();
                     quiet[iu] = if st < config_.tol_t && sr < config_.tol_r_deg {
                         quiet[iu] + 1
                     } else {
@@ -423,7 +480,12 @@ pub fn refine(
     }
 
     let refined = c2w0.f_matmul(&se3::se3_exp(&twist)?)?; // [B, 3, 4]
-    let trace = Trace { losses, ran, converged, total };
+    let trace = Trace {
+        losses,
+        ran,
+        converged,
+        total,
+    };
     finish(c2w, &refined, &twist, trace, kind, device)
 }
 
@@ -436,11 +498,20 @@ struct Trace {
 }
 
 /// The output in the caller's layout, dtype and device.
-fn finish(c2w: &Tensor, refined: &Tensor, twist: &Tensor, trace: Trace, kind: Kind,
-          device: Device) -> Result<RefineOutput> {
+fn finish(
+    c2w: &Tensor,
+    refined: &Tensor,
+    twist: &Tensor,
+    trace: Trace,
+    kind: Kind,
+    device: Device,
+) -> Result<RefineOutput> {
     let b = refined.size()[0];
     let out = if c2w.size()[1] == 4 {
-        let bottom = c2w.f_narrow(1, 3, 1)?.f_to_device(device)?.f_to_kind(kind)?;
+        let bottom = c2w
+            .f_narrow(1, 3, 1)?
+            .f_to_device(device)?
+            .f_to_kind(kind)?;
         Tensor::f_cat(&[refined.shallow_clone(), bottom], 1)?
     } else {
         refined.shallow_clone()
@@ -507,33 +578,53 @@ fn refine_lm(
                         .map(|&i| stream(cfg.seed, level as u64, it as u64, i as u64))
                         .collect();
                     let p0 = pose.f_index_select(0, &sel)?; // [g, 3, 4]
-                    // The 8 poses of each image: current, 6 perturbed, (candidate later).
+                                                            // The 8 poses of each image: current, 6 perturbed, (candidate later).
                     let mut eps = vec![0.0f64; 7 * 6];
                     for k in 0..6 {
                         eps[(k + 1) * 6 + k] = h;
                     }
-                    let e = Tensor::from_slice(&eps).f_to_kind(kind)?.f_to_device(device)?
-                        .f_view([1, 7, 6])?.f_expand([g, 7, 6], false)?.f_reshape([-1, 6])?;
-                    let p7 = p0.f_unsqueeze(1)?.f_expand([g, 7, 3, 4], false)?
-                        .f_reshape([-1, 3, 4])?.f_matmul(&se3::se3_exp(&e)?)?;
-                    let sel7 = sel.f_unsqueeze(1)?.f_expand([g, 7], false)?.f_reshape([-1])?;
+                    let e = Tensor::from_slice(&eps)
+                        .f_to_kind(kind)?
+                        .f_to_device(device)?
+                        .f_view([1, 7, 6])?
+                        .f_expand([g, 7, 6], false)?
+                        .f_reshape([-1, 6])?;
+                    let p7 = p0
+                        .f_unsqueeze(1)?
+                        .f_expand([g, 7, 3, 4], false)?
+                        .f_reshape([-1, 3, 4])?
+                        .f_matmul(&se3::se3_exp(&e)?)?;
+                    let sel7 = sel
+                        .f_unsqueeze(1)?
+                        .f_expand([g, 7], false)?
+                        .f_reshape([-1])?;
                     let seeds7: Vec<u64> = seeds.iter().flat_map(|&s| [s; 7]).collect();
                     let res = |poses: &Tensor, sel: &Tensor, seeds: &[u64]| -> Result<Tensor> {
                         if full {
-                            let (rgb, _) = render_full(model, poses, &lk, hist, sel, settings,
-                                                      if finest { 0.0 } else { cfg.blur_sigma })?;
+                            let (rgb, _) = render_full(
+                                model,
+                                poses,
+                                &lk,
+                                hist,
+                                sel,
+                                settings,
+                                if finest { 0.0 } else { cfg.blur_sigma },
+                            )?;
                             let tgt = target.f_index_select(0, sel)?;
                             Ok(rgb.f_sub(&tgt)?.f_flatten(1, -1)?)
                         } else {
-                            sampled_residual(model, poses, &lk, &target, hist, sel, seeds,
-                                             settings, cfg)
+                            sampled_residual(
+                                model, poses, &lk, &target, hist, sel, seeds, settings, cfg,
+                            )
                         }
                     };
                     let r7 = res(&p7, &sel7, &seeds7)?;
                     let m = r7.size()[1];
                     let r7 = r7.f_view([g, 7, m])?.f_to_kind(Kind::Double)?;
                     let r0 = r7.f_select(1, 0)?; // [g, M]
-                    let jac = r7.f_narrow(1, 1, 6)?.f_sub(&r0.f_unsqueeze(1)?)?
+                    let jac = r7
+                        .f_narrow(1, 1, 6)?
+                        .f_sub(&r0.f_unsqueeze(1)?)?
                         .f_div_scalar(h)?; // [g, 6, M]
                     let w = cfg.robust.weight(&r0)?; // [g, M]
                     let jw = jac.f_mul(&w.f_unsqueeze(1)?)?;
@@ -541,12 +632,14 @@ fn refine_lm(
                     let grad = jw.f_matmul(&r0.f_unsqueeze(2)?)?; // [g, 6, 1]
                     let loss0 = host(&cfg.robust.apply(&r0)?.f_mean_dim(1, false, None)?)?;
                     let lam: Vec<f64> = chunk.iter().map(|&i| lambda[i as usize]).collect();
-                    let lam_t = Tensor::from_slice(&lam).f_to_device(device)?.f_view([g, 1, 1])?;
+                    let lam_t = Tensor::from_slice(&lam)
+                        .f_to_device(device)?
+                        .f_view([g, 1, 1])?;
                     let diag = a.f_diagonal(0, 1, 2)?.f_diag_embed(0, 1, 2)?;
                     let eye = Tensor::f_eye(6, (Kind::Double, device))?.f_mul_scalar(1e-9)?;
                     let damped = a.f_add(&diag.f_add(&eye)?.f_mul(&lam_t)?)?;
-                    let delta = Tensor::f_linalg_solve(&damped, &grad.f_neg()?, true)?
-                        .f_squeeze_dim(2)?; // [g, 6]
+                    let delta =
+                        Tensor::f_linalg_solve(&damped, &grad.f_neg()?, true)?.f_squeeze_dim(2)?; // [g, 6]
                     let delta = delta.f_nan_to_num(0.0, 0.0, 0.0)?;
                     let cand = p0.f_matmul(&se3::se3_exp(&delta.f_to_kind(kind)?)?)?;
                     let rc = res(&cand, &sel, &seeds)?.f_to_kind(Kind::Double)?;
@@ -564,7 +657,8 @@ fn refine_lm(
                         let ok = loss_c[j].is_finite() && loss_c[j] < loss0[j];
                         let dj = &d[6 * j..6 * j + 6];
                         let st = (dj[0] * dj[0] + dj[1] * dj[1] + dj[2] * dj[2]).sqrt();
-                        let sr = (dj[3] * dj[3] + dj[4] * dj[4] + dj[5] * dj[5]).sqrt()
+                        let sr = (dj[3] * dj[3] + dj[4] * dj[4] + dj[5] * dj[5])
+                            .sqrt()
                             .to_degrees();
                         if ok {
                             accept[j] = 1.0;
@@ -581,7 +675,9 @@ fn refine_lm(
                             }
                         }
                     }
-                    let acc = Tensor::from_slice(&accept).f_to_kind(kind)?.f_to_device(device)?
+                    let acc = Tensor::from_slice(&accept)
+                        .f_to_kind(kind)?
+                        .f_to_device(device)?
                         .f_view([g, 1, 1])?;
                     let keep = acc.f_neg()?.f_add_scalar(1.0)?;
                     let newp = cand.f_mul(&acc)?.f_add(&p0.f_mul(&keep)?)?;
@@ -622,8 +718,17 @@ fn group_loss(
     // [g, 3, 4] @ [g, 4, 4] -> [g, 3, 4]: the right increment.
     let pose = c2w0.f_index_select(0, sel)?.f_matmul(&se3::se3_exp(xi)?)?;
     if !level.full {
-        return sampled_loss(model, &pose, level.intr, level.target, hist, sel, &level.seeds,
-                            settings, cfg);
+        return sampled_loss(
+            model,
+            &pose,
+            level.intr,
+            level.target,
+            hist,
+            sel,
+            &level.seeds,
+            settings,
+            cfg,
+        );
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
     let (rgb, plain) = render_full(model, &pose, level.intr, hist, sel, settings, sigma)?;
@@ -672,15 +777,22 @@ pub fn loss_and_grad(
         .into());
     }
     let (lk, target) = level_target(&images, intr, factor, cfg.blur_sigma)?;
-    let level = Level { intr: &lk, target: &target, full: true, finest: factor == 1,
-                        seeds: Vec::new() };
+    let level = Level {
+        intr: &lk,
+        target: &target,
+        full: true,
+        finest: factor == 1,
+        seeds: Vec::new(),
+    };
     let leaf = twist
         .f_to_device(model.device())?
         .f_to_kind(model.kind())?
         .f_detach()?
         .f_set_requires_grad(true)?;
     let sel = Tensor::f_arange(b, (Kind::Int64, model.device()))?;
-    let l = group_loss(model, &c2w0, &leaf, &sel, &hist, &level, &settings, cfg, None)?;
+    let l = group_loss(
+        model, &c2w0, &leaf, &sel, &hist, &level, &settings, cfg, None,
+    )?;
     let g = Tensor::f_run_backward(&[&l.f_sum(model.kind())?], &[&leaf], false, false)?
         .into_iter()
         .next()
@@ -718,7 +830,10 @@ fn prepare(
                 .into());
             }
             check::finite("histograms", h, Some(0.0))?;
-            h.f_to_device(device)?.f_to_kind(kind)?.f_expand([b, bins], false)?.f_contiguous()?
+            h.f_to_device(device)?
+                .f_to_kind(kind)?
+                .f_expand([b, bins], false)?
+                .f_contiguous()?
         }
         None => luminance_histogram(&images, bins)?,
     };
@@ -737,8 +852,12 @@ fn prepare(
 
 /// A tensor's values as float64 on the host.
 fn host(t: &Tensor) -> Result<Vec<f64>> {
-    Vec::<f64>::try_from(t.f_to_kind(Kind::Double)?.f_to_device(Device::Cpu)?.f_reshape([-1])?)
-        .map_err(AprError::Torch)
+    Vec::<f64>::try_from(
+        t.f_to_kind(Kind::Double)?
+            .f_to_device(Device::Cpu)?
+            .f_reshape([-1])?,
+    )
+    .map_err(AprError::Torch)
 }
 
 fn config(arg: &str, message: String) -> AprError {
@@ -760,7 +879,10 @@ fn stream(seed: u64, level: u64, it: u64, image: u64) -> u64 {
 
 /// Rotation blocks must be rotations (max |R^T R - I| and |det R - 1| within 1e-3).
 fn check_rotations(c2w: &Tensor) -> Result<()> {
-    let rot = c2w.f_narrow(1, 0, 3)?.f_narrow(2, 0, 3)?.f_to_kind(Kind::Double)?;
+    let rot = c2w
+        .f_narrow(1, 0, 3)?
+        .f_narrow(2, 0, 3)?
+        .f_to_kind(Kind::Double)?;
     let flat = Vec::<f64>::try_from(rot.f_reshape([-1])?.f_to_device(Device::Cpu)?)
         .map_err(AprError::Torch)?;
     for (i, m) in flat.chunks(9).enumerate() {
@@ -771,7 +893,9 @@ fn check_rotations(c2w: &Tensor) -> Result<()> {
                 format!(
                     "pose {i}: the rotation block is not a rotation (max |R^T R - I| = {:.3e}, \
                      det = {:.4}); project it onto SO(3) first",
-                    (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max(),
+                    (r.transpose() * r - nalgebra::Matrix3::identity())
+                        .abs()
+                        .max(),
                     r.determinant()
                 ),
             )
@@ -782,8 +906,13 @@ fn check_rotations(c2w: &Tensor) -> Result<()> {
 }
 
 /// Query images as `[B, H, W, 3]` floats of the model's kind in `[0, 1]`.
-fn query_images(images: &Tensor, intr: &Intrinsics, b: i64, kind: Kind, device: Device)
-    -> Result<Tensor> {
+fn query_images(
+    images: &Tensor,
+    intr: &Intrinsics,
+    b: i64,
+    kind: Kind,
+    device: Device,
+) -> Result<Tensor> {
     let s = check::ndim("images", images, 4, "[B, H, W, 3]")?;
     if s != [b, intr.height, intr.width, 3] {
         return Err(RenderError::Shape {
@@ -827,8 +956,12 @@ fn query_images(images: &Tensor, intr: &Intrinsics, b: i64, kind: Kind, device: 
 
 /// The intrinsics of a level and its target `[B, h, w, 3]`: the query images area-averaged by
 /// `factor` and, at coarse levels, blurred.
-fn level_target(images: &Tensor, intr: &Intrinsics, factor: i64, sigma: f64)
-    -> Result<(Intrinsics, Tensor)> {
+fn level_target(
+    images: &Tensor,
+    intr: &Intrinsics,
+    factor: i64,
+    sigma: f64,
+) -> Result<(Intrinsics, Tensor)> {
     if factor == 1 {
         return Ok((*intr, images.shallow_clone()));
     }
@@ -837,7 +970,14 @@ fn level_target(images: &Tensor, intr: &Intrinsics, factor: i64, sigma: f64)
         .f_permute([0, 3, 1, 2])?
         .f_narrow(2, 0, lk.height * factor)?
         .f_narrow(3, 0, lk.width * factor)?
-        .f_avg_pool2d([factor, factor], [factor, factor], [0, 0], false, true, None)?;
+        .f_avg_pool2d(
+            [factor, factor],
+            [factor, factor],
+            [0, 0],
+            false,
+            true,
+            None,
+        )?;
     let x = blur(&x, sigma)?;
     Ok((lk, x.f_permute([0, 2, 3, 1])?.f_contiguous()?))
 }
@@ -848,14 +988,22 @@ fn blur(x: &Tensor, sigma: f64) -> Result<Tensor> {
         return Ok(x.shallow_clone());
     }
     let r = (2.0 * sigma).ceil() as i64;
-    let w: Vec<f64> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp()).collect();
+    let w: Vec<f64> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
     let sum: f64 = w.iter().sum();
     let k = Tensor::from_slice(&w.iter().map(|v| v / sum).collect::<Vec<_>>())
         .f_to_kind(x.f_kind()?)?
         .f_to_device(x.device())?;
     let n = 2 * r + 1;
-    let kh = k.f_view([1, 1, 1, n])?.f_expand([3, 1, 1, n], false)?.f_contiguous()?;
-    let kv = k.f_view([1, 1, n, 1])?.f_expand([3, 1, n, 1], false)?.f_contiguous()?;
+    let kh = k
+        .f_view([1, 1, 1, n])?
+        .f_expand([3, 1, 1, n], false)?
+        .f_contiguous()?;
+    let kv = k
+        .f_view([1, 1, n, 1])?
+        .f_expand([3, 1, n, 1], false)?
+        .f_contiguous()?;
     let p = x.f_replication_pad2d([r, r, r, r])?;
     let y = p.f_conv2d(&kh, None::<Tensor>, [1, 1], [0, 0], [1, 1], 3)?;
     Ok(y.f_conv2d(&kv, None::<Tensor>, [1, 1], [0, 0], [1, 1], 3)?)
@@ -895,7 +1043,10 @@ fn render_full(
 /// Per-image mean robust penalty `[g]` of renders against targets `[g, h, w, 3]`.
 fn image_loss(rgb: &Tensor, target: &Tensor, robust: &Robust) -> Result<Tensor> {
     let r = rgb.f_sub(target)?;
-    Ok(robust.apply(&r)?.f_flatten(1, -1)?.f_mean_dim(1, false, None)?)
+    Ok(robust
+        .apply(&r)?
+        .f_flatten(1, -1)?
+        .f_mean_dim(1, false, None)?)
 }
 
 /// Render `cfg.pixels` random pixels of each image of a group (pixel streams `seeds`) and
@@ -951,7 +1102,11 @@ fn sampled_residual(
     let dirs = camera_directions(&uv, lk)?; // [g, n, 3]
     let rot = pose.f_narrow(2, 0, 3)?; // [g, 3, 3]
     let raw = dirs.f_matmul(&rot.f_transpose(1, 2)?)?; // [g, n, 3]
-    let unit = raw.f_div(&raw.f_square()?.f_sum_dim_intlist(-1, true, None)?.f_sqrt()?)?;
+    let unit = raw.f_div(
+        &raw.f_square()?
+            .f_sum_dim_intlist(-1, true, None)?
+            .f_sqrt()?,
+    )?;
     let o = pose
         .f_select(2, 3)?
         .f_unsqueeze(1)?
@@ -995,7 +1150,11 @@ fn feature_loss(
     let f = apr.features(&x, false)?; // [g, 3, C, h, w]
     let t = target.f_index_select(0, sel)?;
     let cos = Tensor::f_cosine_similarity(&f, &t, 2, 1e-8)?; // [g, 3, h, w]
-    Ok(cos.f_flatten(1, -1)?.f_mean_dim(1, false, None)?.f_neg()?.f_add_scalar(1.0)?)
+    Ok(cos
+        .f_flatten(1, -1)?
+        .f_mean_dim(1, false, None)?
+        .f_neg()?
+        .f_add_scalar(1.0)?)
 }
 
 #[cfg(test)]
@@ -1033,19 +1192,24 @@ mod tests {
     fn model(kind: Kind) -> NerfModel {
         tch::manual_seed(7);
         let mut m = NerfModel::new(small(), kind, Device::Cpu).expect("model");
-        let all: Vec<(String, Tensor)> = [crate::model::Group::Color, crate::model::Group::Pose,
-                                          crate::model::Group::State]
-            .into_iter()
-            .flat_map(|g| m.variables(g))
-            .collect();
+        let all: Vec<(String, Tensor)> = [
+            crate::model::Group::Color,
+            crate::model::Group::Pose,
+            crate::model::Group::State,
+        ]
+        .into_iter()
+        .flat_map(|g| m.variables(g))
+        .collect();
         let scaled: Vec<(String, Tensor)> = all
             .into_iter()
             .map(|(n, t)| {
-                let f = if n.ends_with("weight") && !n.starts_with("pose") && !n.starts_with("decoder") {
-                    WEIGHT_SCALE
-                } else {
-                    1.0
-                };
+                let f =
+                    if n.ends_with("weight") && !n.starts_with("pose") && !n.starts_with("decoder")
+                    {
+                        WEIGHT_SCALE
+                    } else {
+                        1.0
+                    };
                 (n, t.detach() * f)
             })
             .collect();
@@ -1057,7 +1221,9 @@ mod tests {
 
     /// Camera at z = 1.5 looking down -z (OpenGL), `[1, 3, 4]`.
     fn pose(kind: Kind) -> Tensor {
-        let p = Tensor::eye(4, (kind, Device::Cpu)).narrow(0, 0, 3).unsqueeze(0);
+        let p = Tensor::eye(4, (kind, Device::Cpu))
+            .narrow(0, 0, 3)
+            .unsqueeze(0);
         let _ = p.narrow(2, 3, 1).narrow(1, 2, 1).fill_(1.5);
         p.contiguous()
     }
@@ -1088,7 +1254,10 @@ mod tests {
         let d = a.to_kind(Kind::Double);
         let e = b.to_kind(Kind::Double);
         let t = f64::try_from(
-            (d.select(2, 3) - e.select(2, 3)).square().sum(Kind::Double).sqrt(),
+            (d.select(2, 3) - e.select(2, 3))
+                .square()
+                .sum(Kind::Double)
+                .sqrt(),
         )
         .expect("t");
         let ra = d.narrow(2, 0, 3).get(0);
@@ -1104,17 +1273,34 @@ mod tests {
         let img = target(&m, &p);
         // Coarse samples only: importance samples move with the pose but are not
         // differentiated (as in NeRF), which central differences would see.
-        let settings = || RenderSettings { n_fine: 0, ..settings() };
+        let settings = || RenderSettings {
+            n_fine: 0,
+            ..settings()
+        };
         let std = f64::try_from(img.std(false)).expect("std");
-        assert!(std > 0.01, "the test scene is too flat to test with (std {std})");
+        assert!(
+            std > 0.01,
+            "the test scene is too flat to test with (std {std})"
+        );
         let c0 = perturbed(&p, [0.01, -0.02, 0.015, 0.02, -0.01, 0.015]);
-        let twist = Tensor::from_slice(&[0.003, 0.002, -0.001, -0.002, 0.004, 0.001])
-            .view([1, 6]);
+        let twist = Tensor::from_slice(&[0.003, 0.002, -0.001, -0.002, 0.004, 0.001]).view([1, 6]);
         for (robust, factor) in [(Robust::L2, 1), (Robust::Huber(0.05), 1), (Robust::L2, 2)] {
-            let cfg = RefineConfig { robust, ..Default::default() };
-            let (l, g) = loss_and_grad(&m, &img, &intr(), &c0, &twist, None, &settings(), &cfg,
-                                       factor)
-                .expect("loss");
+            let cfg = RefineConfig {
+                robust,
+                ..Default::default()
+            };
+            let (l, g) = loss_and_grad(
+                &m,
+                &img,
+                &intr(),
+                &c0,
+                &twist,
+                None,
+                &settings(),
+                &cfg,
+                factor,
+            )
+            .expect("loss");
             assert!(f64::try_from(l.sum(Kind::Double)).expect("l") > 0.0);
             let h = 1e-6;
             for k in 0..6 {
@@ -1122,9 +1308,9 @@ mod tests {
                 plus[k] = h;
                 let dp = Tensor::from_slice(&plus).view([1, 6]);
                 let f = |t: &Tensor| {
-                    let (l, _) = loss_and_grad(&m, &img, &intr(), &c0, t, None, &settings(),
-                                               &cfg, factor)
-                        .expect("fd");
+                    let (l, _) =
+                        loss_and_grad(&m, &img, &intr(), &c0, t, None, &settings(), &cfg, factor)
+                            .expect("fd");
                     f64::try_from(l.sum(Kind::Double)).expect("f")
                 };
                 let fd = (f(&(&twist + &dp)) - f(&(&twist - &dp))) / (2.0 * h);
@@ -1153,30 +1339,62 @@ mod tests {
             seed: 3,
             ..Default::default()
         };
-        let run = || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None)
-            .expect("refine");
+        let run =
+            || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None).expect("refine");
         let a = run();
         let (t1, r1) = errors(&a.c2w, &p);
-        assert!(t1 < 0.1 * t0 && r1 < 0.1 * r0,
-                "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg");
+        assert!(
+            t1 < 0.1 * t0 && r1 < 0.1 * r0,
+            "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg"
+        );
         assert_eq!(a.c2w.size(), vec![1, 3, 4]);
         assert_eq!(a.losses.size(), vec![1, 30]);
-        assert_eq!(a.iterations.iter().sum::<i64>(), a.losses.isfinite().sum(Kind::Int64)
-            .int64_value(&[]));
+        assert_eq!(
+            a.iterations.iter().sum::<i64>(),
+            a.losses.isfinite().sum(Kind::Int64).int64_value(&[])
+        );
         // Bit-identical for the same seed, different for another.
         let b = run();
         assert!(a.c2w.equal(&b.c2w));
-        assert!(a.losses.nan_to_num(-1.0, None, None).equal(&b.losses.nan_to_num(-1.0, None,
-                                                                                  None)));
+        assert!(a
+            .losses
+            .nan_to_num(-1.0, None, None)
+            .equal(&b.losses.nan_to_num(-1.0, None, None)));
         assert_eq!(a.converged, b.converged);
-        let c = refine(&m, &img, &intr(), &init, None, &settings(),
-                       &RefineConfig { seed: 4, ..cfg }, None).expect("c");
+        let c = refine(
+            &m,
+            &img,
+            &intr(),
+            &init,
+            None,
+            &settings(),
+            &RefineConfig { seed: 4, ..cfg },
+            None,
+        )
+        .expect("c");
         assert!(!a.c2w.equal(&c.c2w));
         // A 4x4 input comes back 4x4 with its last row.
-        let h = Tensor::cat(&[init.shallow_clone(), Tensor::from_slice(&[0.0f32, 0.0, 0.0, 1.0])
-            .view([1, 1, 4])], 1);
-        let d = refine(&m, &img, &intr(), &h, None, &settings(),
-                       &RefineConfig { iterations: 2, ..cfg }, None).expect("4x4");
+        let h = Tensor::cat(
+            &[
+                init.shallow_clone(),
+                Tensor::from_slice(&[0.0f32, 0.0, 0.0, 1.0]).view([1, 1, 4]),
+            ],
+            1,
+        );
+        let d = refine(
+            &m,
+            &img,
+            &intr(),
+            &h,
+            None,
+            &settings(),
+            &RefineConfig {
+                iterations: 2,
+                ..cfg
+            },
+            None,
+        )
+        .expect("4x4");
         assert_eq!(d.c2w.size(), vec![1, 4, 4]);
         assert_eq!(f64::try_from(d.c2w.get(0).get(3).get(3)).expect("w"), 1.0);
     }
@@ -1195,11 +1413,22 @@ mod tests {
             ..Default::default()
         };
         let two = Tensor::cat(&[&p, &p], 0);
-        let out = refine(&m, &Tensor::cat(&[&img, &img], 0), &intr(), &two, None, &settings(),
-                         &cfg, None).expect("refine");
+        let out = refine(
+            &m,
+            &Tensor::cat(&[&img, &img], 0),
+            &intr(),
+            &two,
+            None,
+            &settings(),
+            &cfg,
+            None,
+        )
+        .expect("refine");
         assert_eq!(out.iterations, vec![3, 3]);
         assert_eq!(out.converged, vec![true, true]);
-        assert!(f64::try_from(out.losses.get(0).get(3)).expect("nan").is_nan());
+        assert!(f64::try_from(out.losses.get(0).get(3))
+            .expect("nan")
+            .is_nan());
     }
 
     #[test]
@@ -1207,7 +1436,10 @@ mod tests {
         let m = model(Kind::Float);
         let p = pose(Kind::Float);
         let img = target(&m, &p);
-        let cfg = RefineConfig { iterations: 1, ..Default::default() };
+        let cfg = RefineConfig {
+            iterations: 1,
+            ..Default::default()
+        };
         let err = |images: &Tensor, c2w: &Tensor, cfg: &RefineConfig| {
             refine(&m, images, &intr(), c2w, None, &settings(), cfg, None)
                 .expect_err("should fail")
@@ -1225,11 +1457,35 @@ mod tests {
         let _ = bad_p.get(0).get(0).get(3).fill_(f64::NAN);
         assert!(err(&img, &bad_p, &cfg).contains("c2w"));
         for (bad, what) in [
-            (RefineConfig { iterations: 0, ..cfg }, "iterations"),
+            (
+                RefineConfig {
+                    iterations: 0,
+                    ..cfg
+                },
+                "iterations",
+            ),
             (RefineConfig { levels: 9, ..cfg }, "levels"),
-            (RefineConfig { lr_final: 1.0, ..cfg }, "lr_final"),
-            (RefineConfig { robust: Robust::Huber(0.0), ..cfg }, "robust"),
-            (RefineConfig { feature_weight: 1.0, ..cfg }, "feature_weight"),
+            (
+                RefineConfig {
+                    lr_final: 1.0,
+                    ..cfg
+                },
+                "lr_final",
+            ),
+            (
+                RefineConfig {
+                    robust: Robust::Huber(0.0),
+                    ..cfg
+                },
+                "robust",
+            ),
+            (
+                RefineConfig {
+                    feature_weight: 1.0,
+                    ..cfg
+                },
+                "feature_weight",
+            ),
         ] {
             let e = err(&img, &p, &bad);
             assert!(e.contains(what), "{what}: {e}");

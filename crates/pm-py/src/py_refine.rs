@@ -69,7 +69,16 @@ fn refine_poses<'py>(
             Some(a) => Some(a.lock()?),
             None => None,
         };
-        Ok(refine(&m, &images, &intrinsics.0, &c2w, hist.as_ref(), &s, &cfg, a.as_deref())?)
+        Ok(refine(
+            &m,
+            &images,
+            &intrinsics.0,
+            &c2w,
+            hist.as_ref(),
+            &s,
+            &cfg,
+            a.as_deref(),
+        )?)
     })?;
     let d = PyDict::new(py);
     d.set_item("c2w", to_py(py, out.c2w)?)?;

@@ -132,6 +132,15 @@ struct Cli {
     /// medians and recalls are printed beside the APR's and written as "retrieval" in --json.
     #[arg(long)]
     retrieval: bool,
+    /// Refine every prediction with N iterations of test-time refinement against the run's
+    /// NeRF-P (pmrs.refine's defaults otherwise); the refined errors are printed beside the
+    /// APR's, written as "refined" in --json, and --poses then holds the refined poses.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    refine: u32,
+    /// The NeRF-P checkpoint for --refine [default: the one the APR checkpoint records, else
+    /// the newest in <checkpoint folder>/../checkpoints].
+    #[arg(long, value_name = "FILE")]
+    nerf: Option<PathBuf>,
     /// Print nothing on success (files are still written).
     #[arg(long, short)]
     quiet: bool,
@@ -268,7 +277,8 @@ fn run(cli: &Cli) -> Result<()> {
         image_size: state.image_size,
         world: state.world.clone(),
     };
-    drop(ck);
+    let ck_keep = ck;
+    let mut results_refined: Option<Vec<eval::FrameResult>> = None;
     let world = state.world_setup();
     let evaluator = Evaluator {
         net: &net,
@@ -276,7 +286,54 @@ fn run(cli: &Cli) -> Result<()> {
         options: spec.image_options(),
     };
     let (pred, mut timing) = evaluator.predict(frames)?;
-    let results = eval::frame_results(frames, &pred, &world)?;
+    let mut results = eval::frame_results(frames, &pred, &world)?;
+    let mut refined = None;
+    if cli.refine > 0 {
+        let nerf_path = eval::nerf_checkpoint_path(&ck_keep, cli.nerf.as_deref())?;
+        let nerf_ck = Checkpoint::read(&nerf_path).context("--refine: the NeRF-P checkpoint")?;
+        let model = eval::build_nerf(&nerf_ck, device)?;
+        let settings = eval::refine_settings(&ck_keep, &nerf_ck)?;
+        let config = pm_apr::RefineConfig {
+            iterations: i64::from(cli.refine),
+            ..Default::default()
+        };
+        let (poses, converged, iterations, secs) = eval::refine_predictions(
+            &model,
+            frames,
+            &pred,
+            &spec.image_options(),
+            &settings,
+            &config,
+            8,
+        )?;
+        let r = eval::frame_results(frames, &poses, &world)?;
+        let errors = PoseErrors::new(
+            r.iter().map(|x| x.t_err_m).collect(),
+            r.iter().map(|x| x.r_err_deg).collect(),
+        )?;
+        let s = metrics::summarize(&errors, &cli.thresholds)?;
+        refined = Some(eval::RefinedEntry {
+            nerf_checkpoint: nerf_path.display().to_string(),
+            iterations: cli.refine,
+            summary: (&s).into(),
+            converged_fraction: converged.iter().filter(|&&c| c).count() as f64
+                / converged.len().max(1) as f64,
+            mean_iterations: iterations.iter().sum::<i64>() as f64 / iterations.len().max(1) as f64,
+            total_s: secs,
+            ms_per_image: 1e3 * secs / frames.len().max(1) as f64,
+            frames: r
+                .iter()
+                .zip(&converged)
+                .map(|(x, &c)| eval::RefinedFrame {
+                    name: x.name.clone(),
+                    t_err_m: x.t_err_m,
+                    r_err_deg: x.r_err_deg,
+                    converged: c,
+                })
+                .collect(),
+        });
+        results_refined = Some(r);
+    }
     let errors = PoseErrors::new(
         results.iter().map(|r| r.t_err_m).collect(),
         results.iter().map(|r| r.r_err_deg).collect(),
@@ -316,6 +373,7 @@ fn run(cli: &Cli) -> Result<()> {
         summary: (&summary).into(),
         outliers,
         retrieval,
+        refined,
         timing,
         frames: results
             .iter()
@@ -325,6 +383,9 @@ fn run(cli: &Cli) -> Result<()> {
     if let Some(p) = &cli.json {
         let text = serde_json::to_string_pretty(&report).context("--json: cannot serialise")?;
         write_file("--json", p, &(text + "\n"))?;
+    }
+    if let Some(r) = results_refined.take() {
+        results = r;
     }
     if let Some(p) = &cli.poses {
         write_file("--poses", p, &eval::format_poses(&results)?)?;

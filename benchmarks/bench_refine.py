@@ -1,0 +1,243 @@
+"""Test-time pose refinement (``pmrs.refine``) on real data: from the APR's predictions and
+from retrieval to refined poses, the accuracy bought against time, the basin of convergence
+and the NeRF's own photometric floor.
+
+Uses the NeRF-P and the Exp. 4 model (seed 0) of the *accuracy* section
+(``benchmarks/bench_accuracy.py``, ``out/bench_accuracy/<scene>``), trained here first with
+the same settings when missing. Scenes: lego (50x50, shared data); fox is reported only where
+the accuracy section has trained it.
+
+Measured, on ``--images`` evenly spaced labelled test frames, 2 threads:
+- initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees) at
+  ``--budgets`` iterations (default method and settings of :class:`pmrs.refine.RefineOptions`),
+  the share of images under 0.05 units / 1 deg, converged flags, iterations, ms per image;
+- the other optimiser (Adam with autograd gradients) at one budget, on fewer images;
+- the basin: true poses perturbed with the RVS sampler at growing magnitudes, the share refined
+  under the threshold, as a plot (``pmrs.report.plot_basin``);
+- the photometric floor: for how many images the refined pose's loss (full resolution, every
+  pixel) is *lower* than the loss at the true pose, i.e. the NeRF, not the optimiser, puts its
+  optimum there.
+
+    python benchmarks/bench_refine.py [--quick] [--scenes lego] [--images 24]
+                                      [--out out/bench_accuracy] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+import bench_accuracy as B
+from pmrs import metrics as pm_metrics
+from pmrs import report as pm_report
+from pmrs import retrieval as pm_retrieval
+from pmrs import rvs as pm_rvs
+from pmrs.apr import train as T
+from pmrs.apr.train import train_apr
+from pmrs.nerf import checkpoint as ckpt
+from pmrs.nerf.config import replace
+from pmrs.nerf.train import train
+from pmrs.refine import RefineOptions, refine
+
+SUCCESS = (0.05, 1.0)  # units, degrees
+BASIN = [(0.02, 0.5), (0.05, 1.0), (0.1, 2.0), (0.2, 4.0), (0.4, 8.0), (0.8, 16.0)]
+
+
+def ensure_runs(scene: str, quick: bool, out: Path):
+    """The accuracy section's config, NeRF-P and Exp. 4 seed-0 model (trained if missing)."""
+    cfg = B.scene_config(scene, quick, out)
+    run = Path(cfg.run_dir)
+    try:
+        T.load_nerf(cfg, "cpu")
+    except Exception:  # noqa: BLE001 - not trained yet (or not finished): train it
+        print(f"  {scene}: training the NeRF-P of the accuracy section", flush=True)
+        train(cfg, progress=False)
+    if not (run / "exp4_s0" / "best.safetensors").is_file():
+        print(f"  {scene}: training Exp. 4 seed 0", flush=True)
+        train_apr(replace(cfg, **{"apr.experiment": 4, "apr.run_name": "exp4_s0",
+                                  "apr.seed": 0}), progress=False)
+    return cfg
+
+
+def medians(c2w: torch.Tensor, gt: torch.Tensor, scale: float) -> dict:
+    t, r = pm_metrics.pose_errors(c2w.double(), gt.double())
+    t = t / scale
+    ok = ((t < SUCCESS[0]) & (r < SUCCESS[1])).double().mean()
+    return {"t": float(t.median()), "r": float(r.median()), "under": float(ok),
+            "t_all": t.tolist(), "r_all": r.tolist()}
+
+
+def run_refine(nerf, images, k, init, settings, gt, scale, **kw) -> dict:
+    t0 = time.perf_counter()
+    out = refine(nerf, images, k, init.float(), settings, **kw)
+    s = time.perf_counter() - t0
+    e = medians(out.c2w, gt, scale)
+    return {**e, "ms_per_image": 1e3 * s / images.shape[0],
+            "iterations": statistics.fmean(out.iterations),
+            "converged": sum(out.converged) / len(out.converged), "c2w": out.c2w,
+            "options": kw}
+
+
+def full_loss(nerf, images, k, c2w, settings) -> torch.Tensor:
+    """Per-image robust loss at full resolution over every pixel (one iteration's trace)."""
+    out = refine(nerf, images, k, c2w.float(), settings, iterations=1, levels=1,
+                 pixels=k.width * k.height)
+    return out.losses[:, 0]
+
+
+def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: Path) -> dict:
+    cfg = ensure_runs(scene, quick, out)
+    data = T.load_apr_data(cfg)
+    nerf = T.load_nerf(cfg, "cpu")
+    apr = T.build_apr(cfg, "cpu", announce=False)
+    apr.load_state_dict(ckpt.read_tensors(Path(cfg.run_dir) / "exp4_s0" / "best.safetensors"))
+    n_all = data.test_images.shape[0]
+    idx = torch.linspace(0, n_all - 1, min(n_images, n_all)).round().long().unique()
+    images, gt = data.test_images[idx], data.test_c2w[idx].double()
+    k, s, scale = data.intrinsics, T._settings(cfg, data), data.scale
+    res: dict = {"scene": scene, "images": int(idx.numel()), "resolution": [k.width, k.height],
+                 "defaults": RefineOptions().asdict(), "runs": {}}
+    init_apr = T.predict(apr, images)
+    db_images = torch.cat([data.train_images, data.val_images], 0)
+    db_c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
+    init_ret = pm_retrieval.RetrievalIndex(db_images, db_c2w).localize(images)[0]
+    res["init"] = {"apr": medians(init_apr, gt, scale), "retrieval": medians(init_ret, gt, scale)}
+    print(f"  {scene}: {idx.numel()} images; Exp. 4 {res['init']['apr']['t']:.3f} / "
+          f"{res['init']['apr']['r']:.2f} deg, retrieval {res['init']['retrieval']['t']:.3f} / "
+          f"{res['init']['retrieval']['r']:.2f} deg", flush=True)
+
+    def record(name, r):
+        r = dict(r)
+        r.pop("c2w", None)
+        res["runs"][name] = r
+        print(f"  {scene}: {name}: {r['t']:.3f} / {r['r']:.2f} deg, under "
+              f"{SUCCESS[0]}/{SUCCESS[1]}: {100 * r['under']:.0f} %, "
+              f"{r['ms_per_image']:.0f} ms/image", flush=True)
+
+    best = None
+    for n in budgets:
+        r = run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=n)
+        record(f"apr_lm_{n}", r)
+        best = r
+    record(f"retrieval_lm_{budgets[-1]}",
+           run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=budgets[-1]))
+    few = max(2, idx.numel() // 3)
+    r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
+                   iterations=budgets[-1], method="adam", lr=0.005, lr_final=0.0005)
+    r["images"] = few
+    record(f"apr_adam_{budgets[-1]}", r)
+    lm_few = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
+                        iterations=budgets[-1])
+    lm_few["images"] = few
+    record(f"apr_lm_{budgets[-1]}_same_images_as_adam", lm_few)
+
+    # The photometric floor: is the refined pose's loss below the true pose's?
+    l_true = full_loss(nerf, images, k, gt, s)
+    l_ref = full_loss(nerf, images, k, best["c2w"], s)
+    res["floor"] = {"refined_below_truth": float((l_ref < l_true).double().mean()),
+                    "loss_true_median": float(l_true.median()),
+                    "loss_refined_median": float(l_ref.median())}
+    print(f"  {scene}: refined loss below the true pose's for "
+          f"{100 * res['floor']['refined_below_truth']:.0f} % of images", flush=True)
+
+    # Basin: true poses perturbed at growing magnitudes.
+    nb = max(2, idx.numel() // 2)
+    groups, final_t, final_r = [], [], []
+    for gi, (tm, rd) in enumerate(BASIN):
+        init = pm_rvs.perturb_poses(gt[:nb].float(), tm * scale, rd, seed=100 + gi)
+        out = refine(nerf, images[:nb], k, init, s, iterations=budgets[-1])
+        t, r = pm_metrics.pose_errors(out.c2w.double(), gt[:nb])
+        groups += [gi] * nb
+        final_t += (t / scale).tolist()
+        final_r += r.tolist()
+    g, rates, counts = pm_report.basin_rates(torch.tensor(groups), torch.tensor(final_t),
+                                             torch.tensor(final_r), t_threshold=SUCCESS[0],
+                                             r_threshold_deg=SUCCESS[1])
+    res["basin"] = {"magnitudes": BASIN, "rates": rates.tolist(), "counts": counts.tolist(),
+                    "iterations": budgets[-1]}
+    plot = out / f"refine_basin_{scene}.png"
+    pm_report.plot_basin(BASIN, rates, plot, counts=counts.tolist(), threshold=SUCCESS,
+                         apr_error=(res["init"]["apr"]["t"], res["init"]["apr"]["r"]),
+                         title=f"{scene}: refinement from perturbed true poses "
+                               f"({budgets[-1]} iterations)", t_unit="units")
+    res["basin"]["plot"] = str(plot)
+    print(f"  {scene}: basin {[round(x, 2) for x in rates.tolist()]} -> {plot}", flush=True)
+    return res
+
+
+def markdown(results: list[dict], budgets: list[int]) -> str:
+    lines = []
+    for res in results:
+        sc = res["scene"]
+        a, rt = res["init"]["apr"], res["init"]["retrieval"]
+        lines += [f"**{sc}** ({res['images']} labelled test frames, "
+                  f"{res['resolution'][0]}x{res['resolution'][1]}; medians in dataset units / "
+                  "deg; 'under' = share under 0.05 units and 1 deg)", "",
+                  "| start | refinement | median t | median r (deg) | under | iterations | "
+                  "converged | ms / image |", "|---|---|---|---|---|---|---|---|",
+                  f"| Exp. 4 (PMNet) | none | {a['t']:.3f} | {a['r']:.2f} | "
+                  f"{100 * a['under']:.0f} % | | | |",
+                  f"| retrieval | none | {rt['t']:.3f} | {rt['r']:.2f} | "
+                  f"{100 * rt['under']:.0f} % | | | |"]
+        for name, r in res["runs"].items():
+            start = "retrieval" if name.startswith("retrieval") else "Exp. 4 (PMNet)"
+            how = name.split("_", 1)[1].replace("_", " ")
+            n = f" ({r['images']} images)" if "images" in r else ""
+            lines.append(f"| {start} | {how}{n} | {r['t']:.3f} | {r['r']:.2f} | "
+                         f"{100 * r['under']:.0f} % | {r['iterations']:.1f} | "
+                         f"{100 * r['converged']:.0f} % | {r['ms_per_image']:.0f} |")
+        best = res["runs"][f"apr_lm_{budgets[-1]}"]
+        lines += ["", f"Refined / initial median (Exp. 4 start, {budgets[-1]} iterations): "
+                  f"translation {best['t'] / a['t']:.2f}x, rotation {best['r'] / a['r']:.2f}x "
+                  "(target <= 0.2x each).",
+                  f"Photometric floor: the refined pose's loss (full resolution) is below the "
+                  f"true pose's for {100 * res['floor']['refined_below_truth']:.0f} % of the "
+                  f"images (median loss {res['floor']['loss_refined_median']:.2e} refined, "
+                  f"{res['floor']['loss_true_median']:.2e} at the truth).",
+                  "Basin (true poses perturbed by the RVS sampler; share under 0.05 / 1 deg "
+                  f"after {res['basin']['iterations']} iterations): " +
+                  ", ".join(f"{t} / {r} deg: {100 * x:.0f} %" for (t, r), x in
+                            zip(res["basin"]["magnitudes"], res["basin"]["rates"])) +
+                  f" (plot: `{res['basin']['plot']}`).", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--scenes", default="lego")
+    p.add_argument("--images", type=int, default=24)
+    p.add_argument("--budgets", default="10,30")
+    p.add_argument("--out", type=Path, default=None,
+                   help="runs folder [default: out/bench_accuracy, the accuracy section's; "
+                        "--quick: out/bench_refine_quick, its own small runs]")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    budgets = [int(x) for x in args.budgets.split(",")]
+    if args.quick:
+        args.images, budgets = min(args.images, 4), [3]
+    if args.out is None:
+        args.out = Path("out/bench_refine_quick" if args.quick else "out/bench_accuracy")
+    results = []
+    for scene in args.scenes.split(","):
+        if not (B.DATA / scene).is_dir():
+            print(f"  {scene}: skipped: {B.DATA / scene} not found")
+            continue
+        t0 = time.perf_counter()
+        r = run_scene(scene, args.quick, args.images, budgets, args.out)
+        r["s"] = time.perf_counter() - t0
+        results.append(r)
+    print(markdown(results, budgets))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
