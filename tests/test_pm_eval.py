@@ -221,3 +221,59 @@ def test_retrieval_baseline(apr_run, binary, tmp_path):
                               scene.test.poses(world=False))
     assert s["median_t_err_m"] == pytest.approx(want["median_t_err_m"], abs=1e-9)
     assert s["median_r_err_deg"] == pytest.approx(want["median_r_err_deg"], abs=1e-6)
+
+
+def test_refine_paths_agree(apr_run, binary, tmp_path):
+    """Test-time refinement where users meet it: `pm-eval --refine N` (table, JSON, refined
+    pose file), `pmrs refine` on a pose file and `Localizer(..., refine=N)` run the same Rust
+    code on the run's NeRF-P (which the APR checkpoint records) and give the same poses."""
+    from pmrs.cli import main as cli_main
+    from pmrs.refine import read_pose_file
+
+    cfg, _, path = apr_run
+    state = ckpt.read_state(path)
+    assert state["nerf"]["checkpoint"].startswith("../checkpoints/step-")
+    assert {"near", "far", "n_coarse", "n_fine"} <= set(state["nerf"]["render"])
+    plain = tmp_path / "plain.txt"
+    r = run(binary, "--checkpoint", path, "--poses", plain, "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = run(binary, "--checkpoint", path, "--refine", 2, "--json", tmp_path / "r.json",
+            "--poses", tmp_path / "refined.txt", timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "refined median t / r" in r.stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    ref = rep["refined"]
+    n = rep["data"]["n_frames"]
+    assert ref["iterations"] == 2 and len(ref["frames"]) == n and ref["summary"]["n"] == n
+    assert 0.0 <= ref["converged_fraction"] <= 1.0
+    # The CLI on pm-eval's (unrefined) pose file gives the same refined poses.
+    out = tmp_path / "cli.txt"
+    assert cli_main(["refine", str(path), str(plain), str(out), "--iterations", "2"]) == 0
+    a = dict(read_pose_file(tmp_path / "refined.txt"))
+    b = dict(read_pose_file(out))
+    assert a.keys() == b.keys() and len(a) == n
+    for name in a:
+        assert torch.allclose(a[name], b[name], atol=2e-4), name
+    # The Localizer refines its own predictions with the same code: as pmrs.refine.refine on
+    # the run's NeRF-P, mapped to the dataset frame.
+    from pmrs.refine import load_nerf_beside, refine
+
+    loc = pmrs.Localizer.load(path)
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
+                               world_dir=cfg.run_dir, train_every=1, test_every=1)
+    images = T._u8(scene.test.images([0, 1]))
+    poses = loc.localize_batch(images, refine=2)
+    assert all(p.converged is not None for p in poses)
+    model, settings = load_nerf_beside(path)
+    init = scene.to_nerf(torch.stack([p.c2w for p in loc.localize_batch(images)])).float()
+    want = scene.to_dataset(refine(model, images, scene.test.intrinsics(0), init[:, :3],
+                                   settings, iterations=2).c2w.double())
+    for p, w in zip(poses, want):
+        assert torch.allclose(p.c2w, w, atol=1e-3)
+    assert loc.localize_batch(images)[0].converged is None
+    with pytest.raises(pmrs.ConfigError, match="refine"):
+        loc.localize_batch(images, refine=-1)
+    # A missing NeRF checkpoint is a clear error.
+    r = run(binary, "--checkpoint", path, "--refine", 1, "--nerf", tmp_path / "none.safetensors")
+    assert r.returncode == 2 and "none.safetensors" in r.stderr

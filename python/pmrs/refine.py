@@ -257,14 +257,15 @@ def read_pose_file(path: str | os.PathLike) -> list[tuple[str, torch.Tensor]]:
 
 def refine_pose_file(checkpoint: str | os.PathLike, poses_in: str | os.PathLike,
                      poses_out: str | os.PathLike, *, nerf: str | os.PathLike | None = None,
-                     options: RefineOptions | None = None, batch: int = 16,
+                     options: RefineOptions | None = None, batch: int = 8,
                      device: str = "cpu") -> dict[str, Any]:
     """``pmrs refine``: refine the poses of a pose file (from ``pm-eval``, retrieval or any other
     tool; dataset frame and units) of frames of the dataset an APR run was trained on, against
     that run's NeRF-P, and write them in the same format with a converged flag.
 
     The frames are looked up by name in the run's test, then training split (its
-    ``config.toml``: dataset kind, root, downsampling, world set-up).
+    ``config.toml``: dataset kind, root, downsampling, world set-up), quantised to 8 bits and
+    refined ``batch`` at a time (as ``pm-eval --refine``, so both give the same poses).
 
     Returns:
         ``{"frames", "converged", "s"}``.
@@ -308,7 +309,9 @@ def refine_pose_file(checkpoint: str | os.PathLike, poses_in: str | os.PathLike,
     n_conv = 0
     for start in range(0, len(entries), batch):
         part = entries[start:start + batch]
+        # 8-bit, as the trainer and pm-eval keep images.
         images = torch.stack([where[n][0][where[n][1]]["image"] for n, _ in part])
+        images = (images * 255.0).round().clamp(0, 255).to(torch.uint8)
         split, i = where[part[0][0]]
         k = split.intrinsics(i)
         c2w = scene.to_nerf(torch.stack([c for _, c in part])).float()

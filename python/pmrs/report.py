@@ -612,6 +612,8 @@ def plot_basin(
         pmrs.InvalidValueError: a rate outside ``[0, 1]`` or a non-finite magnitude.
     """
     m = np.asarray(magnitudes, dtype=np.float64)
+    if not isinstance(success_rate, (torch.Tensor, np.ndarray)):
+        success_rate = np.asarray(success_rate, dtype=np.float64)
     rate = _to_numpy(success_rate, "success_rate").reshape(-1)
     if m.ndim != 2 or m.shape[1] != 2 or m.shape[0] != rate.size or rate.size == 0:
         raise ShapeError(f"magnitudes: expected [(t, r_deg), ...] matching success_rate "
