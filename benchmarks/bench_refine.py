@@ -9,7 +9,8 @@ the accuracy section has trained it.
 
 Measured, on ``--images`` evenly spaced labelled test frames, 2 threads:
 - initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees) at
-  ``--budgets`` iterations (default method and settings of :class:`pmrs.refine.RefineOptions`),
+  ``--budgets`` iterations (default method and settings of :class:`pmrs.refine.RefineOptions`;
+  the second budget also from retrieval, for Adam and for the basin),
   the share of images under 0.05 units / 1 deg, converged flags, iterations, ms per image;
 - the other optimiser (Adam with autograd gradients) at one budget, on fewer images;
 - the basin: true poses perturbed with the RVS sampler at growing magnitudes, the share refined
@@ -90,8 +91,9 @@ def full_loss(nerf, images, k, c2w, settings) -> torch.Tensor:
     return out.losses[:, 0]
 
 
-def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: Path) -> dict:
-    cfg = ensure_runs(scene, quick, out)
+def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path
+              ) -> dict:
+    cfg = ensure_runs(scene, quick, runs)
     data = T.load_apr_data(cfg)
     nerf = T.load_nerf(cfg, "cpu")
     apr = T.build_apr(cfg, "cpu", announce=False)
@@ -101,6 +103,7 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: P
     images, gt = data.test_images[idx], data.test_c2w[idx].double()
     k, s, scale = data.intrinsics, T._settings(cfg, data), data.scale
     res: dict = {"scene": scene, "images": int(idx.numel()), "resolution": [k.width, k.height],
+                 "budgets": budgets,
                  "defaults": RefineOptions().asdict(), "runs": {}}
     init_apr = T.predict(apr, images)
     db_images = torch.cat([data.train_images, data.val_images], 0)
@@ -124,17 +127,18 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: P
         r = run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=n)
         record(f"apr_lm_{n}", r)
         best = r
-    record(f"retrieval_lm_{budgets[-1]}",
-           run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=budgets[-1]))
+    mid = budgets[min(1, len(budgets) - 1)]
+    record(f"retrieval_lm_{mid}",
+           run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=mid))
     few = max(2, idx.numel() // 3)
     r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
-                   iterations=budgets[-1], method="adam", lr=0.005, lr_final=0.0005)
+                   iterations=mid, method="adam", lr=0.005, lr_final=0.0005)
     r["images"] = few
-    record(f"apr_adam_{budgets[-1]}", r)
+    record(f"apr_adam_{mid}", r)
     lm_few = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
-                        iterations=budgets[-1])
+                        iterations=mid)
     lm_few["images"] = few
-    record(f"apr_lm_{budgets[-1]}_same_images_as_adam", lm_few)
+    record(f"apr_lm_{mid}_same_images_as_adam", lm_few)
 
     # The photometric floor: is the refined pose's loss below the true pose's?
     l_true = full_loss(nerf, images, k, gt, s)
@@ -150,8 +154,8 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: P
     groups, final_t, final_r = [], [], []
     for gi, (tm, rd) in enumerate(BASIN):
         init = pm_rvs.perturb_poses(gt[:nb].float(), tm * scale, rd, seed=100 + gi)
-        out = refine(nerf, images[:nb], k, init, s, iterations=budgets[-1])
-        t, r = pm_metrics.pose_errors(out.c2w.double(), gt[:nb])
+        ref = refine(nerf, images[:nb], k, init, s, iterations=mid)
+        t, r = pm_metrics.pose_errors(ref.c2w.double(), gt[:nb])
         groups += [gi] * nb
         final_t += (t / scale).tolist()
         final_r += r.tolist()
@@ -159,20 +163,23 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], out: P
                                              torch.tensor(final_r), t_threshold=SUCCESS[0],
                                              r_threshold_deg=SUCCESS[1])
     res["basin"] = {"magnitudes": BASIN, "rates": rates.tolist(), "counts": counts.tolist(),
-                    "iterations": budgets[-1]}
-    plot = out / f"refine_basin_{scene}.png"
+                    "iterations": mid}
+    plot = runs / f"refine_basin_{scene}.png"
     pm_report.plot_basin(BASIN, rates, plot, counts=counts.tolist(), threshold=SUCCESS,
                          apr_error=(res["init"]["apr"]["t"], res["init"]["apr"]["r"]),
                          title=f"{scene}: refinement from perturbed true poses "
-                               f"({budgets[-1]} iterations)", t_unit="units")
+                               f"({mid} iterations)", t_unit="units")
     res["basin"]["plot"] = str(plot)
     print(f"  {scene}: basin {[round(x, 2) for x in rates.tolist()]} -> {plot}", flush=True)
     return res
 
 
-def markdown(results: list[dict], budgets: list[int]) -> str:
+def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
     lines = []
     for res in results:
+        budgets = res.get("budgets") or budgets or sorted(
+            int(k.split("_")[2]) for k in res["runs"] if k.startswith("apr_lm_")
+            and k.count("_") == 2)
         sc = res["scene"]
         a, rt = res["init"]["apr"], res["init"]["retrieval"]
         lines += [f"**{sc}** ({res['images']} labelled test frames, "
@@ -212,7 +219,9 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--scenes", default="lego")
     p.add_argument("--images", type=int, default=24)
-    p.add_argument("--budgets", default="10,30")
+    p.add_argument("--budgets", default="10,30,100",
+                   help="iteration budgets from the APR (the second also for retrieval, Adam "
+                        "and the basin)")
     p.add_argument("--out", type=Path, default=None,
                    help="runs folder [default: out/bench_accuracy, the accuracy section's; "
                         "--quick: out/bench_refine_quick, its own small runs]")

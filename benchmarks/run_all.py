@@ -4,6 +4,7 @@ Sections, in this order (each run as its own script, in this process's environme
 
   fields     NeRF training: MLP vs hash field, time to PSNR  (bench_fields.py, with PMNet)
   accuracy   Exp. 1-6, retrieval, on lego and fox           (bench_accuracy.py)
+  refine     test-time refinement from Exp. 4 and retrieval  (bench_refine.py; after accuracy)
   backbones  APR backbones from scratch: val error vs time  (bench_backbones.py)
   render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
   apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
@@ -40,6 +41,7 @@ ROOT = HERE.parent
 TITLES = {
     "fields": "NeRF training: MLP field against hash field (time to PSNR), PMNet from each",
     "accuracy": "Localisation accuracy on real data (lego, fox): Exp. 1-6 against retrieval",
+    "refine": "Test-time pose refinement against NeRF-P (lego): from the APR and retrieval",
     "backbones": "APR backbones trained from scratch: validation error against training time",
     "render": "Full PoseMap rendering against plain PyTorch",
     "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
@@ -89,6 +91,8 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
         return " ".join(cmd), criterion_table(r.stdout)
     elif name == "backbones":
         cmd = ["benchmarks/bench_backbones.py", *q, "--json", str(js)]
+    elif name == "refine":
+        cmd = ["benchmarks/bench_refine.py", *q, "--json", str(js)]
     else:
         cmd = ["benchmarks/bench_accuracy.py", *q, "--json", str(js)]
     r = subprocess.run([sys.executable, *cmd], cwd=ROOT, capture_output=True, text=True)
@@ -113,6 +117,10 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
         import bench_backbones
 
         body = bench_backbones.markdown(json.loads(js.read_text()))
+    elif name == "refine":
+        import bench_refine
+
+        body = bench_refine.markdown(json.loads(js.read_text()))
     else:
         import bench_accuracy
 

@@ -156,3 +156,23 @@ def test_stratified_deltas_points_importance():
         sampling.stratified(near, far, 0)
     with pytest.raises(pmrs.ShapeError, match="^bins: "):
         sampling.sample_pdf(torch.rand(2, 4), torch.rand(2, 4), 3)
+
+
+def test_oversized_requests_are_errors_before_any_allocation():
+    """Sizes from a user are checked before anything is allocated (issue 16: these aborted the
+    process or raised InternalError)."""
+    import pmrs
+    from pmrs import camera, sampling
+
+    k = camera.Intrinsics(100, 100, 50, 50, 64, 48)
+    with pytest.raises(pmrs.InvalidValueError, match="n: .*more than"):
+        camera.random_rays(torch.eye(4)[None], k, n=2**40, seed=0)
+    with pytest.raises(pmrs.InvalidValueError, match="width x height"):
+        camera.Intrinsics(100, 100, 50, 50, 2**62, 4)
+    with pytest.raises(pmrs.InvalidValueError, match="n: .*samples"):
+        sampling.stratified(torch.zeros(4), torch.ones(4), 2**40, seed=1)
+    with pytest.raises(pmrs.InvalidValueError, match="far >= near"):
+        sampling.stratified(torch.ones(4), torch.zeros(4), 8)
+    # Ordinary sizes still work.
+    rays, idx = camera.random_rays(torch.eye(4)[None], k, n=1000, seed=0)
+    assert idx.shape == (1000, 3)

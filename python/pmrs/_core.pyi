@@ -117,9 +117,10 @@ def rvs_perturb_poses(
 # --- refinement (pm_apr::refine) ---------------------------------------------------------------
 def refine_poses(model: NerfModel, images: Tensor, intrinsics: Intrinsics, c2w: Tensor,
                  settings: Any, *, histograms: Tensor | None = None, apr: AprNet | None = None,
-                 method: str = "lm", iterations: int = 100, levels: int = 3, lr: float = 0.02,
+                 method: str = "lm", iterations: int = 100, levels: int = 2, lr: float = 0.02,
                  lr_final: float = 0.002, pixels: int = 512, blur_sigma: float = 1.0,
                  robust: str = "huber", robust_scale: float = 0.1, seed: int = 0,
+                 resample: bool = True,
                  tol_t: float = 2e-4, tol_r_deg: float = 0.01, patience: int = 8,
                  chunk: int = 16384, feature_weight: float = 0.0) -> dict[str, Any]: ...
 

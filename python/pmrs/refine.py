@@ -8,13 +8,21 @@ Each pose is updated by a **right** increment in the frame of the initial camera
                                            both in the initial camera's (OpenGL) axes
 
 chosen to minimise a robust photometric loss (Huber by default) between the NeRF's render and
-the image, with Adam, coarse to fine: ``levels`` pyramid levels at 2^k times lower resolution
-(whole level images, area-downsampled and Gaussian-blurred on both sides, for a basin as wide
-as an APR's errors), then ``pixels`` random pixels per image and iteration at full resolution
-(for precision). Images of a batch are refined together; each stops once its updates stay
-below ``tol_t`` / ``tol_r_deg`` for ``patience`` iterations (``converged``) or at the budget.
-Deterministic for a seed. The optional feature term (``feature_weight`` with an ``apr``) adds
-``1 - cos`` of the APR's DFNet features of image and render at the coarse levels.
+the image. The default optimiser is Levenberg-Marquardt on the robustly weighted residuals,
+its 6-column Jacobian taken by forward differences of renders without gradients (cheap: the
+renderer's fused no-gradient path); ``method="adam"`` uses Adam with autograd gradients
+through the renderer instead. Coarse to fine: ``levels`` pyramid levels at 2^k times lower
+resolution (whole level images, area-downsampled and Gaussian-blurred on both sides, for a
+basin as wide as an APR's errors), then ``pixels`` random pixels per image and iteration at
+full resolution (for precision). Images of a batch are refined together; each stops once its
+updates stay below ``tol_t`` / ``tol_r_deg`` (or its steps are rejected) for ``patience``
+iterations (``converged``) or at the budget. Deterministic for a seed. The optional feature
+term (``feature_weight`` with an ``apr``) adds ``1 - cos`` of the APR's DFNet features of
+image and render at the coarse levels.
+
+What bounds the result is the NeRF: refinement finds the NeRF's photometric optimum, which on
+a small or imperfect NeRF need not be the true pose (BENCHMARKS.md, *refinement*, measures
+how often the refined pose scores better than the truth).
 
 Example::
 
@@ -59,6 +67,7 @@ class RefineOptions:
         robust: ``"huber"``, ``"cauchy"`` or ``"l2"`` on the colour residuals.
         robust_scale: Huber's delta / Cauchy's scale (colour units).
         seed: seed of the pixel draws.
+        resample: new random pixels every iteration (else one fixed set per image and level).
         tol_t: stopping rule: translation update per iteration below this (NeRF-world units)
         tol_r_deg: ... and rotation update below this (degrees) ...
         patience: ... for this many consecutive full-resolution iterations.
@@ -68,7 +77,7 @@ class RefineOptions:
 
     method: str = "lm"
     iterations: int = 100
-    levels: int = 3
+    levels: int = 2
     lr: float = 0.02
     lr_final: float = 0.002
     pixels: int = 512
@@ -76,6 +85,7 @@ class RefineOptions:
     robust: str = "huber"
     robust_scale: float = 0.1
     seed: int = 0
+    resample: bool = True
     tol_t: float = 2e-4
     tol_r_deg: float = 0.01
     patience: int = 8

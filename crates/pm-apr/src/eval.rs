@@ -1317,7 +1317,7 @@ pub fn nerf_checkpoint_path(apr: &Checkpoint, explicit: Option<&Path>) -> Result
                 .and_then(|s| s.strip_suffix(".safetensors"))
                 .and_then(|s| s.parse::<u64>().ok());
             if let Some(step) = step {
-                if best.as_ref().map_or(true, |(b, _)| step > *b) {
+                if best.as_ref().is_none_or(|(b, _)| step > *b) {
                     best = Some((step, e.path()));
                 }
             }
@@ -1471,10 +1471,22 @@ pub fn refine_settings(apr: &Checkpoint, nerf: &Checkpoint) -> Result<crate::Ren
     Ok(s)
 }
 
+/// What [`refine_predictions`] returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refined {
+    /// The refined poses, 12 numbers each (row-major 3x4 `c2w`, NeRF world).
+    pub poses: Vec<[f64; 12]>,
+    /// Whether each met the stopping rule.
+    pub converged: Vec<bool>,
+    /// Iterations each ran.
+    pub iterations: Vec<i64>,
+    /// Seconds spent (decoding included).
+    pub seconds: f64,
+}
+
 /// Refined predictions of `frames` (their images decoded again, quantised to 8 bits as for
 /// the APR): the initial 12 numbers are made rigid (SVD) and refined with
-/// [`crate::refine::refine`] in batches of `batch`; returns the refined 12 numbers, the
-/// converged flags, the iterations run and the seconds spent.
+/// [`crate::refine::refine`] in batches of `batch`.
 pub fn refine_predictions(
     model: &crate::NerfModel,
     frames: &[Frame],
@@ -1483,7 +1495,7 @@ pub fn refine_predictions(
     settings: &crate::RenderSettings,
     config: &crate::RefineConfig,
     batch: usize,
-) -> Result<(Vec<[f64; 12]>, Vec<bool>, Vec<i64>, f64)> {
+) -> Result<Refined> {
     let t0 = Instant::now();
     let mut out = Vec::with_capacity(frames.len());
     let (mut conv, mut iters) = (Vec::new(), Vec::new());
@@ -1527,7 +1539,12 @@ pub fn refine_predictions(
         conv.extend(r.converged);
         iters.extend(r.iterations);
     }
-    Ok((out, conv, iters, t0.elapsed().as_secs_f64()))
+    Ok(Refined {
+        poses: out,
+        converged: conv,
+        iterations: iters,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
 }
 
 #[cfg(test)]

@@ -9,16 +9,20 @@
 //! L(xi)   = mean_pixels rho_robust(render(c2w(xi))[p] - image[p])   (+ w_f L_feature)
 //! ```
 //!
-//! Optimised with Adam on `xi` (one per image, all images of a batch at once), coarse to fine:
+//! Optimised per image, all images of a batch at once, by [`Method::Lm`] (the default:
+//! Levenberg-Marquardt on the IRLS-weighted residuals, the Jacobian's 6 columns by forward
+//! differences of renders without gradients, a step kept only if it lowers the loss) or
+//! [`Method::Adam`] (autograd gradients through the renderer; learning rate decayed
+//! exponentially from `lr` to `lr_final` in each level, fresh state per level). Coarse to fine:
 //! `levels` pyramid levels, level `l` at `2^(levels - 1 - l)` times lower resolution. A coarse
 //! level renders its whole (small) image and compares it with the area-downsampled query image,
 //! both blurred by a Gaussian of `blur_sigma` level pixels, which widens the basin to the
 //! errors of an APR; the finest level compares `pixels` pixels drawn at random per image and
-//! iteration, unblurred, for precision. Each level starts a fresh Adam state and decays the
-//! learning rate exponentially from `lr` to `lr_final`.
+//! iteration (every pixel when the image has fewer), unblurred, for precision.
 //!
 //! Stopping rule (finest level only): an image stops, *converged*, once its update has stayed
-//! below `tol_t` (NeRF-world units) and `tol_r_deg` for `patience` consecutive iterations; the
+//! below `tol_t` (NeRF-world units) and `tol_r_deg` (LM: or its step was rejected) for
+//! `patience` consecutive iterations; the
 //! others run the whole budget. An image whose loss or gradient becomes non-finite stops
 //! where it was, not converged (its last finite pose is returned).
 //!
@@ -157,6 +161,9 @@ pub struct RefineConfig {
     pub robust: Robust,
     /// Seed of the pixel draws.
     pub seed: u64,
+    /// Draw new random pixels every iteration (else one fixed set per image and level: a
+    /// deterministic objective, on which Levenberg-Marquardt's step test is consistent).
+    pub resample: bool,
     /// Stopping rule: translation update below this (NeRF-world units) ...
     pub tol_t: f64,
     /// ... and rotation update below this (degrees) ...
@@ -174,13 +181,14 @@ impl Default for RefineConfig {
         Self {
             method: Method::Lm,
             iterations: 100,
-            levels: 3,
+            levels: 2,
             lr: 0.02,
             lr_final: 0.002,
             pixels: 512,
             blur_sigma: 1.0,
             robust: Robust::Huber(0.1),
             seed: 0,
+            resample: true,
             tol_t: 2e-4,
             tol_r_deg: 0.01,
             patience: 8,
@@ -311,6 +319,7 @@ pub struct RefineOutput {
 /// `[1, bins]`; `None`: each image's own luminance histogram) and render `settings` (its
 /// `seed` is ignored: refinement renders at deterministic sample positions). `apr` is needed
 /// only for the feature term. See the module documentation.
+#[allow(clippy::too_many_arguments)]
 pub fn refine(
     model: &NerfModel,
     images: &Tensor,
@@ -389,7 +398,7 @@ pub fn refine(
                     finest,
                     seeds: chunk
                         .iter()
-                        .map(|&i| stream(config_.seed, level as u64, it as u64, i as u64))
+                        .map(|&i| stream(config_.seed, level as u64, draw(config_, it), i as u64))
                         .collect(),
                 };
                 let ft = match (apr, feat_target.as_ref()) {
@@ -575,7 +584,7 @@ fn refine_lm(
                     let sel = Tensor::from_slice(chunk).f_to_device(device)?;
                     let seeds: Vec<u64> = chunk
                         .iter()
-                        .map(|&i| stream(cfg.seed, level as u64, it as u64, i as u64))
+                        .map(|&i| stream(cfg.seed, level as u64, draw(cfg, it), i as u64))
                         .collect();
                     let p0 = pose.f_index_select(0, &sel)?; // [g, 3, 4]
                                                             // The 8 poses of each image: current, 6 perturbed, (candidate later).
@@ -864,6 +873,16 @@ fn config(arg: &str, message: String) -> AprError {
     AprError::Config {
         arg: arg.into(),
         message,
+    }
+}
+
+/// The draw index of an iteration: a fresh pixel set each iteration (`resample`), else one
+/// fixed set per level.
+fn draw(cfg: &RefineConfig, it: i64) -> u64 {
+    if cfg.resample {
+        it as u64
+    } else {
+        0
     }
 }
 

@@ -14,8 +14,8 @@ use pyo3::types::PyDict;
 /// `converged`). See `pmrs.refine.refine`.
 #[pyfunction]
 #[pyo3(signature = (model, images, intrinsics, c2w, settings, *, histograms = None, apr = None,
-    method = "lm", iterations = 100, levels = 3, lr = 0.02, lr_final = 0.002, pixels = 512, blur_sigma = 1.0,
-    robust = "huber", robust_scale = 0.1, seed = 0, tol_t = 2e-4, tol_r_deg = 0.01,
+    method = "lm", iterations = 100, levels = 2, lr = 0.02, lr_final = 0.002, pixels = 512, blur_sigma = 1.0,
+    robust = "huber", robust_scale = 0.1, seed = 0, resample = true, tol_t = 2e-4, tol_r_deg = 0.01,
     patience = 8, chunk = 16384, feature_weight = 0.0))]
 #[allow(clippy::too_many_arguments)]
 fn refine_poses<'py>(
@@ -37,6 +37,7 @@ fn refine_poses<'py>(
     robust: &str,
     robust_scale: f64,
     seed: u64,
+    resample: bool,
     tol_t: f64,
     tol_r_deg: f64,
     patience: i64,
@@ -58,6 +59,7 @@ fn refine_poses<'py>(
             blur_sigma,
             robust: Robust::from_name(robust, robust_scale)?,
             seed,
+            resample,
             tol_t,
             tol_r_deg,
             patience,

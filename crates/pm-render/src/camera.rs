@@ -76,6 +76,8 @@ impl Intrinsics {
                 ));
             }
         }
+        // Rays of every pixel: [H, W, 3] values (before any allocation).
+        check::alloc_size("width x height", &[width, height, 3], "ray coordinates")?;
         Ok(Self {
             fx,
             fy,
@@ -244,6 +246,7 @@ pub fn random_rays(c2w: &Tensor, intr: &Intrinsics, n: i64, seed: u64) -> Result
             format!("expected >= 1 rays, got {n}"),
         ));
     }
+    check::alloc_size("n", &[n, 3], "ray coordinates")?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut idx = Vec::with_capacity(3 * n as usize);
     for _ in 0..n {

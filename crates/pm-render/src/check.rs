@@ -106,6 +106,30 @@ pub fn non_empty(arg: &str, size: &[i64], what: &str) -> Result<()> {
     Ok(())
 }
 
+/// The most elements one tensor made from a user-given size may have (2^32: 16 GiB of float32),
+/// checked *before* anything is allocated, so that an absurd request is an error and not an
+/// abort of the process.
+pub const MAX_ELEMENTS: u128 = 1 << 32;
+
+/// Require `count` (the product of user-given sizes, computed without overflow) elements to
+/// be at most [`MAX_ELEMENTS`]; the error names `arg` and what they are.
+pub fn alloc_size(arg: &str, sizes: &[i64], what: &str) -> Result<()> {
+    let mut n: u128 = 1;
+    for &s in sizes {
+        n = n.saturating_mul(u128::from(s.max(0).unsigned_abs()));
+    }
+    if n > MAX_ELEMENTS {
+        return Err(RenderError::value(
+            arg,
+            format!(
+                "{sizes:?} asks for {n} {what}, more than the {MAX_ELEMENTS} one tensor may hold \
+                 here; use smaller sizes or chunks"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Require all entries to be finite and, when `min` is given, at least `min`.
 /// One fused min/max reduction, outside the autograd graph.
 pub fn finite(arg: &str, t: &Tensor, min: Option<f64>) -> Result<()> {

@@ -136,6 +136,14 @@ pub fn stratified(
             format!("expected >= 1 samples, got {n}"),
         ));
     }
+    check::alloc_size("n", &[s[0], n], "samples")?;
+    let gap = tch::no_grad(|| far.f_sub(near)?.f_min())?.f_double_value(&[])?;
+    if gap < 0.0 {
+        return Err(RenderError::value(
+            "far",
+            format!("expected far >= near on every ray, found far - near = {gap}"),
+        ));
+    }
     let o = (near.f_kind()?, near.device());
     let steps = Tensor::f_linspace(0.0, 1.0, n, o)?.f_unsqueeze(0)?; // [1, n]
     let (nr, fr) = (near.f_unsqueeze(1)?, far.f_unsqueeze(1)?);

@@ -297,7 +297,12 @@ fn run(cli: &Cli) -> Result<()> {
             iterations: i64::from(cli.refine),
             ..Default::default()
         };
-        let (poses, converged, iterations, secs) = eval::refine_predictions(
+        let eval::Refined {
+            poses,
+            converged,
+            iterations,
+            seconds: secs,
+        } = eval::refine_predictions(
             &model,
             frames,
             &pred,
