@@ -219,3 +219,37 @@ def test_synthetic_dataset_round_trip(tmp_path: Path):
     # The decoded PNG matches a fresh render of the same pose (8-bit quantisation).
     rgb, _ = pmrs.synthetic.render(ds.test_c2w[:1], k)
     assert (rgb[0] - item["image"]).abs().max() <= 1.0 / 255 + 1e-6
+
+
+def test_truncated_image_and_moved_poses_are_noticed(tmp_path):
+    """Issue 16: a truncated image file is an error naming it (it used to load with a constant
+    bottom half), and the stored world set-up follows changed poses (it used to be reused
+    whenever the frame count matched)."""
+    import json as _json
+
+    import pmrs
+    from pmrs import data as D
+
+    root = tmp_path / "scene"
+    pmrs.synthetic.write_dataset(root, seed=0, width=32, height=24, train_sequences=1,
+                                 test_sequences=1, frames_per_sequence=4)
+    s = D.load_scene("7scenes", root, train_every=1, test_every=1)
+    first = s.world
+    img = next(p for p in sorted(root.rglob("*.png")) if "color" in p.name)
+    data = img.read_bytes()
+    img.write_bytes(data[: len(data) // 2])
+    s = D.load_scene("7scenes", root, train_every=1, test_every=1)
+    with pytest.raises(pmrs.DatasetError, match=img.name):
+        for part in (s.train, s.test):
+            for i in range(len(part)):
+                part[i]["image"]
+    img.write_bytes(data)
+    # Every training pose moved by 100 units: the stored set-up is recomputed.
+    for pose in sorted(root.rglob("*.pose.txt")):
+        rows = [[float(v) for v in line.split()] for line in pose.read_text().splitlines()
+                if line.strip()]
+        rows[0][3] += 100.0
+        pose.write_text("\n".join(" ".join(repr(v) for v in r) for r in rows) + "\n")
+    s2 = D.load_scene("7scenes", root, train_every=1, test_every=1)
+    assert abs(s2.world["average_c2w"][0][3] - first["average_c2w"][0][3] - 100.0) < 1e-6
+    assert _json.loads((root / "pmrs_world.json").read_text())["key"]

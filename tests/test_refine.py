@@ -166,3 +166,23 @@ def test_basin_rates_and_plot(tmp_path):
         report.plot_basin([(0.05, 1.0)], rates, tmp_path / "c.png")
     with pytest.raises(pmrs.InvalidValueError):
         report.plot_basin([(0.05, 1.0), (0.1, 2.0)], [0.5, 1.5], tmp_path / "d.png")
+
+
+def test_localizer_composites_rgba_files_on_the_training_background(tmp_path):
+    """Transparent pixels of an RGBA file become the training background (white for the
+    NeRF-synthetic scenes), as the dataset loaders composite them, not the colour PIL's RGB
+    conversion would keep."""
+    from PIL import Image
+
+    from pmrs.localize import _read_image
+
+    a = torch.zeros(4, 6, 4, dtype=torch.uint8)
+    a[..., 0] = 200  # red everywhere, opaque only in the left half
+    a[:, :3, 3] = 255
+    Image.fromarray(a.numpy(), "RGBA").save(tmp_path / "x.png")
+    w = _read_image(tmp_path / "x.png", True)
+    b = _read_image(tmp_path / "x.png", False)
+    assert w.shape == (4, 6, 3)
+    torch.testing.assert_close(w[:, :3], torch.tensor([200 / 255, 0, 0]).expand(4, 3, 3))
+    torch.testing.assert_close(w[:, 3:], torch.ones(4, 3, 3))
+    torch.testing.assert_close(b[:, 3:], torch.zeros(4, 3, 3))

@@ -68,7 +68,9 @@ class Pose:
         return f"Pose(quaternion_wxyz=[{q}], translation=[{t}])"
 
 
-def _read_image(x) -> torch.Tensor:
+def _read_image(x, white_background: bool = True) -> torch.Tensor:
+    """An image as ``[H, W, 3]`` floats in [0, 1]. Files with an alpha channel are composited
+    on white (``white_background``) or black, as the dataset loaders do for training."""
     if isinstance(x, (str, os.PathLike)):
         from PIL import Image
 
@@ -76,6 +78,13 @@ def _read_image(x) -> torch.Tensor:
         if not p.is_file():
             raise PmFileNotFoundError(2, f"image not found: {p}", str(p))
         with Image.open(p) as im:
+            if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and
+                                                    "transparency" in im.info):
+                rgba = im.convert("RGBA")
+                t = torch.frombuffer(bytearray(rgba.tobytes()), dtype=torch.uint8)
+                t = t.reshape(rgba.height, rgba.width, 4).float() / 255.0
+                bg = 1.0 if white_background else 0.0
+                return t[..., :3] * t[..., 3:] + bg * (1.0 - t[..., 3:])
             rgb = im.convert("RGB")
             t = torch.frombuffer(bytearray(rgb.tobytes()), dtype=torch.uint8)
             return t.reshape(rgb.height, rgb.width, 3).float() / 255.0
@@ -182,7 +191,8 @@ class Localizer:
             batch = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
             batch = self._prepare(batch)
         else:
-            batch = torch.cat([self._prepare(_read_image(x)[None]) for x in images], 0)
+            white = bool((self.state.get("data") or {}).get("white_background", True))
+            batch = torch.cat([self._prepare(_read_image(x, white)[None]) for x in images], 0)
         with torch.no_grad():
             pose12 = self.apr(batch).pose.double().cpu()
         c2w = self._pose12_to_c2w(pose12)

@@ -329,6 +329,7 @@ impl AprState {
             near: 0.0,
             far: 1.0,
             n_train: 0,
+            key: None,
         }
     }
 

@@ -474,6 +474,7 @@ fn data_world_map(
             near: 0.0,
             far: 1.0,
             n_train: 0,
+            key: None,
         };
         let host = c2w
             .f_to_kind(tch::Kind::Double)

@@ -57,6 +57,32 @@ impl Default for ImageOptions {
     }
 }
 
+/// Reject files whose end is missing, which some decoders fill in silently: a JPEG
+/// (`FF D8` magic) must contain its end-of-image marker `FF D9` in its last 64 KiB (bytes after
+/// it, as some cameras append, are allowed); a PNG (its 8-byte signature) must end with an
+/// `IEND` chunk.
+fn check_complete(path: &Path, bytes: &[u8]) -> Result<()> {
+    let truncated = |what: &str| {
+        RenderError::dataset(
+            path,
+            None,
+            format!("truncated or corrupt image: {what} ({} bytes)", bytes.len()),
+        )
+    };
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        let tail = &bytes[bytes.len().saturating_sub(65536)..];
+        if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+            return Err(truncated("the JPEG has no end-of-image marker"));
+        }
+    } else if bytes.starts_with(&[0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A]) {
+        let tail = &bytes[bytes.len().saturating_sub(32)..];
+        if !tail.windows(4).any(|w| w == b"IEND") {
+            return Err(truncated("the PNG has no IEND chunk"));
+        }
+    }
+    Ok(())
+}
+
 /// Decode one image file to RGB (alpha composited on the background of `opts`), then undistort
 /// (when `distortion` is given, with `intr` the intrinsics of the file) and downsample.
 pub fn load(
@@ -72,6 +98,7 @@ pub fn load(
         ));
     }
     let bytes = std::fs::read(path).map_err(|e| RenderError::io(path, e))?;
+    check_complete(path, &bytes)?;
     let decoded = image::load_from_memory(&bytes)
         .map_err(|e| RenderError::dataset(path, None, format!("cannot decode image: {e}")))?;
     let rgba = decoded.to_rgba32f();
@@ -242,6 +269,29 @@ mod tests {
             let v = if (x + y) % 2 == 0 { 255 } else { 0 };
             image::Rgba([v, (x * 10) as u8, (y * 10) as u8, 255])
         })
+    }
+
+    #[test]
+    fn truncated_files_are_errors() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let rgb = image::RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, ((x * y) % 251) as u8])
+        });
+        for name in ["a.jpg", "a.png"] {
+            let path = dir.path().join(name);
+            rgb.save(&path).expect("save");
+            load(&path, &ImageOptions::default(), None, None).expect("the whole file loads");
+            let bytes = std::fs::read(&path).expect("read");
+            let cut = dir.path().join(format!("cut_{name}"));
+            std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).expect("write");
+            let e = load(&cut, &ImageOptions::default(), None, None)
+                .expect_err("a truncated file must not load")
+                .to_string();
+            assert!(
+                e.contains("cut_a") && (e.contains("truncated") || e.contains("decode")),
+                "{e}"
+            );
+        }
     }
 
     #[test]

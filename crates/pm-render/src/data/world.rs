@@ -41,6 +41,40 @@ pub struct WorldSetup {
     /// Number of training frames it was computed from (0 for a hand-written file).
     #[serde(default)]
     pub n_train: usize,
+    /// Fingerprint of the training frames it was computed from ([`fingerprint`]: their names,
+    /// poses and intrinsics); a stored file is reused only when it matches (absent in
+    /// hand-written files and in those written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+}
+
+/// A 64-bit FNV-1a fingerprint (hex) of the training frames [`WorldSetup::compute`] reads:
+/// every frame's name, pose and intrinsics, bit for bit. The scene points are left out: they
+/// come from the same dataset files, and a loader that skips them (pm-eval) must still find
+/// the stored set-up.
+pub fn fingerprint(train: &[Frame]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    eat(&(train.len() as u64).to_le_bytes());
+    for f in train {
+        eat(f.name.as_bytes());
+        eat(&[0]);
+        for v in f.c2w.iter() {
+            eat(&v.to_bits().to_le_bytes());
+        }
+        let k = &f.intrinsics;
+        for v in [k.fx, k.fy, k.cx, k.cy] {
+            eat(&v.to_bits().to_le_bytes());
+        }
+        eat(&k.width.to_le_bytes());
+        eat(&k.height.to_le_bytes());
+    }
+    format!("{h:016x}")
 }
 
 fn to_rows(m: &Matrix4<f64>) -> [[f64; 4]; 4] {
@@ -161,6 +195,7 @@ impl WorldSetup {
             near,
             far,
             n_train: train.len(),
+            key: Some(fingerprint(train)),
         })
     }
 
@@ -233,7 +268,9 @@ impl WorldSetup {
     }
 
     /// The set-up for a dataset at `root`: `explicit` if given; else the stored
-    /// [`WORLD_FILE`] when it was made for as many training frames; else computed and stored
+    /// [`WORLD_FILE`] when it was made from the same training frames (its
+    /// [`fingerprint`] matches: a pose, intrinsics or frame changed since is noticed); else
+    /// computed and stored
     /// (best effort: a read-only dataset folder is fine). Returns the set-up and the file it was
     /// read from or written to, if any.
     pub fn resolve(
@@ -248,7 +285,7 @@ impl WorldSetup {
         let stored = root.join(WORLD_FILE);
         if stored.is_file() {
             let s = Self::load(&stored)?;
-            if s.n_train == train.len() {
+            if s.n_train == train.len() && s.key.as_deref() == Some(&fingerprint(train)) {
                 return Ok((s, Some(stored)));
             }
         }
@@ -285,6 +322,41 @@ mod tests {
 
     fn as34(m: &Matrix4<f64>) -> metrics::HostPose {
         m.fixed_view::<3, 4>(0, 0).into_owned()
+    }
+
+    #[test]
+    fn the_stored_setup_is_reused_only_for_the_same_inputs() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let train: Vec<Frame> = (0..6)
+            .map(|i| frame(pose(0.3 * i as f64, [i as f64, 0.5, -0.2 * i as f64])))
+            .collect();
+        let (a, file) = WorldSetup::resolve(dir.path(), &train, None, None).expect("a");
+        assert!(file.is_some() && a.key.is_some());
+        let (b, _) = WorldSetup::resolve(dir.path(), &train, None, None).expect("b");
+        assert_eq!(a, b);
+        // Every pose shifted by 100 units (the same frame count): recomputed, not reused.
+        let moved: Vec<Frame> = train
+            .iter()
+            .map(|f| {
+                let mut g = f.c2w;
+                g[(0, 3)] += 100.0;
+                frame(g)
+            })
+            .collect();
+        let (c, _) = WorldSetup::resolve(dir.path(), &moved, None, None).expect("c");
+        assert_ne!(c.key, a.key);
+        assert!((c.average_c2w[0][3] - a.average_c2w[0][3] - 100.0).abs() < 1e-9);
+        // Intrinsics count too; a file without a key (hand-written, older) is recomputed.
+        let mut k = train.clone();
+        k[0].intrinsics = Intrinsics::new(11.0, 10.0, 5.0, 5.0, 10, 10).expect("k");
+        assert_ne!(fingerprint(&k), fingerprint(&train));
+        let old = WorldSetup {
+            key: None,
+            ..a.clone()
+        };
+        old.save(&dir.path().join(WORLD_FILE)).expect("save");
+        let (d, _) = WorldSetup::resolve(dir.path(), &train, None, None).expect("d");
+        assert_eq!(d, a);
     }
 
     #[test]
