@@ -176,3 +176,22 @@ def test_oversized_requests_are_errors_before_any_allocation():
     # Ordinary sizes still work.
     rays, idx = camera.random_rays(torch.eye(4)[None], k, n=1000, seed=0)
     assert idx.shape == (1000, 3)
+
+
+def test_negative_sizes_and_seeds_are_named_errors(tmp_path):
+    """Issue 16: negative downsample / seed used to raise a bare OverflowError from the
+    bindings."""
+    import pmrs
+    from pmrs import camera, data, sampling
+
+    k = camera.Intrinsics(100, 100, 50, 50, 64, 48)
+    with pytest.raises(pmrs.InvalidValueError, match="seed: expected an int >= 0"):
+        camera.random_rays(torch.eye(4)[None], k, n=10, seed=-1)
+    with pytest.raises(pmrs.InvalidValueError, match="seed"):
+        sampling.stratified(torch.zeros(4), torch.ones(4), 8, seed=-3)
+    with pytest.raises(pmrs.InvalidValueError, match="downsample: expected an int >= 1"):
+        data.load_scene("transforms", tmp_path, downsample=-2)
+    with pytest.raises(pmrs.ArgumentTypeError, match="downsample: expected an int"):
+        data.load_scene("transforms", tmp_path, downsample=2.5)
+    with pytest.raises(pmrs.InvalidValueError, match="cache"):
+        data.load_scene("transforms", tmp_path, cache=-1)

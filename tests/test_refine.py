@@ -186,3 +186,29 @@ def test_localizer_composites_rgba_files_on_the_training_background(tmp_path):
     torch.testing.assert_close(w[:, :3], torch.tensor([200 / 255, 0, 0]).expand(4, 3, 3))
     torch.testing.assert_close(w[:, 3:], torch.ones(4, 3, 3))
     torch.testing.assert_close(b[:, 3:], torch.zeros(4, 3, 3))
+
+
+def test_localizer_rejects_nonsense_images_with_named_errors(tmp_path):
+    """Issue 16: int64 images, floats in 0..255, empty images and batches, and incomplete
+    checkpoints are errors of the project's hierarchy naming the culprit."""
+    from pmrs.localize import Localizer, _as_float, _read_image
+    from pmrs.nerf import checkpoint as ckpt
+
+    with pytest.raises(pmrs.ArgumentTypeError, match="int64"):
+        _read_image(torch.zeros(4, 4, 3, dtype=torch.int64))
+    with pytest.raises(pmrs.InvalidValueError, match="divide by 255"):
+        _read_image(torch.full((4, 4, 3), 200.0))
+    with pytest.raises(pmrs.ShapeError, match="H, W >= 1"):
+        _read_image(torch.zeros(0, 4, 3))
+    with pytest.raises(pmrs.ArgumentTypeError, match="path or a torch.Tensor"):
+        _read_image(3)
+    assert _as_float(torch.full((2, 2, 3), 255, dtype=torch.uint8), "x").max() == 1.0
+    loc = Localizer(None, {"image_size": [4, 4]}, "cpu")
+    with pytest.raises(pmrs.ShapeError, match="at least one image"):
+        loc.localize_batch([])
+    with pytest.raises(pmrs.ShapeError, match="at least one image"):
+        loc.localize_batch(torch.zeros(0, 4, 4, 3))
+    path = tmp_path / "bad.safetensors"
+    ckpt.save_checkpoint(path, {"w": torch.zeros(1)}, None, {"format": "pmrs-apr-1"})
+    with pytest.raises(pmrs.CheckpointError, match="apr, world, image_size"):
+        Localizer.load(path)

@@ -21,6 +21,7 @@ import torch
 
 from . import _core
 from ._core import Intrinsics
+from .errors import check_int
 
 __all__ = ["Intrinsics", "Rays", "image_rays", "posemap_rays", "random_rays", "opengl_to_opencv"]
 
@@ -53,6 +54,8 @@ def random_rays(
 
     Returns the rays (``[n, 3]`` each) and int64 indices ``[n, 3]`` = (image, row, column).
     """
+    check_int("n", n, 1)
+    check_int("seed", seed, 0)
     o, d, raw, idx = _core.rays_random(c2w, intrinsics, n, seed)
     return Rays(o, d, raw), idx
 

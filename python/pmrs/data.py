@@ -27,7 +27,7 @@ from typing import Any
 
 from . import _core
 from ._core import PosedImages, UnlabelledImages
-from .errors import ConfigError
+from .errors import ConfigError, check_int
 
 __all__ = ["Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
 
@@ -105,6 +105,11 @@ def load_scene(
         pmrs.PmFileNotFoundError: a file is missing (the message names it).
         pmrs.DatasetError: a file is malformed (the message names the file and line).
     """
+    check_int("downsample", downsample, 1)
+    check_int("cache", cache, 0)
+    for name, v in (("train_every", train_every), ("test_every", test_every),
+                    ("holdout_every", holdout_every)):
+        check_int(name, v, 1, optional=True)
     train, test, wfile = _core.data_load_scene(
         kind, os.fspath(root), downsample=downsample, white_background=white_background,
         world=world, world_file=None if world_file is None else os.fspath(world_file),
@@ -122,4 +127,5 @@ def split_unlabelled(
     """Split a validation/test set into an unlabelled part (about ``fraction`` of it; the paper
     uses 0.1 indoors and 0.5 outdoors) whose poses are dropped in Rust, and the remaining
     labelled part. Both keep dataset order; the draw is seeded."""
+    check_int("seed", seed, 0)
     return _core.data_split_unlabelled(test, fraction, seed)

@@ -71,3 +71,19 @@ class TorchError(PmError, RuntimeError):
 
 class InternalError(PmError, RuntimeError):
     """A bug in pmrs (a Rust panic caught at the boundary). Please report it."""
+
+
+def check_int(name: str, value, minimum: int | None = None, *, optional: bool = False):
+    """An integer argument, checked before it reaches Rust (where a negative or huge value
+    would raise a bare OverflowError): ``ArgumentTypeError`` for a non-int (bools included),
+    ``InvalidValueError`` below ``minimum`` or beyond 64 bits; ``None`` passes when
+    ``optional``."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ArgumentTypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if minimum is not None and value < minimum:
+        raise InvalidValueError(f"{name}: expected an int >= {minimum}, got {value}")
+    if value >= 2**63:
+        raise InvalidValueError(f"{name}: expected an int below 2^63, got {value}")
+    return value

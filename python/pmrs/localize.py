@@ -34,7 +34,8 @@ import torch.nn.functional as F
 
 from . import _core
 from . import se3 as _se3
-from .errors import CheckpointError, ConfigError, PmFileNotFoundError, ShapeError
+from .errors import (ArgumentTypeError, CheckpointError, ConfigError, InvalidValueError,
+                     PmFileNotFoundError, ShapeError)
 
 __all__ = ["Pose", "Localizer"]
 
@@ -89,10 +90,32 @@ def _read_image(x, white_background: bool = True) -> torch.Tensor:
             t = torch.frombuffer(bytearray(rgb.tobytes()), dtype=torch.uint8)
             return t.reshape(rgb.height, rgb.width, 3).float() / 255.0
     if not isinstance(x, torch.Tensor):
-        raise TypeError(f"image: expected a path or a torch.Tensor, got {type(x).__name__}")
-    if x.dim() != 3 or x.shape[-1] != 3:
-        raise ShapeError(f"image: expected shape [H, W, 3], got {list(x.shape)}")
-    return x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        raise ArgumentTypeError(f"image: expected a path or a torch.Tensor, got "
+                                f"{type(x).__name__}")
+    if x.dim() != 3 or x.shape[-1] != 3 or x.shape[0] == 0 or x.shape[1] == 0:
+        raise ShapeError(f"image: expected shape [H, W, 3] with H, W >= 1, got "
+                         f"{list(x.shape)}")
+    return _as_float(x, "image")
+
+
+def _as_float(x: torch.Tensor, name: str) -> torch.Tensor:
+    """uint8 colours divided by 255, floating ones checked to lie in [0, 1]; other dtypes (e.g.
+    int64, which would otherwise pass as values up to 255) are errors."""
+    if x.dtype == torch.uint8:
+        return x.float() / 255.0
+    if not x.is_floating_point():
+        raise ArgumentTypeError(f"{name}: expected uint8 or floating-point colours, got "
+                                f"{x.dtype}")
+    x = x.float()
+    if x.numel():
+        if not bool(torch.isfinite(x).all()):
+            raise InvalidValueError(f"{name}: contains NaN or inf")
+        lo, hi = float(x.min()), float(x.max())
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            hint = "; divide by 255" if hi > 1.5 else ""
+            raise InvalidValueError(f"{name}: expected float colours in [0, 1] (or uint8), "
+                                    f"got values in [{lo}, {hi}]{hint}")
+    return x
 
 
 class Localizer:
@@ -131,6 +154,10 @@ class Localizer:
         if state.get("format") != "pmrs-apr-1":
             raise CheckpointError(f"{checkpoint}: not an APR checkpoint (format "
                                   f"{state.get('format')!r}, expected 'pmrs-apr-1')")
+        missing = [k for k in ("apr", "world", "image_size") if k not in state]
+        if missing:
+            raise CheckpointError(f"{checkpoint}: an incomplete APR checkpoint: its state has no "
+                                  f"{', '.join(missing)}")
         a = state["apr"]
         tensors = ckpt.read_tensors(checkpoint)
         # backbone: absent from checkpoints written before backbones were selectable (vgg16).
@@ -188,9 +215,15 @@ class Localizer:
             if images.dim() != 4 or images.shape[-1] != 3:
                 raise ShapeError(f"images: expected shape [B, H, W, 3], got "
                                  f"{list(images.shape)}")
-            batch = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+            batch = _as_float(images, "images")
+            if images.shape[0] == 0:
+                raise ShapeError("images: expected at least one image, got shape "
+                                 f"{list(images.shape)}")
             batch = self._prepare(batch)
         else:
+            images = list(images)
+            if not images:
+                raise ShapeError("images: expected at least one image, got an empty sequence")
             white = bool((self.state.get("data") or {}).get("white_background", True))
             batch = torch.cat([self._prepare(_read_image(x, white)[None]) for x in images], 0)
         with torch.no_grad():

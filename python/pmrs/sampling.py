@@ -12,6 +12,7 @@ from typing import Sequence
 import torch
 
 from . import _core
+from .errors import check_int
 
 __all__ = [
     "NERFW_LAST_DELTA",
@@ -34,6 +35,7 @@ def stratified(
     Evenly spaced with both ends included (in inverse depth when ``lindisp``); with a ``seed``
     each sample is drawn uniformly within its stratum (between the neighbouring midpoints).
     """
+    check_int("seed", seed, 0, optional=True)
     return _core.sample_stratified(near, far, n, lindisp=lindisp, seed=seed)
 
 

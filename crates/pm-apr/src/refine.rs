@@ -727,7 +727,7 @@ fn group_loss(
     // [g, 3, 4] @ [g, 4, 4] -> [g, 3, 4]: the right increment.
     let pose = c2w0.f_index_select(0, sel)?.f_matmul(&se3::se3_exp(xi)?)?;
     if !level.full {
-        return sampled_loss(
+        let r = sampled_residual(
             model,
             &pose,
             level.intr,
@@ -737,7 +737,8 @@ fn group_loss(
             &level.seeds,
             settings,
             cfg,
-        );
+        )?;
+        return Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?);
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
     let (rgb, plain) = render_full(model, &pose, level.intr, hist, sel, settings, sigma)?;
@@ -1068,25 +1069,8 @@ fn image_loss(rgb: &Tensor, target: &Tensor, robust: &Robust) -> Result<Tensor> 
         .f_mean_dim(1, false, None)?)
 }
 
-/// Render `cfg.pixels` random pixels of each image of a group (pixel streams `seeds`) and
-/// return the per-image mean robust penalty `[g]`.
-#[allow(clippy::too_many_arguments)]
-fn sampled_loss(
-    model: &NerfModel,
-    pose: &Tensor,
-    lk: &Intrinsics,
-    target: &Tensor,
-    hist: &Tensor,
-    sel: &Tensor,
-    seeds: &[u64],
-    settings: &RenderSettings,
-    cfg: &RefineConfig,
-) -> Result<Tensor> {
-    let r = sampled_residual(model, pose, lk, target, hist, sel, seeds, settings, cfg)?;
-    Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?)
-}
-
-/// The colour residuals `[g, 3 n]` (render - image) of `cfg.pixels` random pixels per image.
+/// The colour residuals `[g, 3 n]` (render - image) of `cfg.pixels` random pixels per image
+/// of a group (pixel streams `seeds`).
 #[allow(clippy::too_many_arguments)]
 fn sampled_residual(
     model: &NerfModel,
