@@ -275,7 +275,19 @@ def test_stage_two_leaves_colour_bit_identical_and_resume_equals_uninterrupted(t
     colour_after_stage1 = {k: v.clone() for k, v in s["model"].named_parameters("color").items()}
     s = train(part, progress=False, resume=True, stop_after=15)
     assert s["global_step"] == 15
-    s = train(part, progress=False, resume=True)
+    # Issue 16: a newest checkpoint cut short, and a temporary left by an interrupted save.
+    # Resume warns, sets the bad one aside, goes on from the one before it (step 12, so the
+    # run replays 13-15 and still ends bit-identical) and removes the temporary.
+    ck_dir = tmp_path / "part" / "checkpoints"
+    newest = ckpt.latest_checkpoint(tmp_path / "part")
+    assert newest.name.endswith("15.safetensors") or "last" in newest.name
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 3])
+    (ck_dir / ".step-00000016.safetensors.abc.tmp").write_bytes(b"partial")
+    with pytest.warns(RuntimeWarning, match="cannot be read"):
+        s = train(part, progress=False, resume=True)
+    assert not list(ck_dir.glob(".*.tmp"))
+    assert (ck_dir / (newest.name + ".corrupt")).is_file()
     assert not s["interrupted"] and s["global_step"] == 18
     m_part = s["model"]
 

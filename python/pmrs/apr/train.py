@@ -602,10 +602,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         val_ref = _mean_pose_errors(data, data.val_c2w)
     done, history, best = 0, [], None
     if resume:
-        path = ckpt.latest_checkpoint(run_dir)
-        if path is None:
-            raise ConfigError(f"resume: no checkpoint in {run_dir / 'checkpoints'}")
-        state = ckpt.load_checkpoint(path, tensors, {"apr": opt})
+        _, state = ckpt.resume_checkpoint(run_dir, tensors, {"apr": opt})
         done, history, best = int(state["step"]), list(state["history"]), state["best"]
     save_config(cfg, run_dir / "config.toml")
     log = _Log(run_dir, purge_step=done if resume else None)

@@ -62,7 +62,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save as _st_save
 
-from ..errors import ArgumentTypeError, CheckpointError, InvalidValueError, PmFileNotFoundError
+from ..errors import (ArgumentTypeError, CheckpointError, ConfigError, InvalidValueError,
+                      PmFileNotFoundError)
 
 __all__ = [
     "FORMAT",
@@ -554,3 +555,53 @@ def prune_checkpoints(run_dir: str | os.PathLike[str], keep: int) -> list[Path]:
         with contextlib.suppress(FileNotFoundError):
             p.unlink()
     return doomed
+
+
+def remove_temporaries(run_dir: str | os.PathLike[str]) -> list[Path]:
+    """Remove the temporary files that interrupted saves left in a run's checkpoint folder
+    (``.<name>.*.tmp``; a save writes one, then renames it). Call it only when no save of
+    this run is in progress (e.g. when resuming). Returns the removed paths."""
+    directory = _as_path(run_dir) / CHECKPOINT_DIR
+    if not directory.is_dir():
+        return []
+    gone = []
+    for entry in directory.iterdir():
+        if entry.name.startswith(".") and entry.name.endswith(".tmp") and entry.is_file():
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+                gone.append(entry)
+    return sorted(gone)
+
+
+def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any],
+                      optimizers: Mapping[str, Any] | None = None) -> tuple[Path, dict]:
+    """Load the newest *readable* checkpoint of a run, for ``--resume``: the temporaries of
+    interrupted saves are removed first; a checkpoint that cannot be read (truncated or
+    corrupt) is renamed to ``<name>.corrupt`` with a warning and the one before it is tried.
+
+    Returns:
+        ``(path, state)`` of the checkpoint loaded into ``tensors`` / ``optimizers``.
+
+    Raises:
+        pmrs.ConfigError: the run has no readable checkpoint.
+    """
+    import warnings
+
+    remove_temporaries(run_dir)
+    first = latest_checkpoint(run_dir)
+    order = [] if first is None else [first]
+    order += [p for _, p in reversed(_numbered(run_dir)) if p != first]
+    skipped = []
+    for path in order:
+        try:
+            return path, load_checkpoint(path, tensors, optimizers)
+        except CheckpointError as e:
+            bad = path.with_name(path.name + ".corrupt")
+            with contextlib.suppress(OSError):
+                os.replace(path, bad)
+            warnings.warn(f"resume: {path} cannot be read ({e}); moved to {bad.name}, trying "
+                          "the checkpoint before it", RuntimeWarning, stacklevel=2)
+            skipped.append(path.name)
+    where = _as_path(run_dir) / CHECKPOINT_DIR
+    extra = f" (unreadable: {', '.join(skipped)})" if skipped else ""
+    raise ConfigError(f"resume: no readable checkpoint in {where}{extra}")

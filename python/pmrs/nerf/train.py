@@ -391,10 +391,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
 
     stage, done, history, saved_train_s = 1, 0, [], {}
     if resume:
-        path = ckpt.latest_checkpoint(run_dir)
-        if path is None:
-            raise ConfigError(f"resume: no checkpoint in {run_dir / 'checkpoints'}")
-        state = ckpt.load_checkpoint(path, tensors, optimizers)
+        path, state = ckpt.resume_checkpoint(run_dir, tensors, optimizers)
         if state.get("config", {}).get("model") != config_to_dict(cfg)["model"]:
             raise ConfigError(f"resume: the model configuration differs from the one of {path}")
         stage, done, history = int(state["stage"]), int(state["step"]), list(state["history"])
