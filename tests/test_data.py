@@ -253,3 +253,7 @@ def test_truncated_image_and_moved_poses_are_noticed(tmp_path):
     s2 = D.load_scene("7scenes", root, train_every=1, test_every=1)
     assert abs(s2.world["average_c2w"][0][3] - first["average_c2w"][0][3] - 100.0) < 1e-6
     assert _json.loads((root / "pmrs_world.json").read_text())["key"]
+    # A world_dir that does not exist yet is created and written, not silently skipped.
+    wd = tmp_path / "new" / "world"
+    D.load_scene("7scenes", root, train_every=1, test_every=1, world_dir=wd)
+    assert (wd / "pmrs_world.json").is_file()

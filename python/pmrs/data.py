@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from . import _core
 from ._core import PosedImages, UnlabelledImages
-from .errors import ConfigError, check_int
+from .errors import ConfigError, DatasetError, check_int
 
 __all__ = ["Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
 
@@ -92,7 +93,7 @@ def load_scene(
         world: attach the automatic world set-up (see the module docs).
         world_file: an explicit world set-up JSON file, overriding the automatic one.
         world_dir: where the automatic set-up is stored and looked up (default: ``root``; use
-            another folder for read-only datasets).
+            another folder for read-only datasets); created when missing.
         eval_split: for ``transforms``: ``"test_or_val"``, ``"val"`` or ``"test"``.
         cache: keep up to this many decoded images in memory per split (0: decode every time).
         train_every, test_every: subsampling of 7-Scenes / Cambridge splits (defaults: the
@@ -105,6 +106,12 @@ def load_scene(
         pmrs.PmFileNotFoundError: a file is missing (the message names it).
         pmrs.DatasetError: a file is malformed (the message names the file and line).
     """
+    if world and world_dir is not None and world_file is None:
+        # An explicit folder for the set-up is created (it used to be silently not written).
+        try:
+            Path(world_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise DatasetError(f"world_dir: cannot create {world_dir}: {e}") from e
     check_int("downsample", downsample, 1)
     check_int("cache", cache, 0)
     for name, v in (("train_every", train_every), ("test_every", test_every),
