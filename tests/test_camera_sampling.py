@@ -195,3 +195,24 @@ def test_negative_sizes_and_seeds_are_named_errors(tmp_path):
         data.load_scene("transforms", tmp_path, downsample=2.5)
     with pytest.raises(pmrs.InvalidValueError, match="cache"):
         data.load_scene("transforms", tmp_path, cache=-1)
+
+
+def test_nan_and_singular_inputs_are_named_errors():
+    """Issue 16: NaN weights to importance, NaN rotations to matrix_to_quat and an all-zero c2w
+    to image_rays used to pass silently (NaN outputs)."""
+    import pmrs
+    from pmrs import camera, sampling, se3
+
+    k = camera.Intrinsics(10, 10, 5, 5, 8, 6)
+    with pytest.raises(pmrs.InvalidValueError, match="c2w.*singular"):
+        camera.image_rays(torch.zeros(1, 3, 4), k)
+    rot = torch.eye(3)[None].clone()
+    rot[0, 0, 0] = float("nan")
+    with pytest.raises(pmrs.InvalidValueError, match="rot"):
+        se3.matrix_to_quat(rot)
+    t = torch.linspace(0, 1, 8).expand(2, 8).contiguous()
+    w = torch.ones(2, 8)
+    w[1, 3] = float("nan")
+    with pytest.raises(pmrs.InvalidValueError, match="weights"):
+        sampling.importance(t, w, 4)
+    assert sampling.importance(t, torch.ones(2, 8), 4).shape == (2, 12)  # merged, sorted

@@ -220,7 +220,15 @@ pub fn image_rays(c2w: &Tensor, intr: &Intrinsics) -> Result<Rays> {
     let options = (c2w.f_kind()?, c2w.device());
     let uv = pixel_grid(intr, options)?.f_reshape([-1, 2])?;
     let dirs = camera_directions(&uv, intr)?;
-    reshape_rays(rays_shared(c2w, &dirs)?, &[b, intr.height, intr.width, 3])
+    let rays = rays_shared(c2w, &dirs)?;
+    // A singular rotation block (e.g. an all-zero c2w) gives rays without a direction.
+    check::finite_output("c2w", &rays.directions).map_err(|_| {
+        RenderError::value(
+            "c2w",
+            "its rotation block is singular: rays have no direction",
+        )
+    })?;
+    reshape_rays(rays, &[b, intr.height, intr.width, 3])
 }
 
 /// Rays of the PoseMap grid: through the centres of the `stride x stride` pixel blocks

@@ -280,6 +280,8 @@ pub fn importance(
             got: s,
         });
     }
+    check::alloc_size("n_fine", &[s[0], n_fine], "samples")?;
+    check::finite("weights", weights, Some(0.0))?;
     let n = s[1];
     let t = t_coarse.f_detach()?;
     let mids = t

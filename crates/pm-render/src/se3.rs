@@ -810,6 +810,7 @@ pub fn quat_to_matrix(quat: &Tensor) -> Result<Tensor> {
 /// Errors: shape or dtype of `rot`.
 pub fn matrix_to_quat(rot: &Tensor) -> Result<Tensor> {
     batch_arg("rot", rot, &[3, 3], "[B, 3, 3]")?;
+    check::finite("rot", rot, None)?;
     matrix_to_quat_t(rot)
 }
 
