@@ -100,7 +100,8 @@ def metrics_pose_errors(pred: Tensor, gt: Tensor) -> tuple[Tensor, Tensor]: ...
 def metrics_summarize(
     t_err_m: Tensor, r_err_deg: Tensor, thresholds: Sequence[tuple[float, float]] | None = None
 ) -> dict[str, Any]: ...
-def metrics_kmeans(points: Tensor, k: int, seed: int, max_iter: int) -> dict[str, Any]: ...
+def metrics_kmeans(points: Tensor, k: int, seed: int,
+                   max_iter: int) -> tuple[Tensor, Tensor, int, bool]: ...
 def metrics_outlier_analysis(
     train_c2w: Tensor, test_c2w: Tensor, t_err_m: Tensor, r_err_deg: Tensor,
     k: int, top_k: int, seed: int, max_iter: int,
@@ -203,7 +204,8 @@ class NerfModel:
         field: str = "mlp", hash_levels: int = 16, hash_log2_table_size: int = 19,
         hash_features_per_level: int = 2, hash_base_resolution: int = 16,
         hash_max_resolution: int = 2048, hash_bound: float = 1.0,
-        occupancy_resolution: int = 64, dtype: str = "float32", device: str = "cpu",
+        occupancy_resolution: int = 64, hash_pose_freqs: int = 3, dtype: str = "float32",
+        device: str = "cpu",
     ) -> None: ...
     @property
     def config(self) -> dict[str, Any]: ...
