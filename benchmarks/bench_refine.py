@@ -35,6 +35,7 @@ import torch
 
 import bench_accuracy as B
 from pmrs import metrics as pm_metrics
+from pmrs.errors import CheckpointError
 from pmrs import report as pm_report
 from pmrs import retrieval as pm_retrieval
 from pmrs import rvs as pm_rvs
@@ -55,7 +56,8 @@ def ensure_runs(scene: str, quick: bool, out: Path):
     run = Path(cfg.run_dir)
     try:
         T.load_nerf(cfg, "cpu")
-    except Exception:  # noqa: BLE001 - not trained yet (or not finished): train it
+    except CheckpointError:  # not trained yet (or not finished): train it; anything else
+        # (a bug, a bad config) must not send us retraining over the accuracy section's runs
         print(f"  {scene}: training the NeRF-P of the accuracy section", flush=True)
         train(cfg, progress=False)
     if not (run / "exp4_s0" / "best.safetensors").is_file():
