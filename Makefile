@@ -16,6 +16,7 @@ CARGO ?= cargo
 PYTEST_ARGS ?=
 CARGO_ARGS ?= --workspace
 BENCH_ARGS ?=
+FUZZ_ARGS ?= --cases 10000
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
 # Expanded lazily, once the venv exists.
@@ -28,7 +29,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 
 RUST_SOURCES := Cargo.toml $(wildcard Cargo.lock) $(shell find crates build-support -name '*.rs' -o -name 'Cargo.toml' 2>/dev/null)
 
-.PHONY: demo test env build fmt lint rust-test py-test bench bench-render clean
+.PHONY: demo test env build fmt lint rust-test py-test bench bench-render fuzz clean
 
 demo: build
 	$(PY) -m pmrs.demo
@@ -69,6 +70,11 @@ rust-test: $(DEPS_STAMP)
 
 py-test: build
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# Fuzzing of every parser a user's file reaches (tests/fuzz.py; `make test` runs a short
+# seeded run). FUZZ_ARGS="--minutes 30" for a time budget, "--targets colmap_bin,png" for some.
+fuzz: build
+	$(PY) tests/fuzz.py $(FUZZ_ARGS)
 
 # Benchmarks (timings are measured here, never asserted in tests).
 bench-render: $(DEPS_STAMP)

@@ -94,3 +94,19 @@ def test_fused_bad_input():
         pmrs.composite(sigma, deltas, values, backend="cuda")
     with pytest.raises(pmrs.ArgumentTypeError, match=r"^values: "):
         pmrs.composite(sigma, deltas, "values", backend="fused")
+
+
+def test_double_backward_through_fused_names_the_torch_backend():
+    sigma, deltas, values, _ = make_inputs(r=9, n=12, c=3, dtype=torch.float32,
+                                           requires_grad=True)
+    out = pmrs.composite(sigma, deltas, values, backend="fused")
+    with pytest.raises(pmrs.errors.UnsupportedError, match='backend="torch"'):
+        torch.autograd.grad(out.values.sum(), sigma, create_graph=True)
+    # The first-order gradient still works, and the torch backend gives the second order.
+    out = pmrs.composite(sigma, deltas, values, backend="fused")
+    (g,) = torch.autograd.grad(out.values.sum(), sigma)
+    assert g.shape == sigma.shape and g.grad_fn is None
+    out = pmrs.composite(sigma, deltas, values, backend="torch")
+    (g,) = torch.autograd.grad(out.values.sum(), sigma, create_graph=True)
+    (gg,) = torch.autograd.grad(g.sum(), sigma)
+    assert torch.isfinite(gg).all()

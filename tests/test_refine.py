@@ -60,7 +60,7 @@ def test_recovers_its_own_render(scene):
     m, p, img = scene
     init = _perturbed(p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01])
     t0, r0 = _errors(init, p)
-    out = R.refine(m, img, K, init, S, iterations=30, levels=2, pixels=300, seed=3)
+    out = R.refine(m, img, K, init, S, iterations=30, levels=2, seed=3)  # every pixel
     t1, r1 = _errors(out.c2w, p)
     assert t1 < 0.1 * t0 and r1 < 0.1 * r0, (t0, r0, t1, r1)
     assert out.c2w.shape == (1, 3, 4) and out.c2w.dtype == torch.float32

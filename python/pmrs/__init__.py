@@ -26,6 +26,7 @@ from .errors import (
     PmFileNotFoundError,
     ShapeError,
     TorchError,
+    UnsupportedError,
 )
 from . import camera, data, metrics, retrieval, rvs, sampling, se3, synthetic
 from . import apr, nerf, refine
@@ -63,6 +64,7 @@ __all__ = [
     "PmFileNotFoundError",
     "TorchError",
     "InternalError",
+    "UnsupportedError",
 ]
 
 

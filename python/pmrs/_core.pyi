@@ -118,12 +118,12 @@ def rvs_perturb_poses(
 # --- refinement (pm_apr::refine) ---------------------------------------------------------------
 def refine_poses(model: NerfModel, images: Tensor, intrinsics: Intrinsics, c2w: Tensor,
                  settings: Any, *, histograms: Tensor | None = None, apr: AprNet | None = None,
-                 method: str = "lm", iterations: int = 100, levels: int = 2, lr: float = 0.02,
-                 lr_final: float = 0.002, pixels: int = 512, blur_sigma: float = 1.0,
-                 robust: str = "huber", robust_scale: float = 0.1, seed: int = 0,
-                 resample: bool = True,
-                 tol_t: float = 2e-4, tol_r_deg: float = 0.01, patience: int = 8,
-                 chunk: int = 16384, feature_weight: float = 0.0) -> dict[str, Any]: ...
+                 method: str, iterations: int, levels: int, coarse_fraction: float, lr: float,
+                 lr_final: float, pixels: int, blur_sigma: float, robust: str,
+                 robust_scale: float, seed: int, resample: bool, tol_t: float,
+                 tol_r_deg: float, patience: int, chunk: int,
+                 feature_weight: float) -> dict[str, Any]: ...
+def refine_defaults() -> dict[str, Any]: ...
 
 # --- retrieval (pm_render::retrieval) ---------------------------------------------------------
 def retrieval_thumbnail_descriptors(images: Tensor, size: int = 32) -> Tensor: ...

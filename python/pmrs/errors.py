@@ -22,6 +22,7 @@ __all__ = [
     "PmFileNotFoundError",
     "TorchError",
     "InternalError",
+    "UnsupportedError",
 ]
 
 
@@ -71,6 +72,11 @@ class TorchError(PmError, RuntimeError):
 
 class InternalError(PmError, RuntimeError):
     """A bug in pmrs (a Rust panic caught at the boundary). Please report it."""
+
+
+class UnsupportedError(PmError, NotImplementedError):
+    """An operation the chosen backend does not provide (e.g. a double backward through
+    ``composite(..., backend="fused")``); the message names the alternative."""
 
 
 def check_int(name: str, value, minimum: int | None = None, *, optional: bool = False):

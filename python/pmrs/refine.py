@@ -13,8 +13,9 @@ its 6-column Jacobian taken by forward differences of renders without gradients 
 renderer's fused no-gradient path); ``method="adam"`` uses Adam with autograd gradients
 through the renderer instead. Coarse to fine: ``levels`` pyramid levels at 2^k times lower
 resolution (whole level images, area-downsampled and Gaussian-blurred on both sides, for a
-basin as wide as an APR's errors), then ``pixels`` random pixels per image and iteration at
-full resolution (for precision). Images of a batch are refined together; each stops once its
+basin as wide as an APR's errors; ``coarse_fraction`` of the iterations), then ``pixels``
+random pixels per image at full resolution (every pixel of a small image; one fixed set, or
+fresh each iteration with ``resample``) for precision, where most iterations go. Images of a batch are refined together; each stops once its
 updates stay below ``tol_t`` / ``tol_r_deg`` (or its steps are rejected) for ``patience``
 iterations (``converged``) or at the budget. Deterministic for a seed. The optional feature
 term (``feature_weight`` with an ``apr``) adds ``1 - cos`` of the APR's DFNet features of
@@ -26,7 +27,7 @@ how often the refined pose scores better than the truth).
 
 Example::
 
-    out = pmrs.refine.refine(nerf, images, intrinsics, c2w_init, settings, iterations=100)
+    out = pmrs.refine.refine(nerf, images, intrinsics, c2w_init, settings, iterations=30)
     out.c2w, out.converged, out.losses    # [B, 3|4, 4], [B] bool, [B, iterations]
 
 Poses and images are in the NeRF's world (as the APR predicts them); use
@@ -43,11 +44,14 @@ from typing import Any
 
 import torch
 
+from ._core import refine_defaults as _refine_defaults
 from ._core import refine_poses as _refine_poses
 from .camera import Intrinsics
 from .errors import ArgumentTypeError, CheckpointError, PmError, PmFileNotFoundError
 
 __all__ = ["RefineOptions", "RefineResult", "refine", "load_nerf_beside"]
+
+_DEFAULTS = _refine_defaults()
 
 
 @dataclass(frozen=True)
@@ -57,17 +61,20 @@ class RefineOptions:
     Attributes:
         method: ``"lm"`` (Levenberg-Marquardt, Jacobian by forward differences of renders
             without gradients; the default) or ``"adam"`` (Adam, autograd gradients).
-        iterations: iterations per image in all, split evenly over the levels (the remainder
-            to the finest).
+        iterations: iterations per image in all: ``coarse_fraction`` of them split evenly
+            over the coarse levels, the rest at full resolution.
         levels: pyramid levels (1: full resolution only; at most 6).
+        coarse_fraction: share of the iterations at the coarse levels, in ``[0, 1)``.
         lr: Adam's learning rate on ``[rho, omega]`` at the start of each level.
         lr_final: at the end of each level (exponential decay; ``0 < lr_final <= lr``).
-        pixels: random pixels per image and iteration at full resolution.
+        pixels: random pixels per image at full resolution (every pixel when the image has
+            fewer).
         blur_sigma: Gaussian blur of the coarse levels, in level pixels (0: none).
         robust: ``"huber"``, ``"cauchy"`` or ``"l2"`` on the colour residuals.
         robust_scale: Huber's delta / Cauchy's scale (colour units).
         seed: seed of the pixel draws.
-        resample: new random pixels every iteration (else one fixed set per image and level).
+        resample: new random pixels every iteration (default: one fixed set per image, a
+            deterministic objective for Levenberg-Marquardt's step test).
         tol_t: stopping rule: translation update per iteration below this (NeRF-world units)
         tol_r_deg: ... and rotation update below this (degrees) ...
         patience: ... for this many consecutive full-resolution iterations.
@@ -75,22 +82,24 @@ class RefineOptions:
         feature_weight: weight of the APR feature term (needs ``apr``); 0: off.
     """
 
-    method: str = "lm"
-    iterations: int = 100
-    levels: int = 2
-    lr: float = 0.02
-    lr_final: float = 0.002
-    pixels: int = 512
-    blur_sigma: float = 1.0
-    robust: str = "huber"
-    robust_scale: float = 0.1
-    seed: int = 0
-    resample: bool = True
-    tol_t: float = 2e-4
-    tol_r_deg: float = 0.01
-    patience: int = 8
-    chunk: int = 16384
-    feature_weight: float = 0.0
+    # The defaults are pm_apr::RefineConfig's (the one owner), read from the extension.
+    method: str = _DEFAULTS["method"]
+    iterations: int = _DEFAULTS["iterations"]
+    levels: int = _DEFAULTS["levels"]
+    coarse_fraction: float = _DEFAULTS["coarse_fraction"]
+    lr: float = _DEFAULTS["lr"]
+    lr_final: float = _DEFAULTS["lr_final"]
+    pixels: int = _DEFAULTS["pixels"]
+    blur_sigma: float = _DEFAULTS["blur_sigma"]
+    robust: str = _DEFAULTS["robust"]
+    robust_scale: float = _DEFAULTS["robust_scale"]
+    seed: int = _DEFAULTS["seed"]
+    resample: bool = _DEFAULTS["resample"]
+    tol_t: float = _DEFAULTS["tol_t"]
+    tol_r_deg: float = _DEFAULTS["tol_r_deg"]
+    patience: int = _DEFAULTS["patience"]
+    chunk: int = _DEFAULTS["chunk"]
+    feature_weight: float = _DEFAULTS["feature_weight"]
 
     def asdict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

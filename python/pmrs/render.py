@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Literal, NamedTuple, Sequence, Union
 
 import torch
-from torch.autograd.function import once_differentiable
 
 from . import _core
+from .errors import UnsupportedError
 
 __all__ = ["Composited", "composite", "Backend", "FUSED_MAX_AUTO_CHANNELS"]
 
@@ -109,8 +109,17 @@ class _FusedComposite(torch.autograd.Function):
         return out
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth):  # type: ignore[override]
+        if torch.is_grad_enabled():
+            # backward(create_graph=True) / autograd.grad(..., create_graph=True): the Rust
+            # backward has no graph of its own, so a second derivative would silently be cut.
+            raise UnsupportedError(
+                'composite: backend="fused" has no double backward (create_graph=True); '
+                'use backend="torch" for higher-order gradients')
+        return _FusedComposite._backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth)
+
+    @staticmethod
+    def _backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth):
         sigma, deltas, values, t, background, weights, trans = ctx.saved_tensors
         need = ctx.needs_input_grad
         g_sigma, g_deltas, g_vals, g_t, g_bg = _core.composite_fused_backward(

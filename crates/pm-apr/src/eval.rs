@@ -506,6 +506,7 @@ pub fn load_frames(spec: &DataSpec) -> Result<SceneFrames> {
         }
         other => bail!("kind: unknown dataset kind {other:?}; expected one of {KINDS:?}"),
     };
+    scene.check_one_size(root).with_context(ctx)?;
     Ok(scene)
 }
 

@@ -17,8 +17,12 @@
 //! `levels` pyramid levels, level `l` at `2^(levels - 1 - l)` times lower resolution. A coarse
 //! level renders its whole (small) image and compares it with the area-downsampled query image,
 //! both blurred by a Gaussian of `blur_sigma` level pixels, which widens the basin to the
-//! errors of an APR; the finest level compares `pixels` pixels drawn at random per image and
-//! iteration (every pixel when the image has fewer), unblurred, for precision.
+//! errors of an APR; the finest level compares `pixels` pixels drawn at random per image
+//! (every pixel when the image has fewer), unblurred, for precision: one fixed set per image
+//! by default (a deterministic objective, on which Levenberg-Marquardt's step test is
+//! consistent), or a fresh set each iteration with `resample`. `coarse_fraction` of the
+//! iterations go to the coarse levels, the rest to the finest: the coarse levels find the
+//! basin, whose optimum is off by the blur, and most of the budget is spent at full resolution.
 //!
 //! Stopping rule (finest level only): an image stops, *converged*, once its update has stayed
 //! below `tol_t` (NeRF-world units) and `tol_r_deg` (LM: or its step was rejected) for
@@ -137,6 +141,14 @@ impl Method {
             )),
         }
     }
+
+    /// The name [`Method::from_name`] parses.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Lm => "lm",
+            Self::Adam => "adam",
+        }
+    }
 }
 
 /// Settings of [`refine`] (defaults measured on lego in BENCHMARKS.md, *refinement*).
@@ -144,10 +156,13 @@ impl Method {
 pub struct RefineConfig {
     /// The optimiser.
     pub method: Method,
-    /// Iterations per image in all (split evenly over the levels, the remainder to the finest).
+    /// Iterations per image in all: `coarse_fraction` of them (rounded) split evenly over the
+    /// coarse levels, the rest at the finest.
     pub iterations: i64,
     /// Pyramid levels (1 = full resolution only), at most 6.
     pub levels: i64,
+    /// Share of the iterations spent at the coarse levels (0..1; ignored with one level).
+    pub coarse_fraction: f64,
     /// Adam's learning rate on the increment at the start of each level.
     pub lr: f64,
     /// The learning rate at the end of each level (exponential decay), `0 < lr_final <= lr`.
@@ -180,15 +195,16 @@ impl Default for RefineConfig {
     fn default() -> Self {
         Self {
             method: Method::Lm,
-            iterations: 100,
+            iterations: 30,
             levels: 2,
+            coarse_fraction: 0.25,
             lr: 0.02,
             lr_final: 0.002,
-            pixels: 512,
+            pixels: 4096,
             blur_sigma: 1.0,
             robust: Robust::Huber(0.1),
             seed: 0,
-            resample: true,
+            resample: false,
             tol_t: 2e-4,
             tol_r_deg: 0.01,
             patience: 8,
@@ -211,6 +227,12 @@ impl RefineConfig {
             return Err(config(
                 "levels",
                 format!("expected 1..=6, got {}", self.levels),
+            ));
+        }
+        if !(self.coarse_fraction.is_finite() && (0.0..1.0).contains(&self.coarse_fraction)) {
+            return Err(config(
+                "coarse_fraction",
+                format!("expected a share in [0, 1), got {}", self.coarse_fraction),
             ));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
@@ -282,12 +304,23 @@ impl RefineConfig {
 
     /// The downsampling factor and iteration count of each level, coarsest first.
     pub fn schedule(&self) -> Vec<(i64, i64)> {
-        let per = self.iterations / self.levels;
+        let coarse_levels = self.levels - 1;
+        let coarse = if coarse_levels == 0 {
+            0
+        } else {
+            ((self.iterations as f64 * self.coarse_fraction).round() as i64)
+                .min(self.iterations - 1)
+        };
+        let per = if coarse_levels == 0 {
+            0
+        } else {
+            coarse / coarse_levels
+        };
         (0..self.levels)
             .map(|l| {
                 let factor = 1i64 << (self.levels - 1 - l);
                 let n = if l == self.levels - 1 {
-                    self.iterations - per * (self.levels - 1)
+                    self.iterations - per * coarse_levels
                 } else {
                     per
                 };
@@ -1329,16 +1362,47 @@ mod tests {
     }
 
     #[test]
+    fn the_schedule_gives_the_coarse_levels_their_share() {
+        let with = |iterations, levels, coarse_fraction| {
+            RefineConfig {
+                iterations,
+                levels,
+                coarse_fraction,
+                ..Default::default()
+            }
+            .schedule()
+        };
+        assert_eq!(with(30, 2, 0.25), vec![(2, 8), (1, 22)]);
+        assert_eq!(with(30, 3, 0.5), vec![(4, 7), (2, 7), (1, 16)]);
+        assert_eq!(with(30, 1, 0.25), vec![(1, 30)]);
+        assert_eq!(with(30, 2, 0.0), vec![(1, 30)]);
+        // The finest level always runs at least once.
+        assert_eq!(with(1, 2, 0.9), vec![(1, 1)]);
+        for bad in [-0.1, 1.0, f64::NAN] {
+            let cfg = RefineConfig {
+                coarse_fraction: bad,
+                ..Default::default()
+            };
+            let msg = cfg.validate().expect_err("bad share").to_string();
+            assert!(msg.contains("coarse_fraction"), "{msg}");
+        }
+    }
+
+    #[test]
     fn recovers_the_pose_of_its_own_render_and_is_deterministic() {
         let m = model(Kind::Float);
         let p = pose(Kind::Float);
         let img = target(&m, &p);
         let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
         let (t0, r0) = errors(&init, &p);
+        // Random pixels drawn afresh each iteration (so that the seed matters), half of the
+        // budget at the coarse level; the Python twin covers the default schedule.
         let cfg = RefineConfig {
             iterations: 30,
             levels: 2,
+            coarse_fraction: 0.5,
             pixels: 300,
+            resample: true,
             seed: 3,
             ..Default::default()
         };

@@ -308,7 +308,11 @@ fn data_load_scene(
         test_every_kth: holdout_every,
     };
     let root2 = root.clone();
-    let (scene, points) = run_released(py, move || load_frames(&kind, &root2, &o))?;
+    let (scene, points) = run_released(py, move || {
+        let (scene, points) = load_frames(&kind, &root2, &o)?;
+        scene.check_one_size(&root2)?;
+        Ok::<_, BindError>((scene, points))
+    })?;
     let (setup, file) = if world {
         let train = scene.train.clone();
         let store = world_dir.unwrap_or(root);

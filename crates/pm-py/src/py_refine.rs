@@ -14,9 +14,8 @@ use pyo3::types::PyDict;
 /// `converged`). See `pmrs.refine.refine`.
 #[pyfunction]
 #[pyo3(signature = (model, images, intrinsics, c2w, settings, *, histograms = None, apr = None,
-    method = "lm", iterations = 100, levels = 2, lr = 0.02, lr_final = 0.002, pixels = 512, blur_sigma = 1.0,
-    robust = "huber", robust_scale = 0.1, seed = 0, resample = true, tol_t = 2e-4, tol_r_deg = 0.01,
-    patience = 8, chunk = 16384, feature_weight = 0.0))]
+    method, iterations, levels, coarse_fraction, lr, lr_final, pixels, blur_sigma, robust,
+    robust_scale, seed, resample, tol_t, tol_r_deg, patience, chunk, feature_weight))]
 #[allow(clippy::too_many_arguments)]
 fn refine_poses<'py>(
     py: Python<'py>,
@@ -30,6 +29,7 @@ fn refine_poses<'py>(
     method: &str,
     iterations: i64,
     levels: i64,
+    coarse_fraction: f64,
     lr: f64,
     lr_final: f64,
     pixels: i64,
@@ -53,6 +53,7 @@ fn refine_poses<'py>(
             method: Method::from_name(method)?,
             iterations,
             levels,
+            coarse_fraction,
             lr,
             lr_final,
             pixels,
@@ -91,7 +92,39 @@ fn refine_poses<'py>(
     Ok(d)
 }
 
+/// The defaults of `pm_apr::RefineConfig` by keyword of `refine_poses` (the one owner of
+/// the defaults; `pmrs.refine.RefineOptions` takes its own from here).
+#[pyfunction]
+fn refine_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let c = RefineConfig::default();
+    let (robust, scale) = match c.robust {
+        Robust::Huber(s) => ("huber", s),
+        Robust::Cauchy(s) => ("cauchy", s),
+        Robust::L2 => ("l2", 0.1),
+    };
+    let d = PyDict::new(py);
+    d.set_item("method", c.method.name())?;
+    d.set_item("iterations", c.iterations)?;
+    d.set_item("levels", c.levels)?;
+    d.set_item("coarse_fraction", c.coarse_fraction)?;
+    d.set_item("lr", c.lr)?;
+    d.set_item("lr_final", c.lr_final)?;
+    d.set_item("pixels", c.pixels)?;
+    d.set_item("blur_sigma", c.blur_sigma)?;
+    d.set_item("robust", robust)?;
+    d.set_item("robust_scale", scale)?;
+    d.set_item("seed", c.seed)?;
+    d.set_item("resample", c.resample)?;
+    d.set_item("tol_t", c.tol_t)?;
+    d.set_item("tol_r_deg", c.tol_r_deg)?;
+    d.set_item("patience", c.patience)?;
+    d.set_item("chunk", c.chunk)?;
+    d.set_item("feature_weight", c.feature_weight)?;
+    Ok(d)
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(refine_poses, m)?)?;
+    m.add_function(wrap_pyfunction!(refine_defaults, m)?)?;
     Ok(())
 }

@@ -84,6 +84,23 @@ pub mod host {
     /// `|det R - 1| <= ROTATION_TOL`.
     pub const ROTATION_TOL: f64 = 1e-6;
 
+    /// Check a rotation vector: finite, angle at most [`super::MAX_ANGLE_RAD`].
+    fn require_angle(arg: &str, omega: &Vector3<f64>) -> Result<()> {
+        require_finite(arg, omega.iter())?;
+        let angle = omega.norm();
+        if angle > super::MAX_ANGLE_RAD {
+            return Err(RenderError::value(
+                arg,
+                format!(
+                    "rotation angle {angle:e} rad exceeds {:e} rad (a unit error: radians \
+                     expected)",
+                    super::MAX_ANGLE_RAD
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     fn require_finite<'a>(arg: &str, values: impl IntoIterator<Item = &'a f64>) -> Result<()> {
         if values.into_iter().all(|v| v.is_finite()) {
             Ok(())
@@ -258,7 +275,7 @@ pub mod host {
     ///
     /// Errors: `axis_angle` non-finite.
     pub fn axis_angle_to_matrix(axis_angle: &Vector3<f64>) -> Result<Matrix3<f64>> {
-        require_finite("axis_angle", axis_angle.iter())?;
+        require_angle("axis_angle", axis_angle)?;
         Ok(so3_exp(axis_angle))
     }
 
@@ -362,6 +379,7 @@ pub mod host {
         require_finite("twist", twist.iter())?;
         let rho: Vector3<f64> = twist.fixed_rows::<3>(0).into_owned();
         let omega: Vector3<f64> = twist.fixed_rows::<3>(3).into_owned();
+        require_angle("twist", &omega)?;
         let theta2 = omega.norm_squared();
         let b = coefficient(
             theta2,
@@ -821,6 +839,7 @@ pub fn matrix_to_quat(rot: &Tensor) -> Result<Tensor> {
 /// Errors: shape or dtype of `axis_angle`.
 pub fn axis_angle_to_matrix(axis_angle: &Tensor) -> Result<Tensor> {
     let (_, kind) = batch_arg("axis_angle", axis_angle, &[3], "[B, 3]")?;
+    check_angles("axis_angle", axis_angle)?;
     Ok(so3_exp_t(axis_angle, kind)?.rot)
 }
 
@@ -896,15 +915,49 @@ pub fn pose12_to_matrix(pose12: &Tensor) -> Result<Tensor> {
     Ok(pose12.f_reshape([-1, 3, 4])?)
 }
 
+/// Largest rotation angle the exponentials accept (radians; about 1600 turns). Beyond it an
+/// angle is a unit error (degrees, or a diverged optimiser), and in float32 its rotation would
+/// be mostly rounding.
+pub const MAX_ANGLE_RAD: f64 = 1e4;
+
+/// Rotation vectors `[B, 3]`: finite, each angle at most [`MAX_ANGLE_RAD`].
+fn check_angles(arg: &str, omega: &Tensor) -> Result<()> {
+    check::finite(arg, omega, None)?;
+    if omega.size()[0] == 0 {
+        return Ok(());
+    }
+    let angle = tch::no_grad(|| {
+        omega
+            .f_to_kind(Kind::Double)?
+            .f_square()?
+            .f_sum_dim_intlist(1, false, Kind::Double)?
+            .f_max()
+    })?
+    .f_double_value(&[])?
+    .sqrt();
+    if angle > MAX_ANGLE_RAD {
+        return Err(RenderError::value(
+            arg,
+            format!(
+                "rotation angle {angle:e} rad exceeds {MAX_ANGLE_RAD:e} rad (a unit error: \
+                 radians expected)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// SE(3) exponential: homogeneous poses `[B, 4, 4]` of twists `twist` `[B, 6]` =
 /// `[rho, omega]`: rotation `exp(omega)`, translation `V rho` with `V` the left Jacobian
 /// (see the module documentation). Exact and differentiable at `omega = 0`.
 ///
-/// Errors: shape or dtype of `twist`.
+/// Errors: shape or dtype of `twist`, NaN or inf in it, an angle above [`MAX_ANGLE_RAD`].
 pub fn se3_exp(twist: &Tensor) -> Result<Tensor> {
     let (_, kind) = batch_arg("twist", twist, &[6], "[B, 6]")?;
     let rho = twist.f_narrow(1, 0, 3)?;
     let omega = twist.f_narrow(1, 3, 3)?;
+    check::finite("twist", twist, None)?;
+    check_angles("twist", &omega)?;
     let So3Exp {
         rot,
         k,
@@ -1354,6 +1407,13 @@ mod tests {
         );
         let twist = Vector6::new(0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0);
         assert_names(host::se3_exp(&twist).expect_err("nan"), "twist");
+        let twist = Vector6::new(0.0, 0.0, 0.0, 1e30, 0.0, 0.0);
+        assert_names(host::se3_exp(&twist).expect_err("huge angle"), "twist");
+        let huge = Vector3::new(0.0, -2e4, 0.0);
+        assert_names(
+            host::axis_angle_to_matrix(&huge).expect_err("huge angle"),
+            "axis_angle",
+        );
         let id = Isometry3::identity();
         for s in [-0.1, 1.5, f64::NAN] {
             assert_names(host::interpolate(&id, &id, s).expect_err("s"), "s");
@@ -1778,6 +1838,21 @@ mod tests {
                 interpolate(&ok34, &ok34, &Tensor::ones([3], F64)),
                 "s",
                 "scalar",
+            ),
+            (
+                se3_exp(&(Tensor::ones([1, 6], F64) * 1e30)),
+                "twist",
+                "exceeds",
+            ),
+            (
+                se3_exp(&(Tensor::ones([1, 6], F64) * f64::NAN)),
+                "twist",
+                "NaN or inf",
+            ),
+            (
+                axis_angle_to_matrix(&(Tensor::ones([2, 3], F64) * -1e5)),
+                "axis_angle",
+                "exceeds",
             ),
         ];
         for (result, arg, words) in cases {

@@ -344,8 +344,10 @@ fn read_calibration(path: &Path, image_path: &Path) -> Result<Intrinsics> {
             ))
         }
     };
-    Intrinsics::new(fx, fy, cx, cy, w, h)
-        .map_err(|e| RenderError::dataset(path, None, e.to_string()))
+    let k = Intrinsics::new(fx, fy, cx, cy, w, h)
+        .map_err(|e| RenderError::dataset(path, None, e.to_string()))?;
+    crate::data::check_camera(&k, None).map_err(|e| RenderError::dataset(path, None, e))?;
+    Ok(k)
 }
 
 #[cfg(test)]

@@ -21,7 +21,7 @@
 //! model are an error, naming the model.
 
 use crate::camera::{opengl_to_opencv_host, Intrinsics};
-use crate::data::{check_pose, text, Distortion, Frame, SceneFrames};
+use crate::data::{check_camera, check_pose, text, Distortion, Frame, SceneFrames};
 use crate::error::{RenderError, Result};
 use crate::se3::host::{matrix_to_quat, quat_to_matrix};
 use nalgebra::{Matrix3, Matrix4, Vector3};
@@ -541,6 +541,7 @@ fn camera_intrinsics(cam: &ColmapCamera) -> std::result::Result<(Intrinsics, Dis
     let size = |v: u64| i64::try_from(v).map_err(|_| format!("image size {v} is too large"));
     let k = Intrinsics::new(fx, fy, cx, cy, size(cam.width)?, size(cam.height)?)
         .map_err(|e| e.to_string())?;
+    check_camera(&k, (!d.is_zero()).then_some(&d))?;
     Ok((k, d))
 }
 

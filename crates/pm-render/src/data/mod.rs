@@ -72,6 +72,41 @@ pub struct SceneFrames {
     pub test: Vec<Frame>,
 }
 
+impl SceneFrames {
+    /// Require every frame of both splits to have the image size of the first training frame
+    /// (the networks take one size); the error names the first frame that differs, its file
+    /// and both sizes. `root` names the dataset in the message.
+    pub fn check_one_size(&self, root: &Path) -> Result<()> {
+        let Some(first) = self.train.first() else {
+            return Ok(());
+        };
+        let want = (first.intrinsics.width, first.intrinsics.height);
+        for (split, frames) in [("train", &self.train), ("test", &self.test)] {
+            for f in frames {
+                let got = (f.intrinsics.width, f.intrinsics.height);
+                if got != want {
+                    return Err(RenderError::dataset(
+                        &f.image_path,
+                        None,
+                        format!(
+                            "{split} frame {} is {}x{} pixels, but the dataset at {} has {}x{} \
+                             (frame {}); every image of a scene must have one size",
+                            f.name,
+                            got.0,
+                            got.1,
+                            root.display(),
+                            want.0,
+                            want.1,
+                            first.name
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Check that a rotation block is a proper rotation (orthonormal, det +1) within `tol`, and
 /// that the matrix is finite with bottom row `[0, 0, 0, 1]`.
 pub fn check_pose(path: &Path, line: Option<usize>, c2w: &Matrix4<f64>) -> Result<()> {
@@ -100,6 +135,89 @@ pub fn check_pose(path: &Path, line: Option<usize>, c2w: &Matrix4<f64>) -> Resul
             path,
             line,
             format!("pose's rotation is not a rotation (|R^T R - I| = {err:.2e}, det = {det:.4})"),
+        ));
+    }
+    Ok(())
+}
+
+/// Field of view a pinhole camera may have, in degrees (both axes): narrower than a 2000 mm
+/// lens on full frame, wider than any lens a pinhole model describes, is a unit or typing
+/// error in the file.
+pub const FOV_RANGE_DEG: (f64, f64) = (0.5, 170.0);
+
+/// Largest change of the radius a lens distortion may make anywhere in the image (a factor of
+/// the ideal radius, either way).
+pub const DISTORTION_MAX_FACTOR: f64 = 4.0;
+
+/// Check that a camera is physically plausible: both fields of view in [`FOV_RANGE_DEG`], the
+/// principal point inside the image, and a distortion that is finite, changes the radius by at
+/// most [`DISTORTION_MAX_FACTOR`] and keeps the radius monotonic (an invertible lens) out to
+/// the image corners. The message names the offending value; callers add the file and frame.
+pub fn check_camera(k: &Intrinsics, d: Option<&Distortion>) -> std::result::Result<(), String> {
+    let (lo, hi) = FOV_RANGE_DEG;
+    for (axis, size, f) in [("x", k.width, k.fx), ("y", k.height, k.fy)] {
+        let fov_deg = 2.0 * (0.5 * size as f64 / f).atan().to_degrees();
+        if !(lo..=hi).contains(&fov_deg) {
+            return Err(format!(
+                "field of view in {axis} is {fov_deg:.3} deg (f{axis} = {f:e} px over {size} px),                  expected {lo}..{hi} deg"
+            ));
+        }
+    }
+    for (name, c, size) in [("cx", k.cx, k.width), ("cy", k.cy, k.height)] {
+        if !(0.0..=size as f64).contains(&c) {
+            return Err(format!(
+                "principal point {name} = {c} lies outside the image (0..{size} px)"
+            ));
+        }
+    }
+    let Some(d) = d else { return Ok(()) };
+    for (name, v) in [("k1", d.k1), ("k2", d.k2), ("p1", d.p1), ("p2", d.p2)] {
+        if !v.is_finite() {
+            return Err(format!("distortion {name} = {v} is not finite"));
+        }
+    }
+    // Normalised radius of the farthest image corner.
+    let r_max = [
+        (0.0, 0.0),
+        (k.width as f64, 0.0),
+        (0.0, k.height as f64),
+        (k.width as f64, k.height as f64),
+    ]
+    .iter()
+    .map(|&(u, v)| ((u - k.cx) / k.fx).hypot((v - k.cy) / k.fy))
+    .fold(0.0, f64::max);
+    let radius = |r: f64| {
+        let r2 = r * r;
+        r * (1.0 + d.k1 * r2 + d.k2 * r2 * r2)
+    };
+    let steps = 256;
+    let mut last = 0.0;
+    for i in 1..=steps {
+        let r = r_max * i as f64 / steps as f64;
+        let rd = radius(r);
+        let factor = rd / r;
+        if !(1.0 / DISTORTION_MAX_FACTOR..=DISTORTION_MAX_FACTOR).contains(&factor) {
+            return Err(format!(
+                "distortion k1 = {}, k2 = {} scales the radius by {factor:.3e} at normalised                  radius {r:.3} (the image corners are at {r_max:.3}), expected within                  {DISTORTION_MAX_FACTOR}x either way",
+                d.k1, d.k2
+            ));
+        }
+        if rd <= last {
+            return Err(format!(
+                "distortion k1 = {}, k2 = {} folds the image over (the distorted radius stops                  growing at normalised radius {r:.3}; corners at {r_max:.3})",
+                d.k1, d.k2
+            ));
+        }
+        last = rd;
+    }
+    // |2 p1 x y + p2 (r^2 + 2 x^2)| <= (|p1| + 3 |p2|) r^2 (and likewise in y): at most the
+    // radius itself at the corners.
+    let shift = (d.p1.abs() + 3.0 * d.p2.abs()).max(3.0 * d.p1.abs() + d.p2.abs()) * r_max * r_max;
+    if shift > r_max {
+        return Err(format!(
+            "tangential distortion p1 = {}, p2 = {} moves the corners by up to {shift:.3e} \
+             normalised units, more than their radius {r_max:.3}",
+            d.p1, d.p2
         ));
     }
     Ok(())
@@ -201,5 +319,30 @@ mod tests {
         assert!(u.windows(2).all(|w| w[0].name < w[1].name));
         assert_eq!(split_unlabelled(&frames, 0.1, 0).expect("s").0.len(), 2);
         assert!(split_unlabelled(&frames, 1.0, 0).is_err());
+    }
+
+    #[test]
+    fn one_size_per_scene_names_the_odd_frame() {
+        let frame = |name: &str, w: i64, h: i64| Frame {
+            name: name.to_owned(),
+            image_path: PathBuf::from(format!("{name}.png")),
+            c2w: Matrix4::identity(),
+            intrinsics: Intrinsics::new(10.0, 10.0, 0.5 * w as f64, 0.5 * h as f64, w, h)
+                .expect("k"),
+            distortion: None,
+            sequence: None,
+        };
+        let mut scene = SceneFrames {
+            train: vec![frame("a", 8, 6), frame("b", 8, 6)],
+            test: vec![frame("c", 8, 6)],
+        };
+        scene.check_one_size(Path::new("root")).expect("one size");
+        scene.test.push(frame("d", 6, 8));
+        let err = scene.check_one_size(Path::new("root")).expect_err("mixed");
+        let msg = err.to_string();
+        assert!(matches!(err, RenderError::Dataset { .. }), "{msg}");
+        for words in ["test frame d", "6x8", "8x6", "d.png", "frame a"] {
+            assert!(msg.contains(words), "{words}: {msg}");
+        }
     }
 }

@@ -9,7 +9,7 @@
 //! gets `.png` (nerf_synthetic), then `.jpg`, `.jpeg`.
 
 use crate::camera::Intrinsics;
-use crate::data::{check_pose, non_empty_split, Distortion, Frame, SceneFrames};
+use crate::data::{check_camera, check_pose, non_empty_split, Distortion, Frame, SceneFrames};
 use crate::error::{RenderError, Result};
 use nalgebra::Matrix4;
 use serde_json::Value;
@@ -24,7 +24,7 @@ fn lookup(frame: &Value, top: &Value, key: &str) -> Option<f64> {
     number(frame, key).or_else(|| number(top, key))
 }
 
-fn resolve_image(dir: &Path, file: &str, json: &Path, index: usize) -> Result<PathBuf> {
+fn resolve_image(dir: &Path, file: &str) -> Result<PathBuf> {
     let rel = file.strip_prefix("./").unwrap_or(file);
     let base = dir.join(rel);
     if base.extension().is_some() && base.is_file() {
@@ -41,14 +41,9 @@ fn resolve_image(dir: &Path, file: &str, json: &Path, index: usize) -> Result<Pa
     if base.is_file() {
         return Ok(base);
     }
-    Err(RenderError::dataset(
-        json,
-        None,
-        format!(
-            "frames[{index}]: image {} not found (also tried .png/.jpg)",
-            base.display()
-        ),
-    ))
+    // A missing image is a missing file, as in the other loaders (the path names it; the
+    // extensions tried are png, jpg, jpeg).
+    Err(RenderError::NotFound { path: base })
 }
 
 /// Load the frames of one `transforms*.json` file.
@@ -66,7 +61,7 @@ pub fn load_file(path: &Path) -> Result<Vec<Frame>> {
         let file = fr.get("file_path").and_then(Value::as_str).ok_or_else(|| {
             RenderError::dataset(path, None, format!("frames[{i}]: no file_path"))
         })?;
-        let image_path = resolve_image(dir, file, path, i)?;
+        let image_path = resolve_image(dir, file)?;
         let c2w = parse_matrix(fr.get("transform_matrix")).ok_or_else(|| {
             RenderError::dataset(
                 path,
@@ -83,6 +78,9 @@ pub fn load_file(path: &Path) -> Result<Vec<Frame>> {
             p1: lookup(fr, &top, "p1").unwrap_or(0.0),
             p2: lookup(fr, &top, "p2").unwrap_or(0.0),
         };
+        let distortion = (!distortion.is_zero()).then_some(distortion);
+        check_camera(&intrinsics, distortion.as_ref())
+            .map_err(|e| RenderError::dataset(path, None, format!("frames[{i}] ({file}): {e}")))?;
         for key in ["k3", "k4"] {
             if lookup(fr, &top, key).is_some_and(|v| v != 0.0) {
                 return Err(RenderError::dataset(
@@ -98,7 +96,7 @@ pub fn load_file(path: &Path) -> Result<Vec<Frame>> {
             image_path,
             c2w,
             intrinsics,
-            distortion: (!distortion.is_zero()).then_some(distortion),
+            distortion,
             sequence: None,
         });
     }
@@ -154,6 +152,15 @@ fn intrinsics_of(
         let (w, h) = size()?;
         let mut k = Intrinsics::from_fov_x(w, h, ax).map_err(bad)?;
         if let Some(ay) = lookup(fr, top, "camera_angle_y") {
+            if !(ay.is_finite() && ay > 0.0 && ay < std::f64::consts::PI) {
+                return Err(RenderError::dataset(
+                    json,
+                    None,
+                    format!(
+                        "frames[{i}]: camera_angle_y = {ay}, expected an angle in (0, pi) radians"
+                    ),
+                ));
+            }
             k.fy = 0.5 * h as f64 / (0.5 * ay).tan();
         }
         return Ok(k);
@@ -285,5 +292,60 @@ mod tests {
         .expect("w");
         let err = load(dir.path(), EvalSplit::Val).expect_err("empty");
         assert!(err.to_string().contains("empty"), "{err}");
+    }
+
+    #[test]
+    fn implausible_cameras_name_the_frame_and_the_value() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let json_path = dir.path().join("transforms_train.json");
+        let cases = [
+            (
+                r#""camera_angle_x": 0.7, "camera_angle_y": 3.1415"#,
+                "field of view in y",
+            ),
+            (
+                r#""camera_angle_x": 0.7, "camera_angle_y": -0.5"#,
+                "camera_angle_y = -0.5",
+            ),
+            (r#""fl_x": 1e-300, "w": 8, "h": 6"#, "field of view in x"),
+            (r#""fl_x": 1e300, "w": 8, "h": 6"#, "field of view in x"),
+            (
+                r#""fl_x": 7.0, "cx": 40.0, "w": 8, "h": 6"#,
+                "principal point cx",
+            ),
+            (
+                r#""fl_x": 7.0, "w": 8, "h": 6, "k1": 1e10"#,
+                "scales the radius",
+            ),
+            (
+                r#""fl_x": 7.0, "w": 8, "h": 6, "k1": -2.0"#,
+                "folds the image over",
+            ),
+            (
+                r#""fl_x": 7.0, "w": 8, "h": 6, "p1": 50.0"#,
+                "tangential distortion",
+            ),
+        ];
+        for (camera, expected) in cases {
+            let json = format!(
+                r#"{{{camera}, "frames": [{{"file_path": "a", "transform_matrix": {POSE}}}]}}"#
+            );
+            write_scene(dir.path(), &json, &["a"]);
+            let err = load_file(&json_path).expect_err(camera);
+            let msg = err.to_string();
+            assert!(
+                matches!(err, RenderError::Dataset { .. }),
+                "{camera}: {msg}"
+            );
+            assert!(msg.contains(expected), "{camera}: {msg}");
+            assert!(msg.contains("frames[0]"), "{camera}: {msg}");
+            assert!(msg.contains("transforms_train.json"), "{camera}: {msg}");
+        }
+        // A real wide-angle lens with barrel distortion is accepted.
+        let json = format!(
+            r#"{{"fl_x": 4.0, "w": 8, "h": 6, "k1": -0.25, "k2": 0.05, "frames": [{{"file_path": "a", "transform_matrix": {POSE}}}]}}"#
+        );
+        write_scene(dir.path(), &json, &["a"]);
+        load_file(&json_path).expect("plausible lens");
     }
 }

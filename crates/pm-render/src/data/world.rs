@@ -130,6 +130,50 @@ pub fn average_pose(poses: &[Matrix4<f64>]) -> Result<Matrix4<f64>> {
     Ok(out)
 }
 
+/// A camera this many times farther from the cameras' median position than the median
+/// camera is (and farther than [`OUTLIER_MIN_DISTANCE`]) is taken for a corrupt pose.
+pub const OUTLIER_FACTOR: f64 = 1e3;
+
+/// Distances below this (dataset units) never count as outliers, so that a tight cluster of
+/// cameras with one a little apart is accepted.
+pub const OUTLIER_MIN_DISTANCE: f64 = 1e-6;
+
+/// Reject a training camera far outside the others (a corrupt pose would otherwise set the
+/// scene's scale and collapse every other camera to a point), naming the frame.
+fn check_outliers(train: &[Frame]) -> Result<()> {
+    if train.len() < 3 {
+        return Ok(());
+    }
+    let median_of = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let centre = Vector3::from_fn(|i, _| median_of(train.iter().map(|f| f.c2w[(i, 3)]).collect()));
+    let dist: Vec<f64> = train
+        .iter()
+        .map(|f| (f.c2w.fixed_view::<3, 1>(0, 3) - centre).norm())
+        .collect();
+    let typical = median_of(dist.clone());
+    let (far, &d) = dist
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .expect("non-empty");
+    if !d.is_finite() || (typical > 0.0 && d > OUTLIER_MIN_DISTANCE && d > OUTLIER_FACTOR * typical)
+    {
+        return Err(RenderError::value(
+            "train",
+            format!(
+                "training frame {} ({}) lies {d:e} units from the cameras' median position, \
+                 {OUTLIER_FACTOR}x more than the median camera ({typical:e}): a corrupt pose? \
+                 (remove the frame or fix its pose)",
+                far, train[far].name
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * q).round() as usize;
     sorted[i]
@@ -139,6 +183,7 @@ impl WorldSetup {
     /// Compute the set-up from the training frames (and sparse points, dataset units).
     pub fn compute(train: &[Frame], points: Option<&[Vector3<f64>]>) -> Result<Self> {
         let poses: Vec<Matrix4<f64>> = train.iter().map(|f| f.c2w).collect();
+        check_outliers(train)?;
         let avg = average_pose(&poses)?;
         let centre = avg.fixed_view::<3, 1>(0, 3).into_owned();
         let cam_radius = poses
@@ -357,6 +402,25 @@ mod tests {
         old.save(&dir.path().join(WORLD_FILE)).expect("save");
         let (d, _) = WorldSetup::resolve(dir.path(), &train, None, None).expect("d");
         assert_eq!(d, a);
+    }
+
+    #[test]
+    fn a_corrupt_camera_far_outside_the_others_is_named() {
+        let mut train: Vec<Frame> = (0..10)
+            .map(|i| frame(pose(i as f64 * 0.6, [i as f64, 1.0, 0.5])))
+            .collect();
+        WorldSetup::compute(&train, None).expect("spread cameras");
+        for far in [1e200, 1e5, f64::INFINITY] {
+            train[7].c2w[(0, 3)] = far;
+            let msg = WorldSetup::compute(&train, None)
+                .expect_err("outlier")
+                .to_string();
+            assert!(msg.contains("training frame 7"), "{far}: {msg}");
+            assert!(msg.contains("corrupt pose"), "{far}: {msg}");
+        }
+        // 100x farther than the median camera is a wide capture, not an error.
+        train[7].c2w[(0, 3)] = 300.0;
+        WorldSetup::compute(&train, None).expect("wide capture");
     }
 
     #[test]
