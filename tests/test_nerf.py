@@ -302,8 +302,11 @@ def test_stage_two_leaves_colour_bit_identical_and_resume_equals_uninterrupted(t
     assert s_full["final"]["psnr"] == s["final"]["psnr"]
     stage1_evals = [h["train_s"] for h in s["history"] if h["stage"] == 1]
     assert stage1_evals == sorted(stage1_evals) and stage1_evals[-1] >= train_s_12
-    with pytest.raises(pmrs.ConfigError, match="resume"):
-        train(tiny_config(tiny_dataset, tmp_path / "empty"), resume=True, progress=False)
+    # Resuming a run that never completed a checkpoint (killed early) starts from step 0.
+    with pytest.warns(RuntimeWarning, match="starting from step 0"):
+        s = train(tiny_config(tiny_dataset, tmp_path / "empty"), resume=True, progress=False,
+                  stop_after=1)
+    assert s["global_step"] == 1
 
 
 def test_cli_train_and_errors(tiny_dataset, tmp_path):

@@ -80,6 +80,8 @@ class RefineOptions:
         patience: ... for this many consecutive full-resolution iterations.
         chunk: most rays rendered at once (memory bound; at least one image at a time).
         feature_weight: weight of the APR feature term (needs ``apr``); 0: off.
+        supersample: render the coarse levels at full resolution and downsample the render
+            as the image is (else one ray per level pixel, which biases the coarse optimum).
     """
 
     # The defaults are pm_apr::RefineConfig's (the one owner), read from the extension.
@@ -100,6 +102,7 @@ class RefineOptions:
     patience: int = _DEFAULTS["patience"]
     chunk: int = _DEFAULTS["chunk"]
     feature_weight: float = _DEFAULTS["feature_weight"]
+    supersample: bool = _DEFAULTS["supersample"]
 
     def asdict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -189,6 +189,10 @@ pub struct RefineConfig {
     pub chunk: i64,
     /// Weight of the feature term (coarse levels; needs an APR), 0: off.
     pub feature_weight: f64,
+    /// Render the coarse levels at full resolution and area-downsample the render like the
+    /// image (else one ray per level pixel, which samples the NeRF where no training ray went
+    /// and biases the coarse optimum; BENCHMARKS.md, *refinement*).
+    pub supersample: bool,
 }
 
 impl Default for RefineConfig {
@@ -197,7 +201,7 @@ impl Default for RefineConfig {
             method: Method::Lm,
             iterations: 30,
             levels: 2,
-            coarse_fraction: 0.25,
+            coarse_fraction: 0.5,
             lr: 0.02,
             lr_final: 0.002,
             pixels: 4096,
@@ -210,6 +214,7 @@ impl Default for RefineConfig {
             patience: 8,
             chunk: 16384,
             feature_weight: 0.0,
+            supersample: true,
         }
     }
 }
@@ -403,7 +408,13 @@ pub fn refine(
         let (lk, target) = level_target(&images, intr, factor, config_.blur_sigma)?;
         let pixels_all = lk.height * lk.width;
         let full = !finest || config_.pixels >= pixels_all;
-        let per_image = if full { pixels_all } else { config_.pixels };
+        let per_image = if !finest && config_.supersample {
+            intr.height * intr.width
+        } else if full {
+            pixels_all
+        } else {
+            config_.pixels
+        };
         let group = (config_.chunk / per_image.max(1)).max(1);
         let mut m = Tensor::f_zeros([b, 6], (kind, device))?;
         let mut v = Tensor::f_zeros([b, 6], (kind, device))?;
@@ -426,6 +437,7 @@ pub fn refine(
                 let xi = leaf.f_index_select(0, &sel)?;
                 let level_ref = Level {
                     intr: &lk,
+                    up: (!finest && config_.supersample).then_some((intr, factor)),
                     target: &target,
                     full,
                     finest,
@@ -603,7 +615,14 @@ fn refine_lm(
             let (lk, target) = level_target(images, intr, factor, cfg.blur_sigma)?;
             let pixels_all = lk.height * lk.width;
             let full = !finest || cfg.pixels >= pixels_all;
-            let per_image = if full { pixels_all } else { cfg.pixels };
+            let up = (!finest && cfg.supersample).then_some((intr, factor));
+            let per_image = if up.is_some() {
+                intr.height * intr.width
+            } else if full {
+                pixels_all
+            } else {
+                cfg.pixels
+            };
             // 8 renders per image and iteration, all within `chunk` rays.
             let group = (cfg.chunk / (8 * per_image).max(1)).max(1);
             let mut lambda = vec![1e-3f64; bu];
@@ -647,6 +666,7 @@ fn refine_lm(
                                 model,
                                 poses,
                                 &lk,
+                                up,
                                 hist,
                                 sel,
                                 settings,
@@ -737,6 +757,8 @@ fn refine_lm(
 /// One pyramid level as the loss sees it.
 struct Level<'a> {
     intr: &'a Intrinsics,
+    /// Supersampling: the full-resolution intrinsics and the level's factor.
+    up: Option<(&'a Intrinsics, i64)>,
     target: &'a Tensor,
     full: bool,
     finest: bool,
@@ -774,7 +796,16 @@ fn group_loss(
         return Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?);
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
-    let (rgb, plain) = render_full(model, &pose, level.intr, hist, sel, settings, sigma)?;
+    let (rgb, plain) = render_full(
+        model,
+        &pose,
+        level.intr,
+        level.up,
+        hist,
+        sel,
+        settings,
+        sigma,
+    )?;
     let tgt = level.target.f_index_select(0, sel)?;
     let mut l = image_loss(&rgb, &tgt, &cfg.robust)?;
     if let (Some((net, ft, intr)), false) = (features, level.finest) {
@@ -822,6 +853,7 @@ pub fn loss_and_grad(
     let (lk, target) = level_target(&images, intr, factor, cfg.blur_sigma)?;
     let level = Level {
         intr: &lk,
+        up: None,
         target: &target,
         full: true,
         finest: factor == 1,
@@ -1063,28 +1095,48 @@ fn blur(x: &Tensor, sigma: f64) -> Result<Tensor> {
 }
 
 /// Render the whole level image of each pose of a group: the render blurred by `sigma`
-/// `[g, h, w, 3]` and the unblurred one (for the feature term).
+/// `[g, h, w, 3]` and the unblurred one (for the feature term). With `up = (full, factor)`
+/// the image is rendered at the full-resolution intrinsics and area-downsampled by `factor`,
+/// exactly as [`level_target`] downsamples the query image.
+#[allow(clippy::too_many_arguments)]
 fn render_full(
     model: &NerfModel,
     pose: &Tensor,
     lk: &Intrinsics,
+    up: Option<(&Intrinsics, i64)>,
     hist: &Tensor,
     sel: &Tensor,
     settings: &RenderSettings,
     sigma: f64,
 ) -> Result<(Tensor, Tensor)> {
     let g = pose.size()[0];
-    let rays = image_rays(pose, lk)?;
+    let rk = up.map_or(lk, |(full, _)| full);
+    let rays = image_rays(pose, rk)?;
     let o = rays.origins.f_reshape([-1, 3])?;
     let d = rays.directions.f_reshape([-1, 3])?;
-    let p = lk.height * lk.width;
+    let p = rk.height * rk.width;
     let h = hist
         .f_index_select(0, sel)?
         .f_unsqueeze(1)?
         .f_expand([g, p, hist.size()[1]], false)?
         .f_reshape([g * p, -1])?;
     let out = model.render_rays(&o, &d, &h, settings, false)?;
-    let img = out.rgb.f_reshape([g, lk.height, lk.width, 3])?;
+    let mut img = out.rgb.f_reshape([g, rk.height, rk.width, 3])?;
+    if let Some((_, factor)) = up {
+        img = img
+            .f_permute([0, 3, 1, 2])?
+            .f_narrow(2, 0, lk.height * factor)?
+            .f_narrow(3, 0, lk.width * factor)?
+            .f_avg_pool2d(
+                [factor, factor],
+                [factor, factor],
+                [0, 0],
+                false,
+                true,
+                None,
+            )?
+            .f_permute([0, 2, 3, 1])?;
+    }
     let blurred = if sigma > 0.0 {
         blur(&img.f_permute([0, 3, 1, 2])?, sigma)?.f_permute([0, 2, 3, 1])?
     } else {

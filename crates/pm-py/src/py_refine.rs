@@ -15,7 +15,7 @@ use pyo3::types::PyDict;
 #[pyfunction]
 #[pyo3(signature = (model, images, intrinsics, c2w, settings, *, histograms = None, apr = None,
     method, iterations, levels, coarse_fraction, lr, lr_final, pixels, blur_sigma, robust,
-    robust_scale, seed, resample, tol_t, tol_r_deg, patience, chunk, feature_weight))]
+    robust_scale, seed, resample, tol_t, tol_r_deg, patience, chunk, feature_weight, supersample))]
 #[allow(clippy::too_many_arguments)]
 fn refine_poses<'py>(
     py: Python<'py>,
@@ -43,6 +43,7 @@ fn refine_poses<'py>(
     patience: i64,
     chunk: i64,
     feature_weight: f64,
+    supersample: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let images = tensor_arg("images", images)?;
     let c2w = tensor_arg("c2w", c2w)?;
@@ -66,6 +67,7 @@ fn refine_poses<'py>(
             patience,
             chunk,
             feature_weight,
+            supersample,
         };
         let m = model.lock()?;
         let a = match apr {
@@ -120,6 +122,7 @@ fn refine_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("patience", c.patience)?;
     d.set_item("chunk", c.chunk)?;
     d.set_item("feature_weight", c.feature_weight)?;
+    d.set_item("supersample", c.supersample)?;
     Ok(d)
 }
 

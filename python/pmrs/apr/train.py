@@ -602,8 +602,10 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         val_ref = _mean_pose_errors(data, data.val_c2w)
     done, history, best = 0, [], None
     if resume:
-        _, state = ckpt.resume_checkpoint(run_dir, tensors, {"apr": opt})
-        done, history, best = int(state["step"]), list(state["history"]), state["best"]
+        # A run killed before its first complete checkpoint starts again from step 0.
+        path, state = ckpt.resume_checkpoint(run_dir, tensors, {"apr": opt}, missing_ok=True)
+        if path is not None:
+            done, history, best = int(state["step"]), list(state["history"]), state["best"]
     save_config(cfg, run_dir / "config.toml")
     log = _Log(run_dir, purge_step=done if resume else None)
     cache, pool = _RenderCache.for_run(cfg), _RvsPool()
@@ -636,7 +638,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             ckpt.save_checkpoint(run_dir / "best.safetensors", tensors, None,
                                  {"step": n, "val": e, **state_extra})
 
-    if is_ud and not resume:
+    if is_ud and done == 0:
         # The starting model's validation (select = "val": kept unless a later one validates
         # better; "last": replaced by the last step's).
         validate(0)

@@ -574,16 +574,19 @@ def remove_temporaries(run_dir: str | os.PathLike[str]) -> list[Path]:
 
 
 def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any],
-                      optimizers: Mapping[str, Any] | None = None) -> tuple[Path, dict]:
+                      optimizers: Mapping[str, Any] | None = None, *,
+                      missing_ok: bool = False) -> tuple[Path | None, dict]:
     """Load the newest *readable* checkpoint of a run, for ``--resume``: the temporaries of
     interrupted saves are removed first; a checkpoint that cannot be read (truncated or
     corrupt) is renamed to ``<name>.corrupt`` with a warning and the one before it is tried.
 
     Returns:
-        ``(path, state)`` of the checkpoint loaded into ``tensors`` / ``optimizers``.
+        ``(path, state)`` of the checkpoint loaded into ``tensors`` / ``optimizers``;
+        ``(None, {})`` with ``missing_ok`` when there is none to read (a run stopped before
+        its first checkpoint was complete), after a ``RuntimeWarning``.
 
     Raises:
-        pmrs.ConfigError: the run has no readable checkpoint.
+        pmrs.ConfigError: the run has no readable checkpoint (and not ``missing_ok``).
     """
     import warnings
 
@@ -604,4 +607,8 @@ def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any
             skipped.append(path.name)
     where = _as_path(run_dir) / CHECKPOINT_DIR
     extra = f" (unreadable: {', '.join(skipped)})" if skipped else ""
+    if missing_ok:
+        warnings.warn(f"resume: no readable checkpoint in {where}{extra}; starting from step 0",
+                      RuntimeWarning, stacklevel=2)
+        return None, {}
     raise ConfigError(f"resume: no readable checkpoint in {where}{extra}")

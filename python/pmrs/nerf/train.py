@@ -366,7 +366,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     ``<run_dir>/summary.json``).
 
     Args:
-        resume: continue from the newest checkpoint in ``cfg.run_dir`` (error if none).
+        resume: continue from the newest readable checkpoint in ``cfg.run_dir`` (from step 0,
+            with a warning, if there is none: a run stopped before its first checkpoint).
         progress: show a tqdm progress bar.
         stop_after: stop after this many steps in all (stage 1 then stage 2) as if
             interrupted: a checkpoint is written and the summary has ``interrupted = True``.
@@ -391,7 +392,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
 
     stage, done, history, saved_train_s = 1, 0, [], {}
     if resume:
-        path, state = ckpt.resume_checkpoint(run_dir, tensors, optimizers)
+        # A run killed before its first complete checkpoint starts again from step 0.
+        path, state = ckpt.resume_checkpoint(run_dir, tensors, optimizers, missing_ok=True)
+    if resume and path is not None:
         if state.get("config", {}).get("model") != config_to_dict(cfg)["model"]:
             raise ConfigError(f"resume: the model configuration differs from the one of {path}")
         stage, done, history = int(state["stage"]), int(state["step"]), list(state["history"])
