@@ -4,22 +4,24 @@ and the NeRF's own photometric floor.
 
 Uses the NeRF-P and the Exp. 4 model (seed 0) of the *accuracy* section
 (``benchmarks/bench_accuracy.py``, ``out/bench_accuracy/<scene>``), trained here first with
-the same settings when missing. Scenes: lego (50x50, shared data); fox is reported only where
-the accuracy section has trained it.
+the same settings when missing. Scenes: lego (50x50) and fox (45x80), shared data.
 
 Measured, on ``--images`` evenly spaced labelled test frames, 2 threads:
-- initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees) at
-  ``--budgets`` iterations (default method and settings of :class:`pmrs.refine.RefineOptions`;
-  the second budget also from retrieval, for Adam and for the basin),
+- initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees; the
+  median of ``pmrs.metrics.summarize``, the mean of the two middle values) at ``--budgets``
+  iterations (default method and settings of :class:`pmrs.refine.RefineOptions`; the second
+  budget also from retrieval, for Adam and for the basin; the last budget on half the
+  images, to keep the section's time in bounds),
   the share of images under 0.05 units / 1 deg, converged flags, iterations, ms per image;
-- the other optimiser (Adam with autograd gradients) at one budget, on fewer images;
+- the other optimiser (Adam with autograd gradients) at one budget, on fewer images (first
+  scene only);
 - the basin: true poses perturbed with the RVS sampler at growing magnitudes, the share refined
-  under the threshold, as a plot (``pmrs.report.plot_basin``);
+  under the threshold, as a plot (``pmrs.report.plot_basin``; first scene only);
 - the photometric floor: for how many images the refined pose's loss (full resolution, every
   pixel) is *lower* than the loss at the true pose, i.e. the NeRF, not the optimiser, puts its
   optimum there.
 
-    python benchmarks/bench_refine.py [--quick] [--scenes lego] [--images 24]
+    python benchmarks/bench_refine.py [--quick] [--scenes lego,fox] [--images 24]
                                       [--out out/bench_accuracy] [--json FILE]
 """
 
@@ -50,9 +52,12 @@ SUCCESS = (0.05, 1.0)  # units, degrees
 BASIN = [(0.02, 0.5), (0.05, 1.0), (0.1, 2.0), (0.2, 4.0), (0.4, 8.0), (0.8, 16.0)]
 
 
-def ensure_runs(scene: str, quick: bool, out: Path):
-    """The accuracy section's config, NeRF-P and Exp. 4 seed-0 model (trained if missing)."""
+def ensure_runs(scene: str, quick: bool, out: Path, overrides: dict | None = None):
+    """The accuracy section's config (with ``overrides``, dotted keys), NeRF-P and Exp. 4
+    seed-0 model (trained if missing)."""
     cfg = B.scene_config(scene, quick, out)
+    if overrides:
+        cfg = replace(cfg, **overrides)
     run = Path(cfg.run_dir)
     try:
         T.load_nerf(cfg, "cpu")
@@ -71,7 +76,8 @@ def medians(c2w: torch.Tensor, gt: torch.Tensor, scale: float) -> dict:
     t, r = pm_metrics.pose_errors(c2w.double(), gt.double())
     t = t / scale
     ok = ((t < SUCCESS[0]) & (r < SUCCESS[1])).double().mean()
-    return {"t": float(t.median()), "r": float(r.median()), "under": float(ok),
+    summary = pm_metrics.summarize(t, r)
+    return {"t": summary.t_err_median_m, "r": summary.r_err_median_deg, "under": float(ok),
             "t_all": t.tolist(), "r_all": r.tolist()}
 
 
@@ -93,9 +99,10 @@ def full_loss(nerf, images, k, c2w, settings) -> torch.Tensor:
     return out.losses[:, 0]
 
 
-def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path
-              ) -> dict:
-    cfg = ensure_runs(scene, quick, runs)
+def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path,
+              extras: bool = True, overrides: dict | None = None) -> dict:
+    """One scene; ``extras``: also the Adam comparison and the basin."""
+    cfg = ensure_runs(scene, quick, runs, overrides)
     data = T.load_apr_data(cfg)
     nerf = T.load_nerf(cfg, "cpu")
     apr = T.build_apr(cfg, "cpu", announce=False)
@@ -125,14 +132,27 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
               f"{r['ms_per_image']:.0f} ms/image", flush=True)
 
     best = None
-    for n in budgets:
-        r = run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=n)
+    for j, n in enumerate(budgets):
+        if j == len(budgets) - 1 and len(budgets) > 1:
+            # The longest budget on every other image (half the time).
+            half = torch.arange(0, idx.numel(), 2)
+            r = run_refine(nerf, images[half], k, init_apr[half], s, gt[half], scale,
+                           iterations=n)
+            r["images"] = int(half.numel())
+            r["init"] = medians(init_apr[half], gt[half], scale)
+        else:
+            r = run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=n)
         record(f"apr_lm_{n}", r)
-        best = r
+        best = r if j == min(1, len(budgets) - 1) else best
     mid = budgets[min(1, len(budgets) - 1)]
     record(f"retrieval_lm_{mid}",
            run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=mid))
+    best_images = images if "images" not in best else images[torch.arange(0, idx.numel(), 2)]
+    best_gt = gt if "images" not in best else gt[torch.arange(0, idx.numel(), 2)]
     few = max(2, idx.numel() // 3)
+    if not extras:
+        _floor(res, nerf, best_images, k, best_gt, best, s, scene)
+        return res
     r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
                    iterations=mid, method="adam", lr=0.005, lr_final=0.0005)
     r["images"] = few
@@ -142,17 +162,10 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     lm_few["images"] = few
     record(f"apr_lm_{mid}_same_images_as_adam", lm_few)
 
-    # The photometric floor: is the refined pose's loss below the true pose's?
-    l_true = full_loss(nerf, images, k, gt, s)
-    l_ref = full_loss(nerf, images, k, best["c2w"], s)
-    res["floor"] = {"refined_below_truth": float((l_ref < l_true).double().mean()),
-                    "loss_true_median": float(l_true.median()),
-                    "loss_refined_median": float(l_ref.median())}
-    print(f"  {scene}: refined loss below the true pose's for "
-          f"{100 * res['floor']['refined_below_truth']:.0f} % of images", flush=True)
+    _floor(res, nerf, best_images, k, best_gt, best, s, scene)
 
     # Basin: true poses perturbed at growing magnitudes.
-    nb = max(2, idx.numel() // 2)
+    nb = max(2, idx.numel() // 3)
     groups, final_t, final_r = [], [], []
     for gi, (tm, rd) in enumerate(BASIN):
         init = pm_rvs.perturb_poses(gt[:nb].float(), tm * scale, rd, seed=100 + gi)
@@ -165,7 +178,7 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
                                              torch.tensor(final_r), t_threshold=SUCCESS[0],
                                              r_threshold_deg=SUCCESS[1])
     res["basin"] = {"magnitudes": BASIN, "rates": rates.tolist(), "counts": counts.tolist(),
-                    "iterations": mid}
+                    "iterations": mid, "images": nb}
     plot = runs / f"refine_basin_{scene}.png"
     pm_report.plot_basin(BASIN, rates, plot, counts=counts.tolist(), threshold=SUCCESS,
                          apr_error=(res["init"]["apr"]["t"], res["init"]["apr"]["r"]),
@@ -174,6 +187,18 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     res["basin"]["plot"] = str(plot)
     print(f"  {scene}: basin {[round(x, 2) for x in rates.tolist()]} -> {plot}", flush=True)
     return res
+
+
+def _floor(res, nerf, images, k, gt, best, s, scene) -> None:
+    """The photometric floor: is the refined pose's loss (at the second budget) below the
+    true pose's?"""
+    l_true = full_loss(nerf, images, k, gt, s)
+    l_ref = full_loss(nerf, images, k, best["c2w"], s)
+    res["floor"] = {"refined_below_truth": float((l_ref < l_true).double().mean()),
+                    "loss_true_median": float(l_true.median()),
+                    "loss_refined_median": float(l_ref.median())}
+    print(f"  {scene}: refined loss below the true pose's for "
+          f"{100 * res['floor']['refined_below_truth']:.0f} % of images", flush=True)
 
 
 def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
@@ -200,26 +225,36 @@ def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
             lines.append(f"| {start} | {how}{n} | {r['t']:.3f} | {r['r']:.2f} | "
                          f"{100 * r['under']:.0f} % | {r['iterations']:.1f} | "
                          f"{100 * r['converged']:.0f} % | {r['ms_per_image']:.0f} |")
-        best = res["runs"][f"apr_lm_{budgets[-1]}"]
-        lines += ["", f"Refined / initial median (Exp. 4 start, {budgets[-1]} iterations): "
-                  f"translation {best['t'] / a['t']:.2f}x, rotation {best['r'] / a['r']:.2f}x "
-                  "(target <= 0.2x each).",
+        ratios = []
+        for n in budgets:
+            r = res["runs"][f"apr_lm_{n}"]
+            start = r.get("init", a)  # the longest budget runs on half the images
+            ratios.append(f"{n} iterations {r['t'] / start['t']:.2f}x / "
+                          f"{r['r'] / start['r']:.2f}x")
+        lines += ["", "Refined / initial median, translation / rotation (Exp. 4 start; the "
+                  "target is <= 0.2x each): " + ", ".join(ratios) + ".",
                   f"Photometric floor: the refined pose's loss (full resolution) is below the "
                   f"true pose's for {100 * res['floor']['refined_below_truth']:.0f} % of the "
                   f"images (median loss {res['floor']['loss_refined_median']:.2e} refined, "
-                  f"{res['floor']['loss_true_median']:.2e} at the truth).",
-                  "Basin (true poses perturbed by the RVS sampler; share under 0.05 / 1 deg "
-                  f"after {res['basin']['iterations']} iterations): " +
-                  ", ".join(f"{t} / {r} deg: {100 * x:.0f} %" for (t, r), x in
-                            zip(res["basin"]["magnitudes"], res["basin"]["rates"])) +
-                  f" (plot: `{res['basin']['plot']}`).", ""]
+                  f"{res['floor']['loss_true_median']:.2e} at the truth)."]
+        if "basin" in res:
+            lines.append(
+                "Basin (true poses perturbed by the RVS sampler; share under 0.05 / 1 deg "
+                f"after {res['basin']['iterations']} iterations, {res['basin']['images']} "
+                "images): " + ", ".join(f"{t} / {r} deg: {100 * x:.0f} %" for (t, r), x in
+                                       zip(res["basin"]["magnitudes"], res["basin"]["rates"]))
+                + f" (plot: `{res['basin']['plot']}`).")
+        lines.append("")
     return "\n".join(lines)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--scenes", default="lego")
+    p.add_argument("--scenes", default=None, help="default: lego,fox (--quick: lego)")
+    p.add_argument("--set", action="append", default=[], metavar="[SCENE:]KEY=VALUE",
+                   help="override a setting of the accuracy section's config, for one scene "
+                        "or all (e.g. fox:stage2.steps=1500 for a NeRF-P trained so)")
     p.add_argument("--images", type=int, default=24)
     p.add_argument("--budgets", default="10,30,100",
                    help="iteration budgets from the APR (the second also for retrieval, Adam "
@@ -233,15 +268,32 @@ def main() -> None:
     budgets = [int(x) for x in args.budgets.split(",")]
     if args.quick:
         args.images, budgets = min(args.images, 4), [3]
+    if args.scenes is None:
+        args.scenes = "lego" if args.quick else "lego,fox"
+    overrides: dict[str, dict] = {}
+    for item in args.set:
+        where, _, kv = item.rpartition(":") if ":" in item.split("=")[0] else ("", "", item)
+        key, _, value = kv.partition("=")
+        v: object = value
+        for conv in (int, float):
+            try:
+                v = conv(value)
+                break
+            except ValueError:
+                pass
+        for sc in ([where] if where else args.scenes.split(",")):
+            overrides.setdefault(sc, {})[key] = v
     if args.out is None:
         args.out = Path("out/bench_refine_quick" if args.quick else "out/bench_accuracy")
     results = []
-    for scene in args.scenes.split(","):
+    for j, scene in enumerate(args.scenes.split(",")):
         if not (B.DATA / scene).is_dir():
             print(f"  {scene}: skipped: {B.DATA / scene} not found")
             continue
         t0 = time.perf_counter()
-        r = run_scene(scene, args.quick, args.images, budgets, args.out)
+        r = run_scene(scene, args.quick, args.images, budgets, args.out, extras=j == 0,
+                      overrides=overrides.get(scene))
+        r["overrides"] = overrides.get(scene, {})
         r["s"] = time.perf_counter() - t0
         results.append(r)
     print(markdown(results, budgets))

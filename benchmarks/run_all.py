@@ -41,7 +41,7 @@ ROOT = HERE.parent
 TITLES = {
     "fields": "NeRF training: MLP field against hash field (time to PSNR), PMNet from each",
     "accuracy": "Localisation accuracy on real data (lego, fox): Exp. 1-6 against retrieval",
-    "refine": "Test-time pose refinement against NeRF-P (lego): from the APR and retrieval",
+    "refine": "Test-time pose refinement against NeRF-P (lego, fox): from the APR and retrieval",
     "backbones": "APR backbones trained from scratch: validation error against training time",
     "render": "Full PoseMap rendering against plain PyTorch",
     "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",

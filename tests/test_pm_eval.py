@@ -277,3 +277,28 @@ def test_refine_paths_agree(apr_run, binary, tmp_path):
     # A missing NeRF checkpoint is a clear error.
     r = run(binary, "--checkpoint", path, "--refine", 1, "--nerf", tmp_path / "none.safetensors")
     assert r.returncode == 2 and "none.safetensors" in r.stderr
+
+
+def test_unlabelled_test_frames_are_left_out_unless_asked(apr_run, binary, tmp_path):
+    """A PMNet_ud run saw `apr.unlabelled_fraction` of the test split without poses: pm-eval
+    scores the rest, the same frames as `pmrs.data.split_unlabelled` with the run's seed."""
+    cfg, _, path = apr_run
+    state = ckpt.read_state(path)
+    assert state["unlabelled"] == {"fraction": 0.0, "seed": cfg.seed}
+    state["unlabelled"]["fraction"] = 0.5
+    ud = tmp_path / "ud.safetensors"
+    ckpt.save_checkpoint(ud, ckpt.read_tensors(path), state=state)
+    r = run(binary, "--checkpoint", ud, "--json", tmp_path / "r.json", "--data", cfg.data.root)
+    assert r.returncode == 0, r.stderr
+    report = json.loads((tmp_path / "r.json").read_text())
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=False,
+                               train_every=1, test_every=1)
+    unl, labelled = pm_data.split_unlabelled(scene.test, 0.5, seed=cfg.seed)
+    assert [f["name"] for f in report["frames"]] == list(labelled.names)
+    assert len(unl) > 0 and "left out" in r.stdout
+    r = run(binary, "--checkpoint", ud, "--json", tmp_path / "all.json", "--data",
+            cfg.data.root, "--include-unlabelled")
+    assert r.returncode == 0, r.stderr
+    everything = json.loads((tmp_path / "all.json").read_text())
+    assert len(everything["frames"]) == len(scene.test)

@@ -1345,6 +1345,20 @@ fn json_i64(v: &serde_json::Value, key: &str, p: &Path) -> Result<i64> {
         })
 }
 
+/// The unlabelled part of the test split an APR run set aside (`state.unlabelled`: the
+/// fraction and the seed of `pmrs.data.split_unlabelled`, else `apr.unlabelled_fraction` and
+/// `seed` of the state's `config`); `None` when the checkpoint records neither (written
+/// before pm-eval left those frames out).
+pub fn unlabelled_split(ck: &Checkpoint) -> Option<(f64, u64)> {
+    let get = |f: &str, s: &str| {
+        let fraction = ck.state.pointer(f)?.as_f64()?;
+        let seed = ck.state.pointer(s)?.as_u64()?;
+        Some((fraction, seed))
+    };
+    get("/unlabelled/fraction", "/unlabelled/seed")
+        .or_else(|| get("/config/apr/unlabelled_fraction", "/config/seed"))
+}
+
 /// Build the NeRF-P of a NeRF checkpoint (its `state.config.model`), variables loaded and
 /// frozen, on `device`.
 pub fn build_nerf(ck: &Checkpoint, device: Device) -> Result<crate::NerfModel> {

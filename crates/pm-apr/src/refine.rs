@@ -797,14 +797,7 @@ fn group_loss(
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
     let (rgb, plain) = render_full(
-        model,
-        &pose,
-        level.intr,
-        level.up,
-        hist,
-        sel,
-        settings,
-        sigma,
+        model, &pose, level.intr, level.up, hist, sel, settings, sigma,
     )?;
     let tgt = level.target.f_index_select(0, sel)?;
     let mut l = image_loss(&rgb, &tgt, &cfg.robust)?;

@@ -76,6 +76,8 @@ pub fn thumbnail_descriptors(images: &Tensor, size: i64) -> Result<Tensor> {
             format!("expected a thumbnail size >= 1, got {size}"),
         ));
     }
+    // [N, 3, size, size] descriptors, before anything is allocated.
+    check::alloc_size("size", &[shape[0], 3, size, size], "descriptor values")?;
     let kind = check::kind_of("images", images)?;
     let compute = match kind {
         Kind::Double => Kind::Double,

@@ -219,6 +219,7 @@ pub fn sample_pdf(bins: &Tensor, weights: &Tensor, n: i64, seed: Option<u64>) ->
             format!("expected >= 1 samples, got {n}"),
         ));
     }
+    check::alloc_size("n", &[w[0], n], "samples")?;
     check::finite("weights", weights, Some(0.0))?;
     let (r, m) = (w[0], w[1]);
     tch::no_grad(|| -> Result<Tensor> {

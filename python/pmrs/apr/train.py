@@ -546,7 +546,11 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
                     "backbone": cfg.apr.backbone},
             "world": data.world, "image_size": [k.width, k.height],
             "intrinsics": [k.fx, k.fy, k.cx, k.cy],
-            "data": config_to_dict(cfg)["data"], "pose_format": "c2w 3x4 row-major, NeRF world, "
+            "data": config_to_dict(cfg)["data"],
+            # The test frames PMNet_ud may see without poses (pmrs.data.split_unlabelled of the
+            # test split), so that pm-eval leaves them out of its scores.
+            "unlabelled": {"fraction": cfg.apr.unlabelled_fraction, "seed": cfg.seed},
+            "pose_format": "c2w 3x4 row-major, NeRF world, "
             "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
             # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
             # folder of this one, and the render settings the APR was trained with.

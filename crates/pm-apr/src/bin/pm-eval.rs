@@ -127,6 +127,11 @@ struct Cli {
     /// A name not in the split is an error.
     #[arg(long, value_name = "FILE")]
     frames: Option<PathBuf>,
+    /// Also score the test frames that PMNet_ud fine-tuned on without their poses (by default
+    /// the unlabelled part, `apr.unlabelled_fraction` of the test split drawn with the run's
+    /// seed as in training, is left out of the test split's scores).
+    #[arg(long)]
+    include_unlabelled: bool,
     /// Also score the retrieval baseline: each evaluated frame takes the pose of the training
     /// frame with the most similar 32x32 thumbnail (normalised cross-correlation); its
     /// medians and recalls are printed beside the APR's and written as "retrieval" in --json.
@@ -230,8 +235,31 @@ fn run(cli: &Cli) -> Result<()> {
             e
         }
     })?;
+    let labelled;
     let all = match cli.split {
-        Split::Test => &scene.test,
+        Split::Test => match eval::unlabelled_split(&ck) {
+            Some((fraction, seed)) if fraction > 0.0 && !cli.include_unlabelled => {
+                let (unlabelled, rest) =
+                    pm_render::data::split_unlabelled(&scene.test, fraction, seed)
+                        .context("splitting off the unlabelled test frames")?;
+                println!(
+                    "test split: {} labelled frames scored; {} unlabelled ones (apr.unlabelled_fraction \
+                     {fraction}, seed {seed}) left out (--include-unlabelled scores them too)",
+                    rest.len(),
+                    unlabelled.len()
+                );
+                labelled = rest;
+                &labelled
+            }
+            None => {
+                println!(
+                    "test split: the checkpoint does not record an unlabelled part; every test \
+                     frame is scored"
+                );
+                &scene.test
+            }
+            _ => &scene.test,
+        },
         Split::Train => &scene.train,
     };
     let selected;
