@@ -281,6 +281,21 @@ def _setup_image(kind: str) -> Callable[[Path], list[Path]]:
     return setup
 
 
+def _setup_pose_file(root: Path) -> list[Path]:
+    lines = ["# pmrs refine: name qw qx qy qz tx ty tz"]
+    for i in range(4):
+        q, t = _w2c_quat(_opencv(_ring(i, 4)))
+        lines.append(f"seq-01/frame-{i:06d} " + " ".join(f"{v:.9f}" for v in q + t) + " 1 30")
+    (root / "poses.txt").write_text("\n".join(lines) + "\n")
+    return [root / "poses.txt"]
+
+
+def _run_pose_file(root: Path) -> None:
+    from pmrs.refine import read_pose_file
+
+    read_pose_file(root / "poses.txt")
+
+
 def _setup_selftest(root: Path) -> list[Path]:
     (root / "x.txt").write_text("0 1 2 3\n")
     return [root / "x.txt"]
@@ -312,6 +327,7 @@ TARGETS = {t.name: t for t in [
     Target("config", _setup_config, _run_config),
     Target("png", _setup_image("png"), _scene_runner("transforms")),
     Target("jpeg", _setup_image("jpeg"), _scene_runner("transforms")),
+    Target("pose_file", _setup_pose_file, _run_pose_file),
     Target("selftest_exception", _setup_selftest, _run_selftest("exception")),
     Target("selftest_crash", _setup_selftest, _run_selftest("crash")),
     Target("selftest_hang", _setup_selftest, _run_selftest("hang")),

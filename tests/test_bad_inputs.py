@@ -121,6 +121,11 @@ def _checkpoint_without_apr(tmp: Path) -> None:
     pmrs.Localizer.load(p)
 
 
+def _pose_file(tmp: Path, data: bytes) -> None:
+    (tmp / "poses.txt").write_bytes(data)
+    pmrs.refine.read_pose_file(tmp / "poses.txt")
+
+
 def _refine_with(c2w=None, **options):
     from test_refine import HIST, K as K_REFINE, S, _model, _pose
 
@@ -254,6 +259,10 @@ CASES = [
     ("thumbnails_size_2^31",
      lambda t: retrieval.thumbnail_descriptors(torch.rand(2, 8, 8, 3), 2**31),
      InvalidValueError, ["size"]),
+    ("pose_file_not_utf8", lambda t: _pose_file(t, b"frame 1 0 0 0 0 0 0\xff\n"),
+     DatasetError, ["poses.txt", "UTF-8"]),
+    ("pose_file_zero_quaternion", lambda t: _pose_file(t, b"frame 0 0 0 0 1 2 3\n"),
+     DatasetError, ["poses.txt:1", "zero"]),
     ("refine_not_a_rotation",
      lambda t: _refine_with(c2w=torch.eye(4)[:3][None] * 2.0),
      InvalidValueError, ["c2w"]),

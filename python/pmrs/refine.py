@@ -254,8 +254,15 @@ def read_pose_file(path: str | os.PathLike) -> list[tuple[str, torch.Tensor]]:
     p = Path(path)
     if not p.is_file():
         raise PmFileNotFoundError(2, f"pose file not found: {p}", str(p))
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        # Found by the fuzzer (tests/fuzz.py, target pose_file): a bare UnicodeDecodeError.
+        raise DatasetError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from e
+    except OSError as e:
+        raise DatasetError(f"{p}: cannot be read: {e}") from e
     out = []
-    for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
