@@ -1044,7 +1044,15 @@ fn level_target(
         return Ok((*intr, images.shallow_clone()));
     }
     let lk = intr.scaled(factor as f64)?;
-    let x = images
+    let x = blur(&area_downsample(images, &lk, factor)?, sigma)?;
+    Ok((lk, x.f_permute([0, 2, 3, 1])?.f_contiguous()?))
+}
+
+/// Area-downsample images `[B, H, W, 3]` by `factor` to the level `lk` (`[B, 3, h, w]`; the
+/// rows and columns beyond `factor * h`, `factor * w` dropped, as [`Intrinsics::scaled`]
+/// does). The one downsampling of both the query image and a supersampled render.
+fn area_downsample(images: &Tensor, lk: &Intrinsics, factor: i64) -> Result<Tensor> {
+    Ok(images
         .f_permute([0, 3, 1, 2])?
         .f_narrow(2, 0, lk.height * factor)?
         .f_narrow(3, 0, lk.width * factor)?
@@ -1055,9 +1063,7 @@ fn level_target(
             false,
             true,
             None,
-        )?;
-    let x = blur(&x, sigma)?;
-    Ok((lk, x.f_permute([0, 2, 3, 1])?.f_contiguous()?))
+        )?)
 }
 
 /// Separable Gaussian blur of `[B, 3, h, w]` (replicated borders); identity for `sigma = 0`.
@@ -1116,19 +1122,7 @@ fn render_full(
     let out = model.render_rays(&o, &d, &h, settings, false)?;
     let mut img = out.rgb.f_reshape([g, rk.height, rk.width, 3])?;
     if let Some((_, factor)) = up {
-        img = img
-            .f_permute([0, 3, 1, 2])?
-            .f_narrow(2, 0, lk.height * factor)?
-            .f_narrow(3, 0, lk.width * factor)?
-            .f_avg_pool2d(
-                [factor, factor],
-                [factor, factor],
-                [0, 0],
-                false,
-                true,
-                None,
-            )?
-            .f_permute([0, 2, 3, 1])?;
+        img = area_downsample(&img, lk, factor)?.f_permute([0, 2, 3, 1])?;
     }
     let blurred = if sigma > 0.0 {
         blur(&img.f_permute([0, 3, 1, 2])?, sigma)?.f_permute([0, 2, 3, 1])?
@@ -1509,6 +1503,34 @@ mod tests {
         .expect("4x4");
         assert_eq!(d.c2w.size(), vec![1, 4, 4]);
         assert_eq!(f64::try_from(d.c2w.get(0).get(3).get(3)).expect("w"), 1.0);
+    }
+
+    #[test]
+    fn a_supersampled_coarse_level_scores_the_true_pose_of_a_render_zero() {
+        // The query is the NeRF's own full-resolution render: downsampling the full-resolution
+        // render (supersample) reproduces the level target exactly, one ray per level pixel
+        // does not (it samples the field between the full-resolution rays).
+        let m = model(Kind::Double);
+        let p = pose(Kind::Double);
+        let img = target(&m, &p);
+        let first_loss = |supersample: bool| {
+            let cfg = RefineConfig {
+                iterations: 2,
+                levels: 2,
+                coarse_fraction: 0.5,
+                supersample,
+                ..Default::default()
+            };
+            // The histogram the target was rendered with (not the image's own).
+            let h = hist(Kind::Double);
+            let out =
+                refine(&m, &img, &intr(), &p, Some(&h), &settings(), &cfg, None).expect("refine");
+            out.losses.double_value(&[0, 0])
+        };
+        let (sup, single) = (first_loss(true), first_loss(false));
+        assert!(sup < 1e-20, "supersampled loss at the truth {sup:e}");
+        // (measured 1.2e-6: the single-ray level is biased at the truth)
+        assert!(single > 1e-8, "single-ray loss at the truth {single:e}");
     }
 
     #[test]
