@@ -262,6 +262,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="runs folder [default: out/bench_accuracy, the accuracy section's; "
                         "--quick: out/bench_refine_quick, its own small runs]")
+    p.add_argument("--extras", default=None, metavar="SCENE",
+                   help="the scene of the Adam comparison and the basin [default: the first "
+                        "of --scenes; 'none': no scene] (to measure the scenes in separate runs)")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     torch.set_num_threads(2)
@@ -286,12 +289,13 @@ def main() -> None:
     if args.out is None:
         args.out = Path("out/bench_refine_quick" if args.quick else "out/bench_accuracy")
     results = []
-    for j, scene in enumerate(args.scenes.split(",")):
+    extras = args.extras or args.scenes.split(",")[0]
+    for scene in args.scenes.split(","):
         if not (B.DATA / scene).is_dir():
             print(f"  {scene}: skipped: {B.DATA / scene} not found")
             continue
         t0 = time.perf_counter()
-        r = run_scene(scene, args.quick, args.images, budgets, args.out, extras=j == 0,
+        r = run_scene(scene, args.quick, args.images, budgets, args.out, extras=scene == extras,
                       overrides=overrides.get(scene))
         r["overrides"] = overrides.get(scene, {})
         r["s"] = time.perf_counter() - t0

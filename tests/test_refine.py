@@ -212,3 +212,24 @@ def test_localizer_rejects_nonsense_images_with_named_errors(tmp_path):
     ckpt.save_checkpoint(path, {"w": torch.zeros(1)}, None, {"format": "pmrs-apr-1"})
     with pytest.raises(pmrs.CheckpointError, match="apr, world, image_size"):
         Localizer.load(path)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_recovers_its_own_render_like_the_cpu(scene):
+    m, p, img = scene
+    gpu = NerfModel(width=32, depth=3, skip=1, pos_freqs=4, dir_freqs=2, appearance_dim=4,
+                    transient=False, pose_feature_dim=8, device="cuda")
+    gpu.load_state_dict(m.state_dict())
+    init = _perturbed(p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01])
+    kw = dict(iterations=30, levels=2, seed=3)
+    cpu = R.refine(m, img, K, init, S, **kw)
+    out = R.refine(gpu, img.cuda(), K, init.cuda(), S, **kw)
+    assert out.c2w.is_cuda
+    t0, r0 = _errors(init, p)
+    t1, r1 = _errors(out.c2w.cpu(), p)
+    assert t1 < 0.1 * t0 and r1 < 0.1 * r0, (t0, r0, t1, r1)
+    # Same algorithm, other kernels: the two end at the same pose up to float32 rounding.
+    diff = (out.c2w.cpu() - cpu.c2w).abs().max()
+    assert diff < 1e-4, diff
+    again = R.refine(gpu, img.cuda(), K, init.cuda(), S, **kw)
+    assert torch.equal(again.c2w, out.c2w)
