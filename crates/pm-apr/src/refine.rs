@@ -406,15 +406,11 @@ pub fn refine(
     for (level, &(factor, n_iter)) in schedule.iter().enumerate() {
         let finest = factor == 1;
         let (lk, target) = level_target(&images, intr, factor, config_.blur_sigma)?;
-        let pixels_all = lk.height * lk.width;
-        let full = !finest || config_.pixels >= pixels_all;
-        let per_image = if !finest && config_.supersample {
-            intr.height * intr.width
-        } else if full {
-            pixels_all
-        } else {
-            config_.pixels
-        };
+        let LevelRays {
+            full,
+            up,
+            per_image,
+        } = level_rays(config_, intr, &lk, factor);
         let group = (config_.chunk / per_image.max(1)).max(1);
         let mut m = Tensor::f_zeros([b, 6], (kind, device))?;
         let mut v = Tensor::f_zeros([b, 6], (kind, device))?;
@@ -437,7 +433,7 @@ pub fn refine(
                 let xi = leaf.f_index_select(0, &sel)?;
                 let level_ref = Level {
                     intr: &lk,
-                    up: (!finest && config_.supersample).then_some((intr, factor)),
+                    up,
                     target: &target,
                     full,
                     finest,
@@ -613,16 +609,11 @@ fn refine_lm(
         for (level, &(factor, n_iter)) in schedule.iter().enumerate() {
             let finest = factor == 1;
             let (lk, target) = level_target(images, intr, factor, cfg.blur_sigma)?;
-            let pixels_all = lk.height * lk.width;
-            let full = !finest || cfg.pixels >= pixels_all;
-            let up = (!finest && cfg.supersample).then_some((intr, factor));
-            let per_image = if up.is_some() {
-                intr.height * intr.width
-            } else if full {
-                pixels_all
-            } else {
-                cfg.pixels
-            };
+            let LevelRays {
+                full,
+                up,
+                per_image,
+            } = level_rays(cfg, intr, &lk, factor);
             // 8 renders per image and iteration, all within `chunk` rays.
             let group = (cfg.chunk / (8 * per_image).max(1)).max(1);
             let mut lambda = vec![1e-3f64; bu];
@@ -752,6 +743,43 @@ fn refine_lm(
         Ok(())
     })?;
     Ok((pose, trace))
+}
+
+/// How a pyramid level is rendered (the same for both optimisers).
+struct LevelRays<'a> {
+    /// Whole images (every coarse level; the finest when `pixels` covers it), else `pixels`
+    /// sampled pixels.
+    full: bool,
+    /// Supersampling (coarse levels with `supersample`): the full-resolution intrinsics and
+    /// the level's factor.
+    up: Option<(&'a Intrinsics, i64)>,
+    /// Rays rendered per image and pose.
+    per_image: i64,
+}
+
+/// The rendering of the level `lk`, `factor` times coarser than `intr`.
+fn level_rays<'a>(
+    cfg: &RefineConfig,
+    intr: &'a Intrinsics,
+    lk: &Intrinsics,
+    factor: i64,
+) -> LevelRays<'a> {
+    let finest = factor == 1;
+    let pixels_all = lk.height * lk.width;
+    let full = !finest || cfg.pixels >= pixels_all;
+    let up = (!finest && cfg.supersample).then_some((intr, factor));
+    let per_image = if up.is_some() {
+        intr.height * intr.width
+    } else if full {
+        pixels_all
+    } else {
+        cfg.pixels
+    };
+    LevelRays {
+        full,
+        up,
+        per_image,
+    }
 }
 
 /// One pyramid level as the loss sees it.

@@ -159,7 +159,8 @@ pub fn check_camera(k: &Intrinsics, d: Option<&Distortion>) -> std::result::Resu
         let fov_deg = 2.0 * (0.5 * size as f64 / f).atan().to_degrees();
         if !(lo..=hi).contains(&fov_deg) {
             return Err(format!(
-                "field of view in {axis} is {fov_deg:.3} deg (f{axis} = {f:e} px over {size} px),                  expected {lo}..{hi} deg"
+                "field of view in {axis} is {fov_deg:.3} deg (f{axis} = {f:e} px over {size} px), \
+                 expected {lo}..{hi} deg"
             ));
         }
     }
@@ -198,13 +199,16 @@ pub fn check_camera(k: &Intrinsics, d: Option<&Distortion>) -> std::result::Resu
         let factor = rd / r;
         if !(1.0 / DISTORTION_MAX_FACTOR..=DISTORTION_MAX_FACTOR).contains(&factor) {
             return Err(format!(
-                "distortion k1 = {}, k2 = {} scales the radius by {factor:.3e} at normalised                  radius {r:.3} (the image corners are at {r_max:.3}), expected within                  {DISTORTION_MAX_FACTOR}x either way",
+                "distortion k1 = {}, k2 = {} scales the radius by {factor:.3e} at normalised \
+                 radius {r:.3} (the image corners are at {r_max:.3}), expected within \
+                 {DISTORTION_MAX_FACTOR}x either way",
                 d.k1, d.k2
             ));
         }
         if rd <= last {
             return Err(format!(
-                "distortion k1 = {}, k2 = {} folds the image over (the distorted radius stops                  growing at normalised radius {r:.3}; corners at {r_max:.3})",
+                "distortion k1 = {}, k2 = {} folds the image over (the distorted radius stops \
+                 growing at normalised radius {r:.3}; corners at {r_max:.3})",
                 d.k1, d.k2
             ));
         }
