@@ -15,11 +15,12 @@ through the renderer instead. Coarse to fine: ``levels`` pyramid levels at 2^k t
 resolution (whole level images, area-downsampled and Gaussian-blurred on both sides, for a
 basin as wide as an APR's errors; ``coarse_fraction`` of the iterations), then ``pixels``
 random pixels per image at full resolution (every pixel of a small image; one fixed set, or
-fresh each iteration with ``resample``) for precision, where most iterations go. Images of a batch are refined together; each stops once its
-updates stay below ``tol_t`` / ``tol_r_deg`` (or its steps are rejected) for ``patience``
-iterations (``converged``) or at the budget. Deterministic for a seed. The optional feature
-term (``feature_weight`` with an ``apr``) adds ``1 - cos`` of the APR's DFNet features of
-image and render at the coarse levels.
+fresh each iteration with ``resample``) for precision, where most iterations go. Images of
+a batch are refined together; each stops once its updates stay below ``tol_t`` /
+``tol_r_deg`` (or its steps are rejected) for ``patience`` iterations (``converged``) or
+at the budget. Deterministic for a seed. The optional feature term (``feature_weight`` with
+an ``apr``) adds ``1 - cos`` of the APR's DFNet features of image and render at the coarse
+levels.
 
 What bounds the result is the NeRF: refinement finds the NeRF's photometric optimum, which on
 a small or imperfect NeRF need not be the true pose (BENCHMARKS.md, *refinement*, measures
