@@ -99,9 +99,14 @@ def full_loss(nerf, images, k, c2w, settings) -> torch.Tensor:
     return out.losses[:, 0]
 
 
+PARTS = ("budgets", "retrieval", "floor", "adam", "basin")
+
+
 def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path,
-              extras: bool = True, overrides: dict | None = None) -> dict:
-    """One scene; ``extras``: also the Adam comparison and the basin."""
+              extras: bool = True, overrides: dict | None = None,
+              parts: tuple[str, ...] = PARTS) -> dict:
+    """One scene; ``extras``: also the Adam comparison and the basin; ``parts``: which of
+    :data:`PARTS` to run (the floor needs the second budget's run)."""
     cfg = ensure_runs(scene, quick, runs, overrides)
     data = T.load_apr_data(cfg)
     nerf = T.load_nerf(cfg, "cpu")
@@ -132,9 +137,10 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
               f"{r['ms_per_image']:.0f} ms/image", flush=True)
 
     best = None
-    for j, n in enumerate(budgets):
-        if j == len(budgets) - 1 and len(budgets) > 1:
-            # The longest budget on every other image (half the time).
+    mid = budgets[min(1, len(budgets) - 1)]
+    for j, n in enumerate(budgets if "budgets" in parts else []):
+        if j == len(budgets) - 1 and len(budgets) > 2:
+            # The longest of three or more budgets on every other image (half the time).
             half = torch.arange(0, idx.numel(), 2)
             r = run_refine(nerf, images[half], k, init_apr[half], s, gt[half], scale,
                            iterations=n)
@@ -144,32 +150,35 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
             r = run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=n)
         record(f"apr_lm_{n}", r)
         best = r if j == min(1, len(budgets) - 1) else best
-    mid = budgets[min(1, len(budgets) - 1)]
-    record(f"retrieval_lm_{mid}",
-           run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=mid))
-    best_images = images if "images" not in best else images[torch.arange(0, idx.numel(), 2)]
-    best_gt = gt if "images" not in best else gt[torch.arange(0, idx.numel(), 2)]
+    if "retrieval" in parts:
+        record(f"retrieval_lm_{mid}",
+               run_refine(nerf, images, k, init_ret, s, gt, scale, iterations=mid))
+    if "floor" in parts and best is not None:
+        sub = torch.arange(0, idx.numel(), 2) if "images" in best else torch.arange(idx.numel())
+        _floor(res, nerf, images[sub], k, gt[sub], best, s, scene)
     few = max(2, idx.numel() // 3)
-    if not extras:
-        _floor(res, nerf, best_images, k, best_gt, best, s, scene)
-        return res
-    r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
-                   iterations=mid, method="adam", lr=0.005, lr_final=0.0005)
-    r["images"] = few
-    record(f"apr_adam_{mid}", r)
-    lm_few = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
-                        iterations=mid)
-    lm_few["images"] = few
-    record(f"apr_lm_{mid}_same_images_as_adam", lm_few)
+    if extras and "adam" in parts:
+        r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
+                       iterations=mid, method="adam", lr=0.005, lr_final=0.0005)
+        r["images"] = few
+        record(f"apr_adam_{mid}", r)
+        lm_few = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,
+                            iterations=mid)
+        lm_few["images"] = few
+        record(f"apr_lm_{mid}_same_images_as_adam", lm_few)
+    if extras and "basin" in parts:
+        _basin(res, nerf, images, k, gt, s, scale, mid, runs, scene)
+    return res
 
-    _floor(res, nerf, best_images, k, best_gt, best, s, scene)
 
-    # Basin: true poses perturbed at growing magnitudes.
-    nb = max(2, idx.numel() // 3)
+def _basin(res, nerf, images, k, gt, s, scale, iterations, runs, scene) -> None:
+    """Refinement from true poses perturbed by the RVS sampler at growing magnitudes."""
+    nb = max(2, images.shape[0] // 3)
     groups, final_t, final_r = [], [], []
+    t0 = time.perf_counter()
     for gi, (tm, rd) in enumerate(BASIN):
         init = pm_rvs.perturb_poses(gt[:nb].float(), tm * scale, rd, seed=100 + gi)
-        ref = refine(nerf, images[:nb], k, init, s, iterations=mid)
+        ref = refine(nerf, images[:nb], k, init, s, iterations=iterations)
         t, r = pm_metrics.pose_errors(ref.c2w.double(), gt[:nb])
         groups += [gi] * nb
         final_t += (t / scale).tolist()
@@ -178,15 +187,29 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
                                              torch.tensor(final_r), t_threshold=SUCCESS[0],
                                              r_threshold_deg=SUCCESS[1])
     res["basin"] = {"magnitudes": BASIN, "rates": rates.tolist(), "counts": counts.tolist(),
-                    "iterations": mid, "images": nb}
+                    "iterations": iterations, "images": nb,
+                    "ms_per_image": 1e3 * (time.perf_counter() - t0) / (nb * len(BASIN))}
     plot = runs / f"refine_basin_{scene}.png"
     pm_report.plot_basin(BASIN, rates, plot, counts=counts.tolist(), threshold=SUCCESS,
                          apr_error=(res["init"]["apr"]["t"], res["init"]["apr"]["r"]),
                          title=f"{scene}: refinement from perturbed true poses "
-                               f"({mid} iterations)", t_unit="units")
+                               f"({iterations} iterations)", t_unit="units")
     res["basin"]["plot"] = str(plot)
     print(f"  {scene}: basin {[round(x, 2) for x in rates.tolist()]} -> {plot}", flush=True)
-    return res
+
+
+def merge(earlier: dict, later: dict) -> dict:
+    """One scene's results from two runs on the same frames: ``later``'s parts win."""
+    if earlier.get("images") != later.get("images") or earlier.get("init") != later.get("init"):
+        raise SystemExit(f"--merge: {later['scene']}: the runs start from different frames "
+                         "or poses (a retrained model?); not merged")
+    out = {**earlier, **{k: v for k, v in later.items() if k != "runs"}}
+    out["runs"] = {**earlier.get("runs", {}), **later.get("runs", {})}
+    for key in ("floor", "basin"):
+        if key not in later and key in earlier:
+            out[key] = earlier[key]
+    out["s"] = earlier.get("s", 0.0) + later.get("s", 0.0)
+    return out
 
 
 def _floor(res, nerf, images, k, gt, best, s, scene) -> None:
@@ -227,23 +250,29 @@ def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
                          f"{100 * r['converged']:.0f} % | {r['ms_per_image']:.0f} |")
         ratios = []
         for n in budgets:
-            r = res["runs"][f"apr_lm_{n}"]
+            r = res["runs"].get(f"apr_lm_{n}")
+            if r is None:
+                continue
             start = r.get("init", a)  # the longest budget runs on half the images
             ratios.append(f"{n} iterations {r['t'] / start['t']:.2f}x / "
                           f"{r['r'] / start['r']:.2f}x")
         lines += ["", "Refined / initial median, translation / rotation (Exp. 4 start; the "
-                  "target is <= 0.2x each): " + ", ".join(ratios) + ".",
-                  f"Photometric floor: the refined pose's loss (full resolution) is below the "
-                  f"true pose's for {100 * res['floor']['refined_below_truth']:.0f} % of the "
-                  f"images (median loss {res['floor']['loss_refined_median']:.2e} refined, "
-                  f"{res['floor']['loss_true_median']:.2e} at the truth)."]
+                  "target is <= 0.2x each): " + (", ".join(ratios) or "not run") + "."]
+        if "floor" in res:
+            fl = res["floor"]
+            lines.append(f"Photometric floor: the refined pose's loss (full resolution) is "
+                         f"below the true pose's for {100 * fl['refined_below_truth']:.0f} % "
+                         f"of the images (median loss {fl['loss_refined_median']:.2e} "
+                         f"refined, {fl['loss_true_median']:.2e} at the truth).")
         if "basin" in res:
             lines.append(
                 "Basin (true poses perturbed by the RVS sampler; share under 0.05 / 1 deg "
                 f"after {res['basin']['iterations']} iterations, {res['basin']['images']} "
                 "images): " + ", ".join(f"{t} / {r} deg: {100 * x:.0f} %" for (t, r), x in
                                        zip(res["basin"]["magnitudes"], res["basin"]["rates"]))
-                + f" (plot: `{res['basin']['plot']}`).")
+                + f" (plot: `{res['basin']['plot']}`"
+                + (f"; {res['basin']['ms_per_image']:.0f} ms per image"
+                   if "ms_per_image" in res["basin"] else "") + ").")
         lines.append("")
     return "\n".join(lines)
 
@@ -265,8 +294,18 @@ def main() -> None:
     p.add_argument("--extras", default=None, metavar="SCENE",
                    help="the scene of the Adam comparison and the basin [default: the first "
                         "of --scenes; 'none': no scene] (to measure the scenes in separate runs)")
+    p.add_argument("--parts", default=",".join(PARTS),
+                   help=f"which measurements to run, some of {','.join(PARTS)} (adam and "
+                        "basin only on the --extras scene; floor needs budgets)")
+    p.add_argument("--merge", type=Path, action="append", default=[], metavar="JSON",
+                   help="results of an earlier run (its --json) to merge this run's into, "
+                        "scene by scene; this run's parts win")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
+    parts = tuple(x for x in args.parts.split(",") if x)
+    for x in parts:
+        if x not in PARTS:
+            raise SystemExit(f"--parts: unknown part {x!r}; expected some of {', '.join(PARTS)}")
     torch.set_num_threads(2)
     budgets = [int(x) for x in args.budgets.split(",")]
     if args.quick:
@@ -296,10 +335,15 @@ def main() -> None:
             continue
         t0 = time.perf_counter()
         r = run_scene(scene, args.quick, args.images, budgets, args.out, extras=scene == extras,
-                      overrides=overrides.get(scene))
+                      overrides=overrides.get(scene), parts=parts)
         r["overrides"] = overrides.get(scene, {})
         r["s"] = time.perf_counter() - t0
         results.append(r)
+    for path in args.merge:
+        earlier = {r["scene"]: r for r in json.loads(path.read_text(encoding="utf-8"))}
+        ran = {r["scene"] for r in results}
+        results = [merge(earlier[r["scene"]], r) if r["scene"] in earlier else r
+                   for r in results] + [r for sc, r in earlier.items() if sc not in ran]
     print(markdown(results, budgets))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

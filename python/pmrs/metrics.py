@@ -17,6 +17,8 @@ dtype on any device; they are copied to the host.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -33,6 +35,7 @@ __all__ = [
     "OutlierAnalysis",
     "pose_errors",
     "summarize",
+    "median_errors",
     "kmeans",
     "outlier_analysis",
 ]
@@ -127,6 +130,20 @@ def summarize(
     """
     d = _summarize(_as_errors(t_err_m), _as_errors(r_err_deg), list(thresholds))
     return PoseSummary(**d)
+
+
+def median_errors(
+    t_err_m: torch.Tensor | Sequence[float], r_err_deg: torch.Tensor | Sequence[float]
+) -> tuple[float, float]:
+    """The medians of :func:`summarize` (the mean of the two middle values), for training
+    loops: ``(nan, nan)`` when an error is not finite (a diverged model is logged and never
+    selected, rather than ending the run with an error)."""
+    t = torch.as_tensor(t_err_m, dtype=torch.float64)
+    r = torch.as_tensor(r_err_deg, dtype=torch.float64)
+    if not (bool(torch.isfinite(t).all()) and bool(torch.isfinite(r).all())):
+        return math.nan, math.nan
+    s = summarize(t, r)
+    return s.t_err_median_m, s.r_err_median_deg
 
 
 def kmeans(

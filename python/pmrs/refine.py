@@ -48,6 +48,7 @@ import torch
 from ._core import refine_defaults as _refine_defaults
 from ._core import refine_poses as _refine_poses
 from .camera import Intrinsics
+from .run import write_atomic
 from .errors import ArgumentTypeError, CheckpointError, PmError, PmFileNotFoundError
 
 __all__ = ["RefineOptions", "RefineResult", "refine", "load_nerf_beside"]
@@ -353,7 +354,5 @@ def refine_pose_file(checkpoint: str | os.PathLike, poses_in: str | os.PathLike,
             nums = " ".join(repr(float(v)) for v in [*qq.tolist(), *ds[j, :3, 3].tolist()])
             lines.append(f"{name} {nums} {int(out.converged[j])} {out.iterations[j]}")
             n_conv += int(out.converged[j])
-    tmp = out_path.with_name(out_path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    os.replace(tmp, out_path)
+    write_atomic(out_path, "\n".join(lines) + "\n")
     return {"frames": len(entries), "converged": n_conv, "s": time.perf_counter() - t0}

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 
 from .. import _core
 from .. import se3 as _se3
+from ..errors import ShapeError
 
 __all__ = ["AprNet", "AprOutput", "pose_loss", "triplet_loss", "feature_distance", "posemap_loss",
            "posemap_l2_loss", "feature_loss", "pose12_to_c2w"]
@@ -127,7 +128,8 @@ def triplet_loss(real: torch.Tensor, rendered: torch.Tensor, margin: float = 0.1
     (mean positive and hardest-negative distances)."""
     b = real.shape[0]
     if b < 2:
-        raise ValueError("triplet_loss: needs a batch of at least 2 (negatives come from it)")
+        raise ShapeError(f"real: triplet_loss needs a batch of at least 2 (negatives come from "
+                         f"it), got shape {tuple(real.shape)}")
     # d[i, j] = d(real_i, rendered_j), every pair of the batch.
     d = feature_distance(real[:, None], rendered[None, :])
     pos = d.diagonal()

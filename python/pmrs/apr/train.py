@@ -66,7 +66,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,8 +82,9 @@ from ..errors import CheckpointError, ConfigError
 from ..nerf import NerfModel, RenderSettings, luminance_histogram
 from ..nerf import checkpoint as ckpt
 from ..nerf.config import TrainConfig, config_to_dict, posemap_stride_for, save_config
-from ..nerf.train import (_StopRequest, load_scene, _ensure_builtin, _lr, _mean, _Log, _seed,
-                          build_model, resolve_device)
+from ..nerf.train import ensure_builtin_scene, build_model, load_scene, resolve_device
+from ..run import RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
+from ..run import progress as run_progress
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
                triplet_loss)
 
@@ -142,7 +142,7 @@ def load_apr_data(cfg: TrainConfig) -> AprData:
     run_dir = Path(cfg.run_dir)
     root = Path(d.root)
     if d.kind == "synthetic":
-        _ensure_builtin(root, 0)
+        ensure_builtin_scene(root, 0)
     world_dir = Path(d.world_dir) if d.world_dir else run_dir
     scene = load_scene(cfg, world_dir)
     n = len(scene.train)
@@ -210,7 +210,7 @@ def _apr_seed(cfg: TrainConfig, stage: int, step: int) -> int:
     """The random stream of an APR run: the run's ``seed`` (which also fixes the splits) plus
     ``apr.seed``, so that repeated APR trainings on the same splits and NeRF differ in it
     alone."""
-    return _seed(cfg.seed + cfg.apr.seed, stage, step)
+    return step_seed(cfg.seed + cfg.apr.seed, stage, step)
 
 
 def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
@@ -298,8 +298,8 @@ def _mean_pose_errors(data: AprData, c2w: torch.Tensor) -> dict[str, Any]:
     the SO(3) projection of the mean rotation matrix) against poses ``c2w``."""
     pred = pose12_to_c2w(_mean_pose12(data)[None]).expand(c2w.shape[0], 3, 4)
     t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
-    return {"median_t_err_m": float((t_err / data.scale).median()),
-            "median_r_err_deg": float(r_err.median())}
+    t_med, r_med = pm_metrics.median_errors(t_err / data.scale, r_err)
+    return {"median_t_err_m": t_med, "median_r_err_deg": r_med}
 
 
 def mean_pose_baseline(data: AprData) -> dict[str, Any]:
@@ -399,7 +399,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
     a = cfg.apr
     w = _weights(cfg, step)
     for g in opt.param_groups:
-        g["lr"] = _lr(a.lr, a.lr_final, step, a.steps)
+        g["lr"] = lr_schedule(a.lr, a.lr_final, step, a.steps)
     gen = torch.Generator().manual_seed(_apr_seed(cfg, 10, step))
     n = data.train_images.shape[0]
     idx = torch.randperm(n, generator=gen)[:a.batch_size].tolist()
@@ -570,8 +570,6 @@ def _relative_nerf(cfg: TrainConfig) -> str | None:
 
 def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
          stop_after: int | None) -> dict[str, Any]:
-    from tqdm import tqdm
-
     is_ud = kind == "pmnet_ud"
     sect = cfg.finetune if is_ud else cfg.apr
     run_dir = Path(cfg.run_dir) / sect.run_name
@@ -611,7 +609,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         if path is not None:
             done, history, best = int(state["step"]), list(state["history"]), state["best"]
     save_config(cfg, run_dir / "config.toml")
-    log = _Log(run_dir, purge_step=done if resume else None)
+    log = RunLog(run_dir, purge_step=done if resume else None)
     cache, pool = _RenderCache.for_run(cfg), _RvsPool()
     if is_ud:
         pool.teacher = teacher
@@ -646,9 +644,9 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         # The starting model's validation (select = "val": kept unless a later one validates
         # better; "last": replaced by the last step's).
         validate(0)
-    stop = _StopRequest()
+    stop = StopRequest()
     interrupted = False
-    bar = tqdm(total=steps, initial=done, disable=not progress, dynamic_ncols=True, desc=kind)
+    bar = run_progress(steps, done, kind, progress)
     t_train = time.perf_counter()
     try:
         for step in range(done, steps):
@@ -682,15 +680,13 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                "val_images": int(data.val_images.shape[0]),
                                "test_images": int(data.test_images.shape[0]),
                                "unlabelled_images": int(data.unlabelled_images.shape[0]),
-                               "losses": {"first": _mean(losses[:5]), "last": _mean(losses[-5:]),
+                               "losses": {"first": mean_or_nan(losses[:5]), "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
     if not interrupted and (run_dir / "best.safetensors").is_file():
         apr.load_state_dict(ckpt.read_tensors(run_dir / "best.safetensors"))
         summary["test"] = evaluate(apr, data.test_images, data.test_c2w, data.scale)
-        tmp = run_dir / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, run_dir / "summary.json")
+        write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     summary["model"] = apr
     return summary
 

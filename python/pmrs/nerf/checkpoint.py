@@ -53,7 +53,6 @@ import errno
 import json
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -64,6 +63,7 @@ from safetensors.torch import save as _st_save
 
 from ..errors import (ArgumentTypeError, CheckpointError, ConfigError, InvalidValueError,
                       PmFileNotFoundError)
+from ..run import write_atomic
 
 __all__ = [
     "FORMAT",
@@ -177,30 +177,6 @@ def _serialise_optimizer(
     return tensors, meta
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tempfile.NamedTemporaryFile(  # noqa: SIM115 -- closed below, kept on success
-        dir=path.parent, prefix=f".{path.name}.", suffix=".tmp", delete=False
-    )
-    try:
-        with tmp:
-            if hasattr(os, "fchmod"):  # NamedTemporaryFile creates 0600 files
-                os.fchmod(tmp.fileno(), 0o644)
-            tmp.write(data)
-            tmp.flush()
-            os.fsync(tmp.fileno())
-        os.replace(tmp.name, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp.name)
-        raise
-    # Best effort: make the rename itself durable.
-    with contextlib.suppress(OSError, AttributeError):
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
 
 
 class _Reader:
@@ -373,7 +349,7 @@ def save_checkpoint(
     except Exception as err:
         raise CheckpointError(f"cannot serialise checkpoint {path}: {err}") from err
     try:
-        _write_atomic(path, data)
+        write_atomic(path, data)
     except OSError as err:
         raise CheckpointError(f"cannot write checkpoint {path}: {err}") from err
 

@@ -108,7 +108,6 @@ import errno
 import math
 import os
 import re
-import tempfile
 import tomllib
 import typing
 from collections.abc import Mapping, Sequence
@@ -119,6 +118,7 @@ from typing import Any, Callable
 import tomli_w
 
 from ..errors import ArgumentTypeError, ConfigError, PmFileNotFoundError
+from ..run import write_atomic
 
 __all__ = [
     "DATA_KINDS",
@@ -950,10 +950,16 @@ def posemap_stride_for(stride: int, height: int, width: int) -> int:
     return max(1, min(POSEMAP_MAX_STRIDE, min(height, width) // POSEMAP_MIN_CELLS))
 
 
-def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+def _merged(base: Mapping[str, Any], layer: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``layer`` laid over it, table by table (a new dict; neither input is
+    changed and nothing of ``layer`` is shared with the result)."""
     out = dict(base)
-    for k, v in changes.items():
-        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    for key, value in layer.items():
+        if isinstance(value, Mapping):
+            below = out.get(key)
+            out[key] = _merged(below if isinstance(below, Mapping) else {}, value)
+        else:
+            out[key] = copy.deepcopy(value)
     return out
 
 
@@ -961,7 +967,7 @@ def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
 # with a smaller table (2^17 entries per level, finest resolution 1024) for 2 CPU cores, 128
 # march steps, a 64^3 occupancy grid and a higher learning rate (hash tables train fast). See
 # BENCHMARKS.md for its speed and quality against the MLP field.
-PRESETS["quick_hash"] = _merge(PRESETS["quick"], {
+PRESETS["quick_hash"] = _merged(PRESETS["quick"], {
     "run_dir": "runs/quick_hash",
     "model": {"field": "hash", "hash_log2_table_size": 17, "hash_max_resolution": 1024},
     "render": {"march_steps": 128},
@@ -1036,14 +1042,6 @@ def _check_layer(layer: Any, source: str) -> None:
             _unknown_key(str(key), str(key), list(types), "the top-level table", source)
 
 
-def _merge(into: dict[str, Any], layer: Mapping[str, Any]) -> None:
-    for key, value in layer.items():
-        if isinstance(value, Mapping):
-            _merge(into.setdefault(key, {}), value)
-        else:
-            into[key] = copy.deepcopy(value)
-
-
 def _build(preset: str | None, layers: Sequence[tuple[str, Mapping[str, Any]]]) -> TrainConfig:
     """defaults <- PRESETS[preset] <- each layer, then construct (and validate)."""
     if preset is not None:
@@ -1052,7 +1050,7 @@ def _build(preset: str | None, layers: Sequence[tuple[str, Mapping[str, Any]]]) 
     merged: dict[str, Any] = {}
     for source, layer in layers:
         _check_layer(layer, source)
-        _merge(merged, layer)
+        merged = _merged(merged, layer)
     merged["preset"] = preset
     sections = {name: cls(**merged.pop(name, {})) for name, cls in _SECTIONS.items()}
     return TrainConfig(**merged, **sections)
@@ -1251,27 +1249,7 @@ def save_config(cfg: TrainConfig, path: str | os.PathLike[str]) -> None:
         "# pmrs nerf train configuration (pmrs.nerf.config); load with --config FILE\n"
         + tomli_w.dumps(_toml_dict(cfg))
     )
-    p = Path(path)
-    parent = p.parent
-    parent.mkdir(parents=True, exist_ok=True)
-    try:
-        mode = p.stat().st_mode & 0o777
-    except FileNotFoundError:
-        mode = 0o644
-    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_atomic(path, text)
 
 
 def replace(cfg: TrainConfig, /, **changes: Any) -> TrainConfig:

@@ -21,9 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +36,8 @@ from ..camera import Intrinsics
 from ..errors import ConfigError, DatasetError
 from . import NerfModel, RenderSettings, luminance_histogram, nerfw_loss, psnr
 from . import checkpoint as ckpt
+from ..run import RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
+from ..run import progress as run_progress
 from .config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 
 __all__ = ["SceneTensors", "load_scene_tensors", "build_model", "train", "evaluate_psnr",
@@ -76,7 +75,7 @@ class SceneTensors:
     world_file: str | None
 
 
-def _ensure_builtin(root: Path, seed: int) -> None:
+def ensure_builtin_scene(root: Path, seed: int) -> None:
     if not (root / "scene.json").is_file():
         pm_synthetic.write_dataset(root, seed=seed)
 
@@ -111,7 +110,7 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
     d = cfg.data
     root = Path(d.root)
     if d.kind == "synthetic":
-        _ensure_builtin(root, 0)
+        ensure_builtin_scene(root, 0)
     world_dir = Path(d.world_dir) if d.world_dir else run_dir
     world_dir.mkdir(parents=True, exist_ok=True)
     scene = load_scene(cfg, world_dir)
@@ -173,19 +172,6 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def _seed(cfg: TrainConfig | int, stage: int, step: int) -> int:
-    # A fixed mixing of (seed, stage, step) into 63 bits: every batch has its own stream.
-    seed = cfg if isinstance(cfg, int) else cfg.seed
-    x = (seed * 0x9E3779B97F4A7C15 + stage * 0xBF58476D1CE4E5B9 + step * 0x94D049BB133111EB)
-    return x % (1 << 63)
-
-
-def _lr(base: float, final: float, step: int, steps: int) -> float:
-    if steps <= 1:
-        return base
-    return base * (final / base) ** (step / (steps - 1))
-
-
 def settings_of(cfg: TrainConfig, scene: SceneTensors, **changes: Any) -> RenderSettings:
     r = cfg.render
     s = RenderSettings(near=scene.near, far=scene.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
@@ -220,14 +206,14 @@ def _ray_batch(scene: SceneTensors, n: int, gen: torch.Generator, device: torch.
 
 def _pose_batch(cfg: TrainConfig, scene: SceneTensors, step: int, device: torch.device):
     s2 = cfg.stage2
-    gen = torch.Generator().manual_seed(_seed(cfg, 2, step))
+    gen = torch.Generator().manual_seed(step_seed(cfg, 2, step))
     idx = torch.randint(scene.c2w.shape[0], (s2.batch_poses,), generator=gen)
     c2w = scene.c2w[idx].clone()
     n_pert = int(round(s2.batch_poses * s2.perturbed_fraction))
     if n_pert > 0 and (s2.perturb_trans_m > 0 or s2.perturb_rot_deg > 0):
         c2w[:n_pert] = pm_rvs.perturb_poses(
             c2w[:n_pert], s2.perturb_trans_m * scene.scale, s2.perturb_rot_deg,
-            seed=_seed(cfg, 3, step), clamp_positions=scene.c2w, margin_m=0.0)
+            seed=step_seed(cfg, 3, step), clamp_positions=scene.c2w, margin_m=0.0)
     return c2w.to(device), scene.histograms[idx].to(device)
 
 
@@ -260,71 +246,23 @@ def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> di
     pred = model.decode_pose(pm).cpu().double()
     t_err, r_err = pm_metrics.pose_errors(pred, scene.test_c2w.double())
     t_err_m = t_err / scene.scale  # the world set-up is a similarity: scale back to metres
-    return {"median_t_err_m": float(t_err_m.median()),
-            "median_r_err_deg": float(r_err.median()),
+    t_med, r_med = pm_metrics.median_errors(t_err_m, r_err)
+    return {"median_t_err_m": t_med, "median_r_err_deg": r_med,
             "posemap_shape": list(pm.shape)}
-
-
-def _mean(v: list[float]) -> float:
-    return sum(v) / len(v) if v else math.nan
-
-
-class _StopRequest:
-    """The first Ctrl-C (SIGINT) asks the loop to stop at the end of the current step (a
-    checkpoint is then written); a second one interrupts at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._old = None
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def restore(self) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
-
-
-class _Log:
-    """TensorBoard scalars and the metrics.jsonl file."""
-
-    def __init__(self, run_dir: Path, purge_step: int | None) -> None:
-        from tensorboardX import SummaryWriter
-
-        self.tb = SummaryWriter(logdir=str(run_dir / "tb"), purge_step=purge_step)
-        self.metrics = run_dir / "metrics.jsonl"
-
-    def scalars(self, step: int, values: dict[str, float]) -> None:
-        for k, v in values.items():
-            if isinstance(v, (int, float)) and math.isfinite(v):
-                self.tb.add_scalar(k, v, step)
-
-    def record(self, entry: dict[str, Any]) -> None:
-        with open(self.metrics, "a", encoding="utf-8") as f:
-            f.write(json.dumps(entry) + "\n")
-
-    def close(self) -> None:
-        self.tb.flush()
-        self.tb.close()
 
 
 def _stage1_step(model, cfg, scene, opt, step, device):
     s1 = cfg.stage1
     for g in opt.param_groups:
-        g["lr"] = _lr(s1.lr, s1.lr_final, step, s1.steps)
-    gen = torch.Generator().manual_seed(_seed(cfg, 1, step))
+        g["lr"] = lr_schedule(s1.lr, s1.lr_final, step, s1.steps)
+    gen = torch.Generator().manual_seed(step_seed(cfg, 1, step))
     o, d, hist, target = _ray_batch(scene, s1.batch_rays, gen, device)
-    settings = settings_of(cfg, scene, seed=_seed(cfg, 4, step), transient=cfg.model.transient)
+    settings = settings_of(cfg, scene, seed=step_seed(cfg, 4, step), transient=cfg.model.transient)
     hashed = cfg.model.field == "hash"
     if hashed and step % s1.occupancy_every == 0:
         model.update_occupancy(step=march_step(settings), decay=s1.occupancy_decay,
                                alpha_threshold=s1.occupancy_threshold,
-                               seed=_seed(cfg, 6, step))
+                               seed=step_seed(cfg, 6, step))
     out = model.render_rays(o, d, hist, settings)
     # The hash field has no coarse pass (rgb_coarse is rgb): no coarse term.
     coarse = torch.zeros(()) if hashed else torch.mean((out.rgb_coarse - target) ** 2)
@@ -345,9 +283,9 @@ def _stage1_step(model, cfg, scene, opt, step, device):
 def _stage2_step(model, cfg, scene, opt, step, device):
     s2 = cfg.stage2
     for g in opt.param_groups:
-        g["lr"] = _lr(s2.lr, s2.lr_final, step, s2.steps)
+        g["lr"] = lr_schedule(s2.lr, s2.lr_final, step, s2.steps)
     c2w, hist = _pose_batch(cfg, scene, step, device)
-    settings = settings_of(cfg, scene, seed=_seed(cfg, 5, step))
+    settings = settings_of(cfg, scene, seed=step_seed(cfg, 5, step))
     pm = model.render_posemap(c2w, scene.intrinsics, hist, settings,
                               stride=posemap_stride_for(
                                   cfg.render.posemap_stride, scene.intrinsics.height,
@@ -368,7 +306,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     Args:
         resume: continue from the newest readable checkpoint in ``cfg.run_dir`` (from step 0,
             with a warning, if there is none: a run stopped before its first checkpoint).
-        progress: show a tqdm progress bar.
+        progress: report progress (:func:`pmrs.run.progress`: a tqdm bar on a terminal, a
+            line every few seconds on a pipe or log file).
         stop_after: stop after this many steps in all (stage 1 then stage 2) as if
             interrupted: a checkpoint is written and the summary has ``interrupted = True``.
 
@@ -376,8 +315,6 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     ``interrupted = True`` (a second Ctrl-C interrupts at once). ``summary["losses"]`` has
     the mean training loss of the first and last 5 steps run by this call, per stage.
     """
-    from tqdm import tqdm
-
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     device_name = resolve_device(cfg.device)
@@ -402,7 +339,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     save_config(cfg, run_dir / "config.toml")
     steps = {1: cfg.stage1.steps, 2: cfg.stage2.steps}
     global_done = (done if stage == 1 else steps[1] + done)
-    log = _Log(run_dir, purge_step=global_done if resume else None)
+    log = RunLog(run_dir, purge_step=global_done if resume else None)
     times = {"load_s": time.perf_counter() - t_start, "stage1_s": 0.0, "stage2_s": 0.0}
 
     def save(stage_: int, step_: int) -> Path:
@@ -434,9 +371,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     # counting.
     train_s = {k: float(saved_train_s.get(str(k), 0.0)) for k in (1, 2)}
     losses: dict[int, list[float]] = {1: [], 2: []}
-    stop = _StopRequest()
-    bar = tqdm(total=steps[1] + steps[2], initial=global_done, disable=not progress,
-               dynamic_ncols=True, desc="nerf")
+    stop = StopRequest()
+    bar = run_progress(steps[1] + steps[2], global_done, "nerf", progress)
     try:
         for st in (1, 2):
             if st < stage:
@@ -485,14 +421,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
                        "pose": model.parameter_count("pose")},
         "near": scene.near, "far": scene.far, "scale": scene.scale,
     }
-    summary["losses"] = {f"stage{k}": {"first": _mean(v[:5]), "last": _mean(v[-5:]),
+    summary["losses"] = {f"stage{k}": {"first": mean_or_nan(v[:5]), "last": mean_or_nan(v[-5:]),
                                         "steps": len(v)} for k, v in losses.items() if v}
     if not interrupted:
         final = [h for h in history if h["global_step"] == global_done]
         summary["final"] = final[-1] if final else history[-1] if history else None
         summary["history"] = history
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, run_dir / "summary.json")
+    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     summary["model"] = model
     return summary
