@@ -19,10 +19,10 @@ BENCH_ARGS ?=
 FUZZ_ARGS ?= --cases 10000
 
 # torch-sys links against the venv's torch (no libtorch download); rpaths come from build.rs.
-# Expanded lazily, once the venv exists.
-# ($(shell) rather than $(wildcard): make caches directory listings, and the venv may be
-# created during this very run.)
-export LIBTORCH = $(shell ls -d $(abspath $(VENV))/lib/python3*/site-packages/torch 2>/dev/null | head -n 1)
+# $(VENV)/libtorch is a link to that torch made with the venv (whatever its Python version),
+# the same path .cargo/config.toml gives plain `cargo` calls, so the two never rebuild
+# torch-sys for each other.
+export LIBTORCH = $(abspath $(VENV))/libtorch
 export LIBTORCH_CXX11_ABI = 1
 export PYO3_PYTHON = $(abspath $(PY))
 export PATH := $(abspath $(VENV))/bin:$(PATH)
@@ -45,27 +45,32 @@ env: $(DEPS_STAMP)
 $(DEPS_STAMP): requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	ln -sfn "$$($(PY) -c 'import pathlib, sysconfig; print(pathlib.Path(sysconfig.get_paths()["purelib"], "torch"))')" $(VENV)/libtorch
 	@touch $@
+
+# (also for venvs made before the link existed)
+$(VENV)/libtorch: | $(DEPS_STAMP)
+	ln -sfn "$$($(PY) -c 'import pathlib, sysconfig; print(pathlib.Path(sysconfig.get_paths()["purelib"], "torch"))')" $@
 
 build: $(EXT_STAMP) $(EVAL_BIN)
 
 # maturin builds the extension in place (python/pmrs/_core.*.so); a .pth file puts python/ on
 # the venv's path (an editable install without re-resolving the dependencies each time).
-$(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml
-	@test -n "$$LIBTORCH" || { echo "error: no torch package found in $(VENV); remove $(DEPS_STAMP) and retry" >&2; exit 1; }
+$(EXT_STAMP): $(DEPS_STAMP) $(RUST_SOURCES) pyproject.toml | $(VENV)/libtorch
+	@test -d "$$LIBTORCH/lib" || { echo "error: no torch package at $$LIBTORCH; remove $(DEPS_STAMP) and retry" >&2; exit 1; }
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --locked --skip-install
 	$(PY) -c "import sysconfig, pathlib; pathlib.Path(sysconfig.get_paths()['purelib'], 'pmrs.pth').write_text('$(abspath python)\\n')"
 	printf '#!/bin/sh\nexec "%s" -m pmrs "$$@"\n' "$(abspath $(PY))" > $(VENV)/bin/pmrs && chmod +x $(VENV)/bin/pmrs
 	@touch $@
 
 # pm-eval: a plain binary (no Python at run time), built with the same libtorch.
-$(EVAL_BIN): $(DEPS_STAMP) $(RUST_SOURCES)
-	@test -n "$$LIBTORCH" || { echo "error: no torch package found in $(VENV); remove $(DEPS_STAMP) and retry" >&2; exit 1; }
+$(EVAL_BIN): $(DEPS_STAMP) $(RUST_SOURCES) | $(VENV)/libtorch
+	@test -d "$$LIBTORCH/lib" || { echo "error: no torch package at $$LIBTORCH; remove $(DEPS_STAMP) and retry" >&2; exit 1; }
 	$(CARGO) build --release --locked -p pm-apr --bin pm-eval
 	@touch $@
 
 # Pieces of `make test`, for development: e.g. make rust-test CARGO_ARGS="-p pm-render se3"
-rust-test: $(DEPS_STAMP)
+rust-test: $(DEPS_STAMP) | $(VENV)/libtorch
 	$(CARGO) test --release --locked $(CARGO_ARGS)
 
 py-test: build
@@ -77,7 +82,7 @@ fuzz: build
 	$(PY) tests/fuzz.py $(FUZZ_ARGS)
 
 # Benchmarks (timings are measured here, never asserted in tests).
-bench-render: $(DEPS_STAMP)
+bench-render: $(DEPS_STAMP) | $(VENV)/libtorch
 	$(CARGO) bench --locked -p pm-render $(BENCH_ARGS)
 
 # Every benchmark, written into BENCHMARKS.md (about 2.5 hours since the accuracy section's
@@ -89,7 +94,7 @@ bench: build
 fmt:
 	$(CARGO) fmt --all
 
-lint: $(DEPS_STAMP)
+lint: $(DEPS_STAMP) | $(VENV)/libtorch
 	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
 
 clean:

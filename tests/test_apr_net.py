@@ -446,5 +446,6 @@ def test_localizer_builds_the_checkpoints_backbone(tmp_path):
         Localizer.load(path)
     state["apr"]["backbone"] = "resnet"
     save_checkpoint(path, net.variables(), state=state)
-    with pytest.raises(pmrs.CheckpointError, match=r"invalid APR configuration: backbone: "):
+    with pytest.raises(pmrs.CheckpointError,
+                       match=r"invalid APR state: apr\.backbone: expected one of .*\"resnet\""):
         Localizer.load(path)

@@ -257,3 +257,22 @@ def test_truncated_image_and_moved_poses_are_noticed(tmp_path):
     wd = tmp_path / "new" / "world"
     D.load_scene("7scenes", root, train_every=1, test_every=1, world_dir=wd)
     assert (wd / "pmrs_world.json").is_file()
+
+
+def test_one_list_of_kinds_and_the_synthetic_kind_keeps_every_frame(tmp_path: Path):
+    """Issue 17: the kinds are defined once (Rust), and the rule "the built-in scene uses every
+    frame" lives in the loader, not in each caller (``load_scene("synthetic")`` used to apply
+    7-Scenes' every-5th subsampling unless the caller passed ``train_every=1``)."""
+    from pmrs.nerf import config
+
+    assert set(data.KINDS) == {"synthetic", "7scenes", "transforms", "cambridge", "colmap"}
+    assert config.DATA_KINDS == data.KINDS
+    ds = pmrs.synthetic.write_dataset(tmp_path / "room", seed=1, frames_per_sequence=12)
+    scene = data.load_scene("synthetic", tmp_path / "room", world=False)
+    assert len(scene.train) == ds.train_c2w.shape[0] and len(scene.test) == ds.test_c2w.shape[0]
+    sub = data.load_scene("7scenes", tmp_path / "room", world=False)
+    assert len(sub.train) < len(scene.train)
+    with pytest.raises(pmrs.InvalidValueError, match="kind: unknown dataset kind"):
+        data.load_scene("Synthetic", tmp_path / "room", world=False)
+    with pytest.raises(pmrs.PmFileNotFoundError):
+        data.load_scene("synthetic", tmp_path / "nowhere", world=False)

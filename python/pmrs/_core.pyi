@@ -138,7 +138,7 @@ class RetrievalIndex:
     def localize(self, query_images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(c2w [Q,4,4] float64, indices [Q] int64, scores [Q] float64), CPU tensors."""
 
-# --- datasets (pm_render::data) --------------------------------------------------------------
+# --- datasets (pm_data) ----------------------------------------------------------------------
 class PosedImages:
     names: list[str]
     paths: list[str]
@@ -154,6 +154,7 @@ class UnlabelledImages:
     def __len__(self) -> int: ...
     def __getitem__(self, i: int) -> dict[str, Any]: ...
 
+def data_kinds() -> list[str]: ...
 def data_load_scene(
     kind: str,
     root: str,
@@ -177,7 +178,7 @@ def data_split_unlabelled(
     test: PosedImages, fraction: float, seed: int = 0
 ) -> tuple[UnlabelledImages, PosedImages]: ...
 
-# --- synthetic scene (pm_render::data::synthetic) -------------------------------------------
+# --- synthetic scene (pm_data::synthetic) ---------------------------------------------------
 def synthetic_render(c2w: Tensor, intrinsics: Intrinsics) -> tuple[Tensor, Tensor, Tensor]:
     """(rgb [B,H,W,3], depth [B,H,W] Euclidean, z_depth [B,H,W]), float32, on c2w's device."""
 def synthetic_intrinsics(width: int = 160, height: int = 120, fov_x_deg: float = 60.0) -> Intrinsics: ...
@@ -245,6 +246,10 @@ def nerf_nerfw_loss(
 ) -> Tensor: ...
 
 # --- APRNet (pm_apr::apr) -------------------------------------------------------------------
+def apr_checkpoint_state(state_json: str, source: str,
+                         adapt1_channels: int | None = None) -> tuple[str, dict[str, Any]]: ...
+def apr_checkpoint_format() -> str: ...
+
 class AprNet:
     """Pose regressor + DFNet features: images [B,H,W,3] in [0,1] (H, W >= 32); backbone
     "vgg16" (torchvision names), "vgg16_bn" (torchvision names) or "compact" (small, batch

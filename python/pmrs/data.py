@@ -1,4 +1,4 @@
-"""Datasets and scenes (``pm-render``'s ``data`` module).
+"""Datasets and scenes (the ``pm-data`` crate: one loader, ``pm_data::load_scene``).
 
 One internal convention: camera-to-world poses with **OpenGL camera axes** (x right, y up,
 looking along -z), in the dataset's own units (metres for 7-Scenes and Cambridge). Loaders
@@ -30,7 +30,10 @@ from . import _core
 from ._core import PosedImages, UnlabelledImages
 from .errors import ConfigError, DatasetError, check_int
 
-__all__ = ["Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
+__all__ = ["KINDS", "Scene", "PosedImages", "UnlabelledImages", "load_scene", "split_unlabelled"]
+
+KINDS: tuple[str, ...] = tuple(_core.data_kinds())
+"""The dataset kinds of :func:`load_scene` (defined once, in Rust: ``pm_data::KINDS``)."""
 
 
 @dataclass(frozen=True)
@@ -81,9 +84,11 @@ def load_scene(
     """Load a scene folder.
 
     Args:
-        kind: ``"transforms"`` (NeRF-synthetic / instant-ngp ``transforms_*.json``),
-            ``"7scenes"`` (Microsoft 7-Scenes; also any folder in that layout with a
-            ``scene.json`` of intrinsics, such as the built-in synthetic scene, ``"synthetic"``),
+        kind: one of :data:`KINDS` (``"nerf"`` and ``"instant-ngp"`` are aliases of
+            ``"transforms"``): ``"transforms"`` (NeRF-synthetic / instant-ngp
+            ``transforms_*.json``), ``"7scenes"`` (Microsoft 7-Scenes; also any folder in that
+            layout with a ``scene.json`` of intrinsics), ``"synthetic"`` (the built-in
+            synthetic scene: the 7-Scenes layout, every frame),
             ``"cambridge"`` (Cambridge Landmarks, original or DSAC*/ACE layout, auto-detected),
             ``"colmap"`` (a COLMAP sparse model, text or binary, in ``root/sparse`` or ``root``;
             images in ``root/images`` or ``images_dir``).
@@ -96,9 +101,9 @@ def load_scene(
             another folder for read-only datasets); created when missing.
         eval_split: for ``transforms``: ``"test_or_val"``, ``"val"`` or ``"test"``.
         cache: keep up to this many decoded images in memory per split (0: decode every time).
-        train_every, test_every: subsampling of 7-Scenes / Cambridge splits (defaults: the
-            paper's: 7-Scenes every 5th training frame, 10th above 2000 frames; Cambridge every
-            2nd; test every frame).
+        train_every, test_every: subsampling of 7-Scenes / Cambridge / synthetic splits
+            (defaults: the paper's: 7-Scenes every 5th training frame, 10th above 2000 frames;
+            Cambridge every 2nd; test every frame; synthetic every frame).
         images_dir: COLMAP's image folder.
         holdout_every: COLMAP has no split: every k-th image (default 8) is held out as test.
 

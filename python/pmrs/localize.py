@@ -24,6 +24,7 @@ is only right if the field of view matches.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,25 +152,15 @@ class Localizer:
         from .nerf import checkpoint as ckpt
 
         state = ckpt.read_state(checkpoint)
-        if state.get("format") != "pmrs-apr-1":
-            raise CheckpointError(f"{checkpoint}: not an APR checkpoint (format "
-                                  f"{state.get('format')!r}, expected 'pmrs-apr-1')")
-        missing = [k for k in ("apr", "world", "image_size") if k not in state]
-        if missing:
-            raise CheckpointError(f"{checkpoint}: an incomplete APR checkpoint: its state has no "
-                                  f"{', '.join(missing)}")
-        a = state["apr"]
         tensors = ckpt.read_tensors(checkpoint)
-        # backbone: absent from checkpoints written before backbones were selectable (vgg16).
-        # adapt_hidden: from the state, else from the tensors, else the default (as pm-eval).
-        extra = {}
-        if a.get("adapt_hidden") is not None:
-            extra["adapt_hidden"] = a["adapt_hidden"]
-        elif "adapt1.conv1.weight" in tensors:
-            extra["adapt_hidden"] = tensors["adapt1.conv1.weight"].shape[0]
+        adapt = tensors.get("adapt1.conv1.weight")
+        # The schema's one reader (pm_apr::checkpoint, as pm-eval): format, required fields,
+        # defaults (backbone vgg16 for old checkpoints; adapt_hidden from the state, else the
+        # tensors, else the default).
+        _, net = _core.apr_checkpoint_state(json.dumps(state), f"checkpoint {checkpoint}",
+                                            None if adapt is None else int(adapt.shape[0]))
         try:
-            apr = AprNet(feature_dim=a["feature_dim"], feature_stride=a["feature_stride"],
-                         backbone=a.get("backbone", "vgg16"), device=device, **extra)
+            apr = AprNet(device=device, **net)
         except ConfigError as e:  # e.g. an unknown backbone
             raise CheckpointError(f"{checkpoint}: invalid APR configuration: {e}") from e
         try:

@@ -1,4 +1,4 @@
-"""The built-in synthetic scene (``pm-render``'s ``data::synthetic`` module).
+"""The built-in synthetic scene (``pm-data``'s ``synthetic`` module).
 
 A textured room rendered **exactly** by analytic ray tracing (no NeRF, no sampling), with seeded
 camera trajectories through it that can be written to disk in the 7-Scenes format. It is the

@@ -1,14 +1,9 @@
 //! Evaluation of APR checkpoints: the logic of the `pm-eval` binary, in a library module so
 //! that it can be tested.
 //!
-//! * [`Checkpoint::read`] reads a pmrs checkpoint (one safetensors file, metadata
-//!   `pmrs_format = "pmrs-checkpoint-1"`, model tensors under `model/<name>`, training state as
-//!   JSON in the metadata entry `state`; see `python/pmrs/nerf/checkpoint.py`) and
-//!   [`AprState::from_checkpoint`] the state an APR run stores with it (`format =
-//!   "pmrs-apr-1"`, see `python/pmrs/apr/train.py`'s `_model_state`).
-//! * [`load_frames`] loads a dataset exactly as the Python side does (`pmrs.data.load_scene`
-//!   through `pm-py`'s `py_data.rs`, with the built-in scene's `"synthetic"` kind using every
-//!   frame as `pmrs.nerf.train.load_scene` does).
+//! * [`Checkpoint::read`] and [`AprState::from_checkpoint`] read an APR checkpoint through the
+//!   schema of [`crate::checkpoint`] (re-exported here).
+//! * [`load_frames`] loads a dataset through [`pm_data::load_scene`], as the Python side does.
 //! * [`Evaluator`] runs the network: images decoded in parallel and quantised to 8 bits as the
 //!   trainer stores them, batched inference without gradients, predictions (row-major 3x4 `c2w`
 //!   in the NeRF world) made rigid ([`pose12_to_dataset`]: SVD projection onto SO(3)) and mapped
@@ -17,341 +12,24 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use nalgebra::{Matrix3, Matrix4, Vector3};
-use pm_render::data::image::{self as img, ImageOptions};
-use pm_render::data::world::WorldSetup;
-use pm_render::data::{Frame, SceneFrames};
+use pm_data::image::{self as img, ImageOptions};
+use pm_data::world::WorldSetup;
+use pm_data::{Frame, SceneFrames};
 use pm_render::metrics::{self, HostPose, OutlierOptions, PoseErrors, PoseSummary, Threshold};
-use safetensors::{Dtype, SafeTensors};
-use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
+use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
-use crate::apr::Backbone;
-use crate::{AprConfig, AprNet};
+use crate::AprNet;
 
-/// Value of the `pmrs_format` metadata entry of every pmrs checkpoint.
-pub const CHECKPOINT_FORMAT: &str = "pmrs-checkpoint-1";
-/// Value of `state.format` in the checkpoints of APR runs.
-pub const APR_FORMAT: &str = "pmrs-apr-1";
-/// Prefix of the model tensors' keys in a checkpoint.
-pub const MODEL_PREFIX: &str = "model/";
-/// `adapt_hidden` of APR checkpoints whose state does not give it (the Python default).
-pub const DEFAULT_ADAPT_HIDDEN: i64 = 64;
+pub use crate::checkpoint::{
+    kind_of, model_name, AprSection, AprState, Checkpoint, DataState, WorldState, APR_FORMAT,
+    CHECKPOINT_FORMAT, DEFAULT_ADAPT_HIDDEN, MODEL_PREFIX,
+};
 /// Dataset kinds understood (those of `pmrs.data.load_scene` and `pmrs.nerf.config`).
-pub const KINDS: &[&str] = &["synthetic", "7scenes", "transforms", "cambridge", "colmap"];
-
-/// The model name of a checkpoint key (`model/<name>` -> `<name>`), `None` for other keys
-/// (optimizer state, ...).
-pub fn model_name(key: &str) -> Option<&str> {
-    key.strip_prefix(MODEL_PREFIX).filter(|n| !n.is_empty())
-}
-
-/// The tch dtype of a safetensors dtype, where libtorch has one.
-pub fn kind_of(dtype: Dtype) -> Option<Kind> {
-    Some(match dtype {
-        Dtype::F64 => Kind::Double,
-        Dtype::F32 => Kind::Float,
-        Dtype::F16 => Kind::Half,
-        Dtype::BF16 => Kind::BFloat16,
-        Dtype::I64 => Kind::Int64,
-        Dtype::I32 => Kind::Int,
-        Dtype::I16 => Kind::Int16,
-        Dtype::I8 => Kind::Int8,
-        Dtype::U8 => Kind::Uint8,
-        Dtype::BOOL => Kind::Bool,
-        _ => return None,
-    })
-}
-
-/// A pmrs checkpoint read from disk: its metadata, state and model tensors (on the CPU).
-#[derive(Debug)]
-pub struct Checkpoint {
-    /// The file.
-    pub path: PathBuf,
-    /// The safetensors header's metadata (`pmrs_format`, `state`, ...).
-    pub metadata: HashMap<String, String>,
-    /// The JSON of the metadata entry `state`.
-    pub state: serde_json::Value,
-    /// The model tensors by name (the `model/` prefix removed), sorted by name.
-    pub tensors: Vec<(String, Tensor)>,
-}
-
-impl Checkpoint {
-    /// Read and validate a checkpoint file. Errors name the path: missing file, not a regular
-    /// file, not a safetensors file, not a pmrs checkpoint, no or invalid `state`, a tensor of
-    /// a dtype libtorch cannot hold.
-    pub fn read(path: &Path) -> Result<Self> {
-        let meta = std::fs::metadata(path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                anyhow!("checkpoint not found: {}", path.display())
-            } else {
-                anyhow!("cannot read checkpoint {}: {e}", path.display())
-            }
-        })?;
-        if !meta.is_file() {
-            bail!("checkpoint {} is not a regular file", path.display());
-        }
-        let bytes = std::fs::read(path)
-            .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        Self::parse(path, &bytes)
-    }
-
-    /// [`Checkpoint::read`] of bytes already in memory (`path` names them in errors).
-    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let p = path.display();
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| anyhow!("checkpoint {p} is not a valid safetensors file: {e}"))?;
-        let metadata: HashMap<String, String> = header.metadata().clone().unwrap_or_default();
-        match metadata.get("pmrs_format").map(String::as_str) {
-            None => bail!("checkpoint {p} is not a pmrs checkpoint: no 'pmrs_format' in its metadata"),
-            Some(CHECKPOINT_FORMAT) => {}
-            Some(other) => bail!(
-                "checkpoint {p} has an unsupported format {other:?} (expected {CHECKPOINT_FORMAT:?})"
-            ),
-        }
-        let text = metadata
-            .get("state")
-            .ok_or_else(|| anyhow!("checkpoint {p}: no 'state' in its metadata"))?;
-        let state: serde_json::Value = serde_json::from_str(text).map_err(|e| {
-            anyhow!("checkpoint {p}: metadata entry 'state' is not valid JSON: {e}")
-        })?;
-        if !state.is_object() {
-            bail!("checkpoint {p}: metadata 'state' is not a JSON object");
-        }
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| anyhow!("checkpoint {p} is not a valid safetensors file: {e}"))?;
-        let mut tensors = Vec::new();
-        for (key, view) in st.iter() {
-            let Some(name) = model_name(key) else {
-                continue;
-            };
-            let kind = kind_of(view.dtype()).ok_or_else(|| {
-                anyhow!(
-                    "checkpoint {p}: tensor {key:?} has dtype {:?}, which libtorch cannot hold",
-                    view.dtype()
-                )
-            })?;
-            let shape: Vec<i64> = view
-                .shape()
-                .iter()
-                .map(|&d| i64::try_from(d))
-                .collect::<Result<_, _>>()
-                .map_err(|_| anyhow!("checkpoint {p}: tensor {key:?} has an absurd shape"))?;
-            let numel: usize = view.shape().iter().product();
-            if numel.checked_mul(kind.elt_size_in_bytes()) != Some(view.data().len()) {
-                bail!(
-                    "checkpoint {p}: tensor {key:?} holds {} bytes, not those of shape {shape:?}",
-                    view.data().len()
-                );
-            }
-            let t = Tensor::f_from_data_size(view.data(), &shape, kind)
-                .map_err(|e| anyhow!("checkpoint {p}: cannot read tensor {key:?}: {e}"))?;
-            tensors.push((name.to_owned(), t));
-        }
-        tensors.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(Self {
-            path: path.to_path_buf(),
-            metadata,
-            state,
-            tensors,
-        })
-    }
-
-    /// The model tensor `name`, if present.
-    pub fn tensor(&self, name: &str) -> Option<&Tensor> {
-        self.tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t)
-    }
-}
-
-/// `state.apr` of an APR checkpoint.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-pub struct AprSection {
-    /// Channels of each feature level.
-    pub feature_dim: i64,
-    /// Feature stride.
-    pub feature_stride: i64,
-    /// Hidden channels of the adaptation blocks (absent in checkpoints of pmrs' trainer: then
-    /// read from the tensors, else [`DEFAULT_ADAPT_HIDDEN`]).
-    #[serde(default)]
-    pub adapt_hidden: Option<i64>,
-    /// The backbone (`"vgg16"`, `"vgg16_bn"` or `"compact"`; absent or null in checkpoints
-    /// written before backbones were selectable: [`Backbone::Vgg16`]). An unknown name fails
-    /// to parse, naming `apr.backbone`.
-    #[serde(
-        default,
-        deserialize_with = "backbone_from_name",
-        serialize_with = "backbone_to_name"
-    )]
-    pub backbone: Backbone,
-}
-
-fn backbone_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Backbone, D::Error> {
-    match serde_json::Value::deserialize(d)? {
-        serde_json::Value::Null => Ok(Backbone::default()),
-        serde_json::Value::String(name) => name
-            .parse()
-            .map_err(|e| serde::de::Error::custom(format!("apr.{e}"))),
-        other => Err(serde::de::Error::custom(format!(
-            "apr.backbone: expected a string (one of {}), got {other}",
-            Backbone::ALL
-                .map(|b| format!("{:?}", b.as_str()))
-                .join(", ")
-        ))),
-    }
-}
-
-fn backbone_to_name<S: serde::Serializer>(b: &Backbone, s: S) -> Result<S::Ok, S::Error> {
-    s.serialize_str(b.as_str())
-}
-
-/// `state.world`: the mapping of the NeRF world the APR predicts in to the dataset.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-pub struct WorldState {
-    /// The average training pose (c2w, OpenGL axes, dataset units), row-major 4x4.
-    pub average_c2w: Option<[[f64; 4]; 4]>,
-    /// NeRF units per dataset unit.
-    pub scale: f64,
-}
-
-/// `state.data`: the dataset the APR was trained on (`[data]` of the training configuration).
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-pub struct DataState {
-    /// Dataset kind, one of [`KINDS`].
-    pub kind: String,
-    /// The scene folder (relative paths are relative to the current directory).
-    pub root: String,
-    /// Integer downsampling factor of the images.
-    #[serde(default = "one")]
-    pub downsample: usize,
-    /// Composite RGBA images on white.
-    #[serde(default = "yes")]
-    pub white_background: bool,
-    /// Held-out split of `transforms` datasets.
-    #[serde(default = "test_or_val")]
-    pub eval_split: String,
-}
-
-fn one() -> usize {
-    1
-}
-fn yes() -> bool {
-    true
-}
-fn test_or_val() -> String {
-    "test_or_val".to_owned()
-}
-
-/// The state an APR run stores with its checkpoints (the fields `pm-eval` reads).
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-pub struct AprState {
-    /// [`APR_FORMAT`].
-    pub format: String,
-    /// `"pmnet"` or `"pmnet_ud"`.
-    #[serde(default)]
-    pub kind: Option<String>,
-    /// The training step the checkpoint was written at.
-    #[serde(default)]
-    pub step: Option<u64>,
-    /// Network configuration.
-    pub apr: AprSection,
-    /// World set-up.
-    pub world: WorldState,
-    /// `[width, height]` of the images the network was trained on.
-    pub image_size: [i64; 2],
-    /// `[fx, fy, cx, cy]` of those images.
-    #[serde(default)]
-    pub intrinsics: Option<[f64; 4]>,
-    /// The dataset.
-    pub data: DataState,
-}
-
-impl AprState {
-    /// The APR state of a checkpoint. Errors: not an APR checkpoint (another `format`, e.g. a
-    /// NeRF checkpoint), missing or invalid fields; all name the file.
-    pub fn from_checkpoint(ck: &Checkpoint) -> Result<Self> {
-        let p = ck.path.display();
-        match ck.state.get("format") {
-            Some(serde_json::Value::String(f)) if f == APR_FORMAT => {}
-            Some(other) => bail!(
-                "checkpoint {p} is not an APR checkpoint: its state has format {other}, expected \
-                 {APR_FORMAT:?}"
-            ),
-            None => {
-                let hint = if ck.state.get("stage").is_some() {
-                    " (it looks like a NeRF checkpoint: evaluate the APR's best.safetensors)"
-                } else {
-                    ""
-                };
-                bail!(
-                    "checkpoint {p} is not an APR checkpoint: its state has no \"format\" \
-                     {APR_FORMAT:?}{hint}"
-                )
-            }
-        }
-        let s: Self = serde_json::from_value(ck.state.clone())
-            .map_err(|e| anyhow!("checkpoint {p}: invalid APR state: {e}"))?;
-        let [w, h] = s.image_size;
-        if w < 1 || h < 1 {
-            bail!("checkpoint {p}: invalid image_size [{w}, {h}]");
-        }
-        if !(s.world.scale.is_finite() && s.world.scale > 0.0) {
-            bail!(
-                "checkpoint {p}: invalid world scale {} (expected > 0)",
-                s.world.scale
-            );
-        }
-        match &s.world.average_c2w {
-            None => bail!("checkpoint {p}: its state has no world.average_c2w"),
-            Some(a) if a.iter().flatten().any(|v| !v.is_finite()) => {
-                bail!("checkpoint {p}: world.average_c2w contains NaN or inf")
-            }
-            Some(_) => {}
-        }
-        if s.data.downsample == 0 {
-            bail!("checkpoint {p}: data.downsample is 0");
-        }
-        Ok(s)
-    }
-
-    /// The world set-up (mapping only: near/far are not used here).
-    pub fn world_setup(&self) -> WorldSetup {
-        WorldSetup {
-            average_c2w: self.world.average_c2w.unwrap_or([
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ]),
-            scale: self.world.scale,
-            near: 0.0,
-            far: 1.0,
-            n_train: 0,
-            key: None,
-        }
-    }
-
-    /// The network configuration: `adapt_hidden` from the state, else from the first
-    /// adaptation block's weight in `ck`, else [`DEFAULT_ADAPT_HIDDEN`].
-    pub fn apr_config(&self, ck: &Checkpoint) -> AprConfig {
-        let adapt_hidden = self
-            .apr
-            .adapt_hidden
-            .or_else(|| {
-                ck.tensor("adapt1.conv1.weight")
-                    .and_then(|t| t.size().first().copied())
-            })
-            .unwrap_or(DEFAULT_ADAPT_HIDDEN);
-        AprConfig {
-            feature_dim: self.apr.feature_dim,
-            adapt_hidden,
-            feature_stride: self.apr.feature_stride,
-            backbone: self.apr.backbone,
-        }
-    }
-}
+pub use pm_data::KINDS;
 
 /// Build the APR of a checkpoint on `device`, in the dtype of its `pose_head.weight` (float32
 /// or float64), with the checkpoint's variables loaded.
@@ -446,20 +124,10 @@ impl DataSpec {
     }
 }
 
-/// Load the frames of a scene as `pmrs.data.load_scene` does (see `pm-py`'s `py_data.rs`):
-/// `synthetic` is the 7-Scenes layout with every frame, `7scenes` the paper's subsampling,
-/// `transforms` the split of `eval_split`, `cambridge` every frame, `colmap` every 8th image
-/// held out. Errors name the dataset root.
+/// Load the frames of a scene through [`pm_data::load_scene`], the loader `pmrs.data.load_scene`
+/// calls too (the kinds' rules are in its module). Errors name the dataset root.
 pub fn load_frames(spec: &DataSpec) -> Result<SceneFrames> {
-    use pm_render::data::transforms::{self, EvalSplit};
-    use pm_render::data::{cambridge, colmap, seven_scenes};
     let root = spec.root.as_path();
-    if !root.exists() {
-        bail!("dataset not found: {}", root.display());
-    }
-    if !root.is_dir() {
-        bail!("dataset {} is not a folder", root.display());
-    }
     let ctx = || {
         format!(
             "cannot load the {} dataset at {}",
@@ -467,47 +135,13 @@ pub fn load_frames(spec: &DataSpec) -> Result<SceneFrames> {
             root.display()
         )
     };
-    let scene = match spec.kind.as_str() {
-        "transforms" | "nerf" | "instant-ngp" => {
-            let split = match spec.eval_split.as_str() {
-                "test_or_val" => EvalSplit::TestOrVal,
-                "val" => EvalSplit::Val,
-                "test" => EvalSplit::Test,
-                other => bail!(
-                    "eval_split: expected \"test_or_val\", \"val\" or \"test\", got {other:?}"
-                ),
-            };
-            transforms::load(root, split).with_context(ctx)?
-        }
-        "synthetic" => seven_scenes::load(
-            root,
-            &seven_scenes::SevenScenesOptions {
-                train_every: 1,
-                test_every: 1,
-            },
-        )
-        .with_context(ctx)?,
-        "7scenes" => {
-            let opts = seven_scenes::SevenScenesOptions::paper(root).with_context(ctx)?;
-            seven_scenes::load(root, &opts).with_context(ctx)?
-        }
-        "cambridge" => {
-            cambridge::load(root, &cambridge::CambridgeOptions::default()).with_context(ctx)?
-        }
-        "colmap" => {
-            let images = root.join("images");
-            let sparse = if root.join("sparse").is_dir() {
-                root.join("sparse")
-            } else {
-                root.to_path_buf()
-            };
-            let model = colmap::load(&sparse, &images).with_context(ctx)?;
-            colmap::split_every(model.frames, 8).with_context(ctx)?
-        }
-        other => bail!("kind: unknown dataset kind {other:?}; expected one of {KINDS:?}"),
+    let opts = pm_data::LoadOptions {
+        eval_split: pm_data::parse_eval_split(&spec.eval_split)?,
+        ..pm_data::LoadOptions::default()
     };
-    scene.check_one_size(root).with_context(ctx)?;
-    Ok(scene)
+    Ok(pm_data::load_scene(&spec.kind, root, &opts)
+        .with_context(ctx)?
+        .frames)
 }
 
 /// Check that every frame decodes to `[width, height]` at the spec's downsampling (from the
@@ -1566,8 +1200,10 @@ pub fn refine_predictions(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::{AprConfig, Backbone};
     use approx::assert_abs_diff_eq;
     use pm_render::camera::Intrinsics;
+    use safetensors::Dtype;
 
     /// A safetensors file in memory with `tensors` (f32) and `metadata`.
     fn st_bytes(tensors: &[(&str, Vec<usize>, Vec<f32>)], metadata: &[(&str, &str)]) -> Vec<u8> {
@@ -1643,7 +1279,7 @@ mod tests {
         let s = AprState::from_checkpoint(&ck).expect("state");
         assert_eq!(s.image_size, [64, 48]);
         assert_eq!(s.apr.feature_dim, 8);
-        assert_eq!(s.data.kind, "synthetic");
+        assert_eq!(s.data.as_ref().map(|d| d.kind.as_str()), Some("synthetic"));
         // adapt_hidden: absent from the state and the tensors -> the default.
         assert_eq!(s.apr_config(&ck).adapt_hidden, DEFAULT_ADAPT_HIDDEN);
         let w = s.world_setup();
@@ -1953,8 +1589,8 @@ mod tests {
             kind: "nope".into(),
             ..spec
         })
-        .expect_err("kind")
-        .to_string();
+        .expect_err("kind");
+        let e = format!("{e:#}"); // as pm-eval prints it: with the chain
         assert!(e.contains("unknown dataset kind"), "{e}");
     }
 

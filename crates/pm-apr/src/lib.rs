@@ -7,6 +7,7 @@
 //! image and PoseMap rendering.
 
 pub mod apr;
+pub mod checkpoint;
 pub mod encoding;
 pub mod eval;
 pub mod hashgrid;

@@ -1,12 +1,12 @@
-//! Bindings of `pm_render::data`: map-style datasets that decode images on demand (in Rust,
+//! Bindings of `pm_data`: map-style datasets that decode images on demand (in Rust,
 //! in parallel for batches) and yield torch tensors; the unlabelled split holds no poses.
 
 use crate::convert::to_py;
 use crate::errors::{run_released, BindError};
 use crate::py_render::PyIntrinsics;
-use pm_render::data::image::{self as img, ImageOptions, RgbImage};
-use pm_render::data::world::WorldSetup;
-use pm_render::data::{self, Frame, SceneFrames, UnposedFrame};
+use pm_data::image::{self as img, ImageOptions, RgbImage};
+use pm_data::world::WorldSetup;
+use pm_data::{self as data, Frame, UnposedFrame};
 use pm_render::RenderError;
 use pyo3::exceptions::PyIndexError;
 use pyo3::prelude::*;
@@ -272,6 +272,12 @@ impl PyUnlabelledImages {
 
 /// Load a scene: returns `(train, test, world_file)` as `PosedImages` and the path of the
 /// world set-up file used (or None). See `pmrs.data.load_scene`.
+/// The dataset kinds of `load_scene` (`pm_data::KINDS`, without aliases).
+#[pyfunction]
+fn data_kinds() -> Vec<&'static str> {
+    data::KINDS.to_vec()
+}
+
 #[pyfunction]
 #[pyo3(signature = (kind, root, *, downsample = 1, white_background = true, world = true,
     world_file = None, world_dir = None, eval_split = "test_or_val", cache = 0,
@@ -300,18 +306,17 @@ fn data_load_scene(
         ));
     }
     let kind = kind.to_owned();
-    let o = KindOptions {
-        eval_split: eval_split.to_owned(),
+    let o = data::LoadOptions {
+        eval_split: data::parse_eval_split(eval_split).map_err(|e| err(py, e))?,
         train_every,
         test_every,
         images_dir,
-        test_every_kth: holdout_every,
+        holdout_every,
     };
     let root2 = root.clone();
     let (scene, points) = run_released(py, move || {
-        let (scene, points) = load_frames(&kind, &root2, &o)?;
-        scene.check_one_size(&root2)?;
-        Ok::<_, BindError>((scene, points))
+        let loaded = data::load_scene(&kind, &root2, &o)?;
+        Ok::<_, BindError>((loaded.frames, loaded.points))
     })?;
     let (setup, file) = if world {
         let train = scene.train.clone();
@@ -343,89 +348,6 @@ fn data_load_scene(
     };
     Ok((make(scene.train), make(scene.test), file))
 }
-
-/// Options of `load_scene` that only some kinds use.
-#[derive(Debug, Clone, Default)]
-struct KindOptions {
-    eval_split: String,
-    train_every: Option<usize>,
-    test_every: Option<usize>,
-    images_dir: Option<PathBuf>,
-    test_every_kth: Option<usize>,
-}
-
-/// Sparse scene points (dataset units), where a format has them.
-type Points = Option<Vec<nalgebra::Vector3<f64>>>;
-
-/// The frames of a scene of the given kind, and sparse points where the format has them.
-fn load_frames(
-    kind: &str,
-    root: &std::path::Path,
-    o: &KindOptions,
-) -> Result<(SceneFrames, Points), BindError> {
-    use pm_render::data::transforms::{self, EvalSplit};
-    use pm_render::data::{cambridge, colmap, seven_scenes};
-    match kind {
-        "transforms" | "nerf" | "instant-ngp" => {
-            let split = match o.eval_split.as_str() {
-                "test_or_val" => EvalSplit::TestOrVal,
-                "val" => EvalSplit::Val,
-                "test" => EvalSplit::Test,
-                other => {
-                    return Err(RenderError::value(
-                        "eval_split",
-                        format!("expected \"test_or_val\", \"val\" or \"test\", got {other:?}"),
-                    )
-                    .into())
-                }
-            };
-            Ok((transforms::load(root, split)?, None))
-        }
-        "7scenes" | "synthetic" => {
-            let mut opts = match o.train_every {
-                Some(_) => seven_scenes::SevenScenesOptions::default(),
-                None => seven_scenes::SevenScenesOptions::paper(root)?,
-            };
-            if let Some(k) = o.train_every {
-                opts.train_every = k;
-            }
-            if let Some(k) = o.test_every {
-                opts.test_every = k;
-            }
-            Ok((seven_scenes::load(root, &opts)?, None))
-        }
-        "cambridge" => {
-            let mut opts = cambridge::CambridgeOptions::default();
-            if let Some(k) = o.train_every {
-                opts.train_every = k;
-            }
-            if let Some(k) = o.test_every {
-                opts.test_every = k;
-            }
-            Ok((cambridge::load(root, &opts)?, None))
-        }
-        "colmap" => {
-            let images = o.images_dir.clone().unwrap_or_else(|| root.join("images"));
-            let sparse = if root.join("sparse").is_dir() {
-                root.join("sparse")
-            } else {
-                root.to_path_buf()
-            };
-            let model = colmap::load(&sparse, &images)?;
-            let points = model.points.clone();
-            let scene = colmap::split_every(model.frames, o.test_every_kth.unwrap_or(8))?;
-            Ok((scene, Some(points)))
-        }
-        other => Err(RenderError::value(
-            "kind",
-            format!("unknown dataset kind {other:?}; expected one of {KINDS:?}"),
-        )
-        .into()),
-    }
-}
-
-/// Dataset kinds `load_scene` understands.
-const KINDS: &[&str] = &["transforms", "7scenes", "cambridge", "colmap", "synthetic"];
 
 /// Split `test` into (unlabelled images without poses, remaining labelled images).
 #[pyfunction]
@@ -519,6 +441,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyPosedImages>()?;
     m.add_class::<PyUnlabelledImages>()?;
     m.add_function(wrap_pyfunction!(data_load_scene, m)?)?;
+    m.add_function(wrap_pyfunction!(data_kinds, m)?)?;
     m.add_function(wrap_pyfunction!(data_split_unlabelled, m)?)?;
     m.add_function(wrap_pyfunction!(data_world_map, m)?)?;
     Ok(())

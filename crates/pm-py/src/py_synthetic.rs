@@ -1,14 +1,14 @@
-//! Bindings of `pm_render::data::synthetic`: the built-in synthetic room (exact rendering,
+//! Bindings of `pm_data::synthetic`: the built-in synthetic room (exact rendering,
 //! seeded trajectories, the 7-Scenes-format writer). Documented in `pmrs.synthetic`.
 
 use crate::convert::{tensor_arg, to_py};
 use crate::errors::{run_released, BindError};
 use crate::py_render::PyIntrinsics;
-use pm_render::camera::{self, Intrinsics};
-use pm_render::data::synthetic::{
+use pm_data::synthetic::{
     self, SyntheticDataset, SyntheticScene, TrajectoryOptions, ROOM_FACE_NAMES,
 };
-use pm_render::data::Frame;
+use pm_data::Frame;
+use pm_render::camera::{self, Intrinsics};
 use pm_render::RenderError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;

@@ -13,7 +13,6 @@
 pub mod camera;
 pub mod check;
 pub mod composite;
-pub mod data;
 pub mod error;
 pub mod fused;
 pub mod metrics;

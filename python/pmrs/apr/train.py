@@ -74,6 +74,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from .. import _core
 from .. import data as pm_data
 from .. import metrics as pm_metrics
 from .. import rvs as pm_rvs
@@ -91,7 +92,8 @@ from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, 
 __all__ = ["AprData", "load_apr_data", "load_nerf", "build_apr", "train_apr", "finetune_apr",
            "evaluate", "predict", "mean_pose_baseline"]
 
-APR_FORMAT = "pmrs-apr-1"
+APR_FORMAT: str = _core.apr_checkpoint_format()
+"""``state.format`` of APR checkpoints (the schema is owned by ``pm_apr::checkpoint``)."""
 
 
 @dataclass
@@ -539,7 +541,14 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
 
 
 def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
-    """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``)."""
+    """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``), checked against the
+    schema its readers use (``pm_apr::checkpoint``) before anything is written."""
+    state = _model_state_fields(cfg, data, kind)
+    _core.apr_checkpoint_state(json.dumps(state), "the APR state to be written")
+    return state
+
+
+def _model_state_fields(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
     k = data.intrinsics
     return {"format": APR_FORMAT, "kind": kind,
             "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride,

@@ -117,6 +117,7 @@ from typing import Any, Callable
 
 import tomli_w
 
+from ..data import KINDS as _DATA_KINDS
 from ..errors import ArgumentTypeError, ConfigError, PmFileNotFoundError
 from ..run import write_atomic
 
@@ -142,7 +143,7 @@ __all__ = [
     "save_config",
 ]
 
-DATA_KINDS: tuple[str, ...] = ("synthetic", "transforms", "7scenes", "cambridge", "colmap")
+DATA_KINDS: tuple[str, ...] = _DATA_KINDS
 """Valid values of ``data.kind`` (the loaders of :func:`pmrs.data.load_scene`)."""
 
 EVAL_SPLITS: tuple[str, ...] = ("test_or_val", "val", "test")

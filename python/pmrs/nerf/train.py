@@ -43,8 +43,6 @@ from .config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 __all__ = ["SceneTensors", "load_scene_tensors", "build_model", "train", "evaluate_psnr",
            "evaluate_pose"]
 
-_KINDS = {"synthetic": "7scenes", "transforms": "transforms", "7scenes": "7scenes",
-          "cambridge": "cambridge", "colmap": "colmap"}
 
 
 @dataclass
@@ -94,14 +92,12 @@ def _evenly(n: int, k: int) -> list[int]:
 
 
 def load_scene(cfg: TrainConfig, world_dir: Path) -> "pm_data.Scene":
-    """The scene of ``cfg.data`` with its world set-up in ``world_dir``. The built-in scene
-    uses every frame (the 7-Scenes loader's default keeps every 5th training frame, the
-    paper's subsampling of real 7-Scenes sequences)."""
+    """The scene of ``cfg.data`` with its world set-up in ``world_dir`` (the kinds' rules, e.g.
+    that the built-in scene uses every frame, are those of :func:`pmrs.data.load_scene`)."""
     d = cfg.data
-    every = {"train_every": 1, "test_every": 1} if d.kind == "synthetic" else {}
-    return pm_data.load_scene(_KINDS[d.kind], Path(d.root), downsample=d.downsample,
+    return pm_data.load_scene(d.kind, Path(d.root), downsample=d.downsample,
                               white_background=d.white_background, world=True,
-                              world_dir=world_dir, eval_split=d.eval_split, **every)
+                              world_dir=world_dir, eval_split=d.eval_split)
 
 
 def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:

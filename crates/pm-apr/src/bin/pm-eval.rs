@@ -15,7 +15,7 @@
 //!    the network configuration, the world set-up, the image size and the training data).
 //! 2. Loads the split of the dataset (root, kind and downsampling default to the checkpoint's
 //!    training data) and the training split's poses, with the loaders of
-//!    `pm_render::data` exactly as `pmrs.data.load_scene` does; checks that the images have
+//!    `pm_data` exactly as `pmrs.data.load_scene` does; checks that the images have
 //!    the size the network was trained on.
 //! 3. Decodes the images in parallel (quantised to 8 bits, as the trainer keeps them), runs the
 //!    network in batches without gradients (batch norm in evaluation mode), projects each
@@ -211,25 +211,40 @@ fn run(cli: &Cli) -> Result<()> {
     let ck = Checkpoint::read(&cli.checkpoint)?;
     let state = eval::AprState::from_checkpoint(&ck)?;
     let device = eval::parse_device(&cli.device)?;
+    let data = match (&state.data, &cli.data, &cli.kind) {
+        (Some(d), _, _) => d.clone(),
+        (None, Some(root), Some(kind)) => eval::DataState {
+            kind: kind.clone(),
+            root: root.display().to_string(),
+            downsample: 1,
+            white_background: true,
+            eval_split: "test_or_val".into(),
+        },
+        (None, _, _) => bail!(
+            "checkpoint {}: its state has no data section (the dataset it was trained on); \
+             pass --data ROOT and --kind KIND",
+            cli.checkpoint.display()
+        ),
+    };
     let spec = DataSpec {
-        kind: cli.kind.clone().unwrap_or_else(|| state.data.kind.clone()),
+        kind: cli.kind.clone().unwrap_or_else(|| data.kind.clone()),
         root: cli
             .data
             .clone()
-            .unwrap_or_else(|| PathBuf::from(&state.data.root)),
+            .unwrap_or_else(|| PathBuf::from(&data.root)),
         downsample: cli
             .downsample
             .map(|d| d as usize)
-            .unwrap_or(state.data.downsample),
-        white_background: state.data.white_background,
-        eval_split: state.data.eval_split.clone(),
+            .unwrap_or(data.downsample),
+        white_background: data.white_background,
+        eval_split: data.eval_split.clone(),
     };
     let scene = eval::load_frames(&spec).map_err(|e| {
         if cli.data.is_none() {
             e.context(format!(
                 "loading the checkpoint's dataset (data.root {:?}, relative to the current \
                  folder; pass --data ROOT for another)",
-                state.data.root
+                data.root
             ))
         } else {
             e
@@ -239,9 +254,8 @@ fn run(cli: &Cli) -> Result<()> {
     let all = match cli.split {
         Split::Test => match eval::unlabelled_split(&ck) {
             Some((fraction, seed)) if fraction > 0.0 && !cli.include_unlabelled => {
-                let (unlabelled, rest) =
-                    pm_render::data::split_unlabelled(&scene.test, fraction, seed)
-                        .context("splitting off the unlabelled test frames")?;
+                let (unlabelled, rest) = pm_data::split_unlabelled(&scene.test, fraction, seed)
+                    .context("splitting off the unlabelled test frames")?;
                 println!(
                     "test split: {} labelled frames scored; {} unlabelled ones (apr.unlabelled_fraction \
                      {fraction}, seed {seed}) left out (--include-unlabelled scores them too)",
@@ -436,10 +450,10 @@ fn run(cli: &Cli) -> Result<()> {
 
 /// The frames of `all` named in the file `path` (see `--frames`), in `all`'s order.
 fn select_frames(
-    all: &[pm_render::data::Frame],
+    all: &[pm_data::Frame],
     path: &std::path::Path,
     split: &str,
-) -> Result<Vec<pm_render::data::Frame>> {
+) -> Result<Vec<pm_data::Frame>> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("--frames {}: cannot read the file", path.display()))?;
     let wanted: std::collections::HashSet<&str> = text

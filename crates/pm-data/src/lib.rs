@@ -5,7 +5,7 @@
 //! **One internal convention.** Every loader returns [`Frame`]s whose `c2w` is a 4x4
 //! camera-to-world matrix with **OpenGL camera axes** (x right, y up, looking along -z), in the
 //! dataset's own units (metres for 7-Scenes and Cambridge). Datasets stored with OpenCV axes
-//! (7-Scenes, Cambridge, COLMAP) are converted with [`crate::camera::opengl_to_opencv_host`]
+//! (7-Scenes, Cambridge, COLMAP) are converted with [`pm_render::camera::opengl_to_opencv_host`]
 //! (its own inverse). Intrinsics are those of the image file at full resolution.
 //!
 //! **Bad input** is an error naming the file (and the 1-based line for text formats): missing
@@ -21,9 +21,15 @@ pub mod text;
 pub mod transforms;
 pub mod world;
 
-use crate::camera::Intrinsics;
-use crate::error::{RenderError, Result};
+mod load;
+pub use load::{
+    canonical_kind, load_scene, parse_eval_split, LoadOptions, LoadedScene, EVAL_SPLITS, KINDS,
+    KIND_ALIASES,
+};
+
 use nalgebra::Matrix4;
+use pm_render::camera::Intrinsics;
+use pm_render::error::{RenderError, Result};
 use std::path::{Path, PathBuf};
 
 /// OpenCV radial-tangential distortion coefficients (`k1, k2, p1, p2`).

@@ -33,7 +33,7 @@
 //! report) is [`Rendered::z_depth`]. Pixels whose ray hits nothing (only possible with a
 //! camera outside the room) have colour 0 and depth 0 (like an invalid depth reading).
 //!
-//! **Cameras** follow [`crate::camera`]: `c2w` with OpenGL axes, pixel `(i, j)` through its
+//! **Cameras** follow [`pm_render::camera`]: `c2w` with OpenGL axes, pixel `(i, j)` through its
 //! centre `(j + 0.5, i + 0.5)`, ray `d_cam = ((u - cx) / fx, -(v - cy) / fy, -1)`.
 //!
 //! **Speed.** Rendering is rayon-parallel over rows; each ray tests the room and five objects
@@ -75,11 +75,11 @@
 //! Unlike 7-Scenes (whose depth camera is not registered with the colour camera) the depth
 //! image here is rendered from the colour camera itself.
 
-use crate::camera::{opengl_to_opencv_host, Intrinsics};
-use crate::data::{Frame, SceneFrames};
-use crate::error::{RenderError, Result};
+use crate::{Frame, SceneFrames};
 use image::ImageEncoder;
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
+use pm_render::camera::{opengl_to_opencv_host, Intrinsics};
+use pm_render::error::{RenderError, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -1602,7 +1602,7 @@ mod tests {
             };
             let ds = s.generate(&opts).expect("ds");
             for f in ds.frames.train.iter().chain(&ds.frames.test) {
-                crate::data::check_pose(Path::new(&f.name), None, &f.c2w).expect("rigid");
+                crate::check_pose(Path::new(&f.name), None, &f.c2w).expect("rigid");
                 let eye: Vector3<f64> = f.c2w.fixed_view::<3, 1>(0, 3).into_owned();
                 let c = s.clearance(&eye);
                 assert!(c >= 0.3, "{} is {c} m from a surface", f.name);

@@ -11,7 +11,7 @@
 //!
 //! The poses are camera-to-world with **OpenCV** camera axes (x right, y down, looking along
 //! +z), in metres; they are converted to the internal OpenGL axes with
-//! [`crate::camera::opengl_to_opencv_host`]. Every frame gets the nominal Kinect colour
+//! [`pm_render::camera::opengl_to_opencv_host`]. Every frame gets the nominal Kinect colour
 //! intrinsics [`intrinsics`]: 640x480, `fx = fy = 585`, principal point at the centre
 //! `(320, 240)` (the size is not read from the files).
 //!
@@ -21,10 +21,10 @@
 //! (the MapNet / DFNet loaders' `skip`); only the kept frames' poses are read. A frame whose
 //! colour image is missing is [`RenderError::NotFound`] naming the image.
 
-use crate::camera::{opengl_to_opencv_host, Intrinsics};
-use crate::data::{check_pose, non_empty_split, text, Frame, SceneFrames};
-use crate::error::{RenderError, Result};
+use crate::{check_pose, non_empty_split, text, Frame, SceneFrames};
 use nalgebra::Matrix4;
+use pm_render::camera::{opengl_to_opencv_host, Intrinsics};
+use pm_render::error::{RenderError, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -140,7 +140,7 @@ pub fn scene_intrinsics(root: &Path) -> Result<Option<Intrinsics>> {
     if !path.is_file() {
         return Ok(None);
     }
-    let text = crate::data::text::read(&path)?;
+    let text = crate::text::read(&path)?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| RenderError::dataset(&path, Some(e.line()), format!("invalid JSON: {e}")))?;
     let obj = v.get("intrinsics").unwrap_or(&v);

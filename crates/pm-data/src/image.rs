@@ -3,11 +3,11 @@
 //!
 //! Images are `f32` RGB in `[0, 1]`, row-major `[H, W, 3]`. Downsampling by `f` keeps
 //! `floor(W / f) x floor(H / f)` pixels, each the mean of an `f x f` block: consistent with
-//! [`Intrinsics::scaled`] and the pixel-centre convention of [`crate::camera`].
+//! [`Intrinsics::scaled`] and the pixel-centre convention of [`pm_render::camera`].
 
-use crate::camera::Intrinsics;
-use crate::data::Distortion;
-use crate::error::{RenderError, Result};
+use crate::Distortion;
+use pm_render::camera::Intrinsics;
+use pm_render::error::{RenderError, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 

@@ -18,9 +18,9 @@
 //! The set-up is stored next to the dataset as `pmrs_world.json` ([`WORLD_FILE`]); an explicit
 //! file overrides it. A stored file made for another number of training frames is recomputed.
 
-use crate::data::Frame;
-use crate::error::{RenderError, Result};
+use crate::Frame;
 use nalgebra::{Matrix3, Matrix4, Vector3};
+use pm_render::error::{RenderError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -277,7 +277,7 @@ impl WorldSetup {
 
     /// Read a set-up file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = crate::data::text::read(path)?;
+        let text = crate::text::read(path)?;
         let setup: Self = serde_json::from_str(&text).map_err(|e| {
             RenderError::dataset(path, Some(e.line()), format!("invalid world set-up: {e}"))
         })?;
@@ -299,7 +299,7 @@ impl WorldSetup {
             ));
         }
         let a = setup.average();
-        crate::data::check_pose(path, None, &a)?;
+        crate::check_pose(path, None, &a)?;
         Ok(setup)
     }
 
@@ -343,8 +343,8 @@ impl WorldSetup {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::Intrinsics;
-    use crate::metrics;
+    use pm_render::camera::Intrinsics;
+    use pm_render::metrics;
 
     fn frame(c2w: Matrix4<f64>) -> Frame {
         Frame {

@@ -9,7 +9,7 @@
 //! **Poses.** COLMAP stores each registered image's **world-to-camera** pose with **OpenCV**
 //! camera axes: `x_cam = R(q) x_world + t`, `q = (QW, QX, QY, QZ)` (normalised on reading).
 //! [`w2c_to_c2w`] turns it into the internal camera-to-world with OpenGL axes
-//! (`c2w_opencv = [R^T | -R^T t]`, then [`crate::camera::opengl_to_opencv_host`]);
+//! (`c2w_opencv = [R^T | -R^T t]`, then [`pm_render::camera::opengl_to_opencv_host`]);
 //! [`c2w_to_w2c`] is the inverse, for writing.
 //!
 //! **Cameras.** [`load`] supports SIMPLE_PINHOLE `(f, cx, cy)`, PINHOLE `(fx, fy, cx, cy)`,
@@ -20,11 +20,11 @@
 //! is. The readers and writers handle every COLMAP model; only frames whose camera has another
 //! model are an error, naming the model.
 
-use crate::camera::{opengl_to_opencv_host, Intrinsics};
-use crate::data::{check_camera, check_pose, text, Distortion, Frame, SceneFrames};
-use crate::error::{RenderError, Result};
-use crate::se3::host::{matrix_to_quat, quat_to_matrix};
+use crate::{check_camera, check_pose, text, Distortion, Frame, SceneFrames};
 use nalgebra::{Matrix3, Matrix4, Vector3};
+use pm_render::camera::{opengl_to_opencv_host, Intrinsics};
+use pm_render::error::{RenderError, Result};
+use pm_render::se3::host::{matrix_to_quat, quat_to_matrix};
 use std::collections::{HashMap, HashSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

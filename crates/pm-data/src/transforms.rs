@@ -3,15 +3,15 @@
 //! Intrinsics come from `camera_angle_x` (square pixels, centred principal point; the image
 //! size is read from the image header) or from `fl_x`, `fl_y`, `cx`, `cy`, `w`, `h`; either at
 //! the top level or per frame (per-frame values win). OpenCV distortion `k1, k2, p1, p2` is
-//! kept on the frame and undone when the image is decoded ([`crate::data::image`]).
+//! kept on the frame and undone when the image is decoded ([`crate::image`]).
 //! `frames[i].transform_matrix` is a 4x4 camera-to-world with OpenGL axes, already the
 //! internal convention. `file_path` is relative to the JSON file; a path without extension
 //! gets `.png` (nerf_synthetic), then `.jpg`, `.jpeg`.
 
-use crate::camera::Intrinsics;
-use crate::data::{check_camera, check_pose, non_empty_split, Distortion, Frame, SceneFrames};
-use crate::error::{RenderError, Result};
+use crate::{check_camera, check_pose, non_empty_split, Distortion, Frame, SceneFrames};
 use nalgebra::Matrix4;
+use pm_render::camera::Intrinsics;
+use pm_render::error::{RenderError, Result};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -48,7 +48,7 @@ fn resolve_image(dir: &Path, file: &str) -> Result<PathBuf> {
 
 /// Load the frames of one `transforms*.json` file.
 pub fn load_file(path: &Path) -> Result<Vec<Frame>> {
-    let text = crate::data::text::read(path)?;
+    let text = crate::text::read(path)?;
     let top: Value = serde_json::from_str(&text)
         .map_err(|e| RenderError::dataset(path, Some(e.line()), format!("invalid JSON: {e}")))?;
     let dir = path.parent().unwrap_or(Path::new("."));

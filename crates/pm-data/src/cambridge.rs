@@ -36,12 +36,12 @@
 //! Frame names are the image path without extension (`seq1/frame00001`, or the DSAC\* `<name>`,
 //! e.g. `seq1_frame00001`); the sequence is the leading `seqN` of the name where there is one.
 
-use crate::camera::{opengl_to_opencv_host, Intrinsics};
-use crate::data::seven_scenes::read_pose;
-use crate::data::{check_pose, non_empty_split, text, Frame, SceneFrames};
-use crate::error::{RenderError, Result};
-use crate::se3::host::quat_to_matrix;
+use crate::seven_scenes::read_pose;
+use crate::{check_pose, non_empty_split, text, Frame, SceneFrames};
 use nalgebra::{Matrix4, Vector3};
+use pm_render::camera::{opengl_to_opencv_host, Intrinsics};
+use pm_render::error::{RenderError, Result};
+use pm_render::se3::host::quat_to_matrix;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -346,7 +346,7 @@ fn read_calibration(path: &Path, image_path: &Path) -> Result<Intrinsics> {
     };
     let k = Intrinsics::new(fx, fy, cx, cy, w, h)
         .map_err(|e| RenderError::dataset(path, None, e.to_string()))?;
-    crate::data::check_camera(&k, None).map_err(|e| RenderError::dataset(path, None, e))?;
+    crate::check_camera(&k, None).map_err(|e| RenderError::dataset(path, None, e))?;
     Ok(k)
 }
 

@@ -1,7 +1,7 @@
 //! Helpers for line-based text formats: reading a file with a clear error, and parsing
 //! numbers with the file and line in the message.
 
-use crate::error::{RenderError, Result};
+use pm_render::error::{RenderError, Result};
 use std::path::Path;
 
 /// Read a whole text file; a missing file is [`RenderError::NotFound`].
