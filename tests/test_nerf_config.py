@@ -69,8 +69,19 @@ def test_module_docstring_example_is_the_defaults():
             break
         lines.append(line)
     example = textwrap.dedent("\n".join(lines))
-    assert "[stage2]" in example and "perturb_rot_deg" in example
-    assert config.config_from_dict(tomllib.loads(example)) == config.default_config()
+    parsed = tomllib.loads(example)
+    assert config.config_from_dict(parsed) == config.default_config()
+
+    # "A complete file": every section and key of the defaults is written out (the equality
+    # above also holds for a file that leaves sections out, which then take the defaults).
+    def keys(d, prefix=""):
+        out = set()
+        for k, v in d.items():
+            out |= keys(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k}
+        return out
+
+    full = config.config_to_dict(config.default_config())
+    assert keys(parsed) == keys(full) - {"preset"}
 
 
 @pytest.mark.parametrize("name", config.preset_names())

@@ -29,7 +29,7 @@ Units: lengths in ``render`` are NeRF-world units (after the dataset's world set
 :mod:`pmrs.data`); RVS translations are dataset units (metres for 7-Scenes and Cambridge);
 angles are degrees; ``steps`` count optimiser steps.
 
-A complete file (these are the defaults, i.e. DFNet's numbers):
+A complete file (these are the defaults, i.e. DFNet's numbers; every key is written out):
 
 .. code-block:: toml
 
@@ -59,6 +59,15 @@ A complete file (these are the defaults, i.e. DFNet's numbers):
     transient = true              # NeRF-W transient head
     transient_dim = 16            # transient embedding size
     pose_feature_dim = 256        # NeRF-P feature channels
+    field = "mlp"                 # "mlp" (NeRF-H MLPs) | "hash" (instant-NGP field)
+    hash_levels = 16              # hash field: encoding levels
+    hash_log2_table_size = 19     # hash field: log2 of the table size per level
+    hash_features_per_level = 2
+    hash_base_resolution = 16
+    hash_max_resolution = 2048
+    hash_bound = 1.0              # hash field: half-size of the encoded cube, NeRF units
+    occupancy_resolution = 64     # hash field: occupancy-grid cells per side
+    hash_pose_freqs = 3           # hash field: pose-branch positional frequencies
 
     [render]
     # near = 0.5                  # NeRF units; default: from the dataset's world set-up
@@ -68,6 +77,8 @@ A complete file (these are the defaults, i.e. DFNet's numbers):
     background = 1.0              # grey level behind the scene; "none": no background
     chunk = 8192                  # rays per forward pass
     posemap_stride = 0            # pixel stride of the PoseMap; 0: from the image size
+    march_steps = 0               # hash field: ray-marching steps; 0: n_coarse + n_fine
+    min_transmittance = 1e-4      # hash field: stop a ray below this transmittance
 
     [stage1]                      # NeRF-H colour training
     steps = 50000
@@ -78,6 +89,9 @@ A complete file (these are the defaults, i.e. DFNet's numbers):
     log_every = 50
     eval_every = 5000
     checkpoint_every = 2500
+    occupancy_every = 16          # hash field: steps between occupancy-grid updates
+    occupancy_decay = 0.95
+    occupancy_threshold = 0.01
 
     [stage2]                      # NeRF-P pose branch + pose decoder
     steps = 10000
@@ -90,6 +104,57 @@ A complete file (these are the defaults, i.e. DFNet's numbers):
     log_every = 50
     eval_every = 1000
     checkpoint_every = 1000
+
+    [apr]                         # APRNet / PMNet (pmrs apr train)
+    experiment = 4                # 1 no PoseMap | 2 + L_posemap | 3 + PoseMap in RVS | 4 PMNet
+    seed = 0                      # added to the run's seed (APR init, batches, RVS draws)
+    steps = 20000
+    batch_size = 8
+    lr = 1e-4
+    lr_final = 1e-5
+    feature_dim = 128             # channels of each DFNet feature level
+    feature_stride = 2
+    backbone = "compact"          # compact | vgg16_bn | vgg16
+    # backbone_weights = "vgg16.safetensors"  # from pmrs weights import-vgg16
+    w_pose = 1.0
+    w_image = 0.1
+    w_posemap = 1.0
+    w_rvs = 1.0
+    w_rvs_posemap = 1.0
+    triplet_margin = 0.5          # on the cosine distance, in [0, 2]
+    max_grad_ratio = 0.5          # each auxiliary term's gradient <= this x L_pose's; 0: off
+    render_downsample = 1         # renders for L_image / RVS at 1/k resolution
+    image_pairs = 0               # real/rendered pairs of L_image; 0: the whole batch
+    posemap_start = 0.25          # share of the steps before the PoseMap terms switch on
+    grad_clip = 10.0
+    rvs_pool = 32
+    rvs_refresh_every = 200
+    rvs_batch = 4
+    # rvs_trans_m = 0.2           # default: stage2.perturb_trans_m
+    # rvs_rot_deg = 10.0          # default: stage2.perturb_rot_deg
+    train_fraction = 1.0
+    val_stride = 10               # every k-th training frame validates (model selection)
+    unlabelled_fraction = 0.1     # share of the test split PMNet_ud sees without poses
+    log_every = 25
+    eval_every = 500
+    checkpoint_every = 500
+    run_name = "apr"
+
+    [finetune]                    # PMNet_ud (pmrs apr finetune)
+    experiment = 6                # 5 L_image | 6 L_image + L_posemap
+    steps = 2000
+    batch_size = 1
+    lr = 1e-5
+    w_image = 1.0
+    w_posemap = 1.0
+    w_pose = 1.0                  # L_pose anchor on labelled training images
+    pose_batch = 8
+    init = "apr"                  # the APR run to start from
+    select = "last"               # last | val
+    log_every = 25
+    eval_every = 250
+    checkpoint_every = 250
+    run_name = "apr_ud"
 
 Example::
 
