@@ -189,25 +189,6 @@ fn len_i64(n: usize) -> i64 {
     i64::try_from(n).unwrap_or(i64::MAX)
 }
 
-/// Nearest rotation to `m` in the Frobenius norm (`U diag(1, 1, det(U V^T)) V^T` from the SVD
-/// `m = U S V^T`); `None` when the SVD does not converge (only for non-finite input).
-fn project_to_so3(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
-    let svd = m.try_svd(true, true, f64::EPSILON, 10_000)?;
-    let (u, v_t) = (svd.u?, svd.v_t?);
-    let s = svd.singular_values;
-    let mut smallest = 0;
-    for i in 1..3 {
-        if s[i] < s[smallest] {
-            smallest = i;
-        }
-    }
-    let mut d = Matrix3::identity();
-    if (u * v_t).determinant() < 0.0 {
-        d[(smallest, smallest)] = -1.0;
-    }
-    Some(u * d * v_t)
-}
-
 /// Rotation angle in radians, in `[0, pi]`, of a rotation matrix (assumed orthonormal):
 /// `atan2(|vee(R - R^T)| / 2, (trace(R) - 1) / 2)`, accurate near 0 and pi.
 pub fn rotation_angle_rad(r: &Matrix3<f64>) -> f64 {
@@ -248,8 +229,8 @@ fn project_checked(arg: &str, r: &Matrix3<f64>, require_rotation: bool) -> Resul
             ));
         }
     }
-    project_to_so3(r)
-        .ok_or_else(|| RenderError::value(arg, "the SVD of the rotation part did not converge"))
+    crate::se3::host::project_to_so3(r)
+        .map_err(|_| RenderError::value(arg, "the SVD of the rotation part did not converge"))
 }
 
 /// Distance in metres between two camera centres.
