@@ -1,6 +1,6 @@
 # pmrs — the two commands:
 #   make demo   run the main job on the built-in default scene
-#   make test   run every check (fmt, clippy, cargo test, pytest)
+#   make test   run every check (fmt, clippy, cargo test, ruff, mypy, pytest)
 # Both create or reuse a virtual environment ($(VENV), default .venv), install the pinned
 # Python requirements (requirements.lock: torch 2.11.0 from the package index), build the Rust
 # extension in release mode, then run. Re-running with nothing changed takes seconds.
@@ -38,6 +38,8 @@ test: build
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
 	$(CARGO) test --release --workspace --locked
+	$(PY) -m ruff check python tests benchmarks
+	$(PY) -m mypy
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 env: $(DEPS_STAMP)
@@ -96,6 +98,8 @@ fmt:
 
 lint: $(DEPS_STAMP) | $(VENV)/libtorch
 	$(CARGO) clippy --release --workspace --all-targets --locked -- -D warnings
+	$(PY) -m ruff check python tests benchmarks
+	$(PY) -m mypy
 
 clean:
 	rm -rf target $(EXT_STAMP)

@@ -234,7 +234,7 @@ def markdown(results: dict) -> str:
         e = r["equal_time"]
         lines.append(f"| PSNR at equal time ({e['t_s']:.0f} s) | {e['mlp_db']:.2f} dB | "
                      f"{e['hash_db']:.2f} dB | |" if e["mlp_db"] is not None and
-                     e["hash_db"] is not None else f"| PSNR at equal time | n/a | n/a | |")
+                     e["hash_db"] is not None else "| PSNR at equal time | n/a | n/a | |")
         lines.append("")
     if results.get("pmnet"):
         pm = results["pmnet"]

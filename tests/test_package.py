@@ -1,4 +1,5 @@
-"""Package-level checks: the stubs list exactly the native functions, submodules import."""
+"""Package-level checks: the stubs list exactly the native functions with their signatures,
+submodules import, the layout documents match the tree."""
 
 from __future__ import annotations
 
@@ -16,6 +17,59 @@ def test_stubs_match_the_native_module():
     native = {n for n in dir(core) if not n.startswith("__") and callable(getattr(core, n))}
     assert stubbed == native
     assert Path(pmrs.__file__).with_name("py.typed").exists()
+
+
+def _stub_params(fn: ast.FunctionDef, method: bool) -> list[tuple[str, str]]:
+    a = fn.args
+    out = [(x.arg, "POSITIONAL_ONLY") for x in a.posonlyargs]
+    out += [(x.arg, "POSITIONAL_OR_KEYWORD") for x in a.args]
+    out += [(a.vararg.arg, "VAR_POSITIONAL")] if a.vararg else []
+    out += [(x.arg, "KEYWORD_ONLY") for x in a.kwonlyargs]
+    out += [(a.kwarg.arg, "VAR_KEYWORD")] if a.kwarg else []
+    return out[1:] if method and out and out[0][0] in ("self", "cls") else out
+
+
+def _runtime_params(obj: object, method: bool) -> list[tuple[str, str]]:
+    import inspect
+
+    out = [(p.name, p.kind.name) for p in inspect.signature(obj).parameters.values()]
+    return out[1:] if method and out and out[0][0] in ("self", "$self", "cls") else out
+
+
+def test_stub_signatures_match_the_native_module():
+    """Issue 17: parameter names and kinds (positional-only, keyword-only, ...) of every stubbed
+    function, constructor and method against the signatures pyo3 gives the native module (the
+    part of ``mypy.stubtest`` that pyo3's text signatures support: their defaults read ``...``)."""
+    tree = ast.parse(Path(pmrs.__file__).with_name("_core.pyi").read_text())
+    bad = []
+    checked = 0
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef):
+            want, got = _stub_params(node, False), _runtime_params(getattr(core, node.name), False)
+            checked += 1
+            if want != got:
+                bad.append((node.name, want, got))
+        elif isinstance(node, ast.ClassDef):
+            cls = getattr(core, node.name)
+            for m in node.body:
+                if not isinstance(m, ast.FunctionDef) or any(
+                        isinstance(d, ast.Name) and d.id == "property" for d in m.decorator_list):
+                    continue
+                if m.name == "__init__":
+                    got = _runtime_params(cls, False)  # pyo3's #[new]
+                else:
+                    attr = cls.__dict__.get(m.name)
+                    assert attr is not None, f"{node.name}.{m.name}: stubbed, not at runtime"
+                    try:
+                        got = _runtime_params(attr, True)
+                    except (TypeError, ValueError):  # a slot wrapper without a text signature
+                        continue
+                want = _stub_params(m, True)
+                checked += 1
+                if want != got:
+                    bad.append((f"{node.name}.{m.name}", want, got))
+    assert checked > 80  # 83 when written
+    assert bad == []
 
 
 def test_submodules_are_exposed():

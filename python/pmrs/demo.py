@@ -188,7 +188,8 @@ def main() -> int:
                                                    else f"{r['wall_s']:.0f} s")}
         timing = evals.get(name, {}).get("timing")
         if timing:
-            row["note"] += f", pm-eval {timing.get('ms_per_image', float('nan')):.1f} ms/image"
+            row["note"] = (f"{row['note']}, pm-eval "
+                           f"{timing.get('ms_per_image', float('nan')):.1f} ms/image")
         rows.append(row)
     text = report.write_table(rows, OUT / "results.md")
     print(text)

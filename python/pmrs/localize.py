@@ -28,7 +28,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -230,10 +230,10 @@ class Localizer:
             fx, fy, cx, cy = self.state["intrinsics"]
             w, h = self.image_size
             opts = refine_options if refine_options is not None else RefineOptions()
-            kw = {} if iters is None else {"iterations": iters}
+            kw: dict[str, Any] = {} if iters is None else {"iterations": iters}
             out = _refine(model, batch, Intrinsics(fx, fy, cx, cy, w, h), c2w.float(),
                           settings, options=opts, **kw)
-            c2w, converged = out.c2w.double().cpu(), out.converged
+            c2w, converged = out.c2w.double().cpu(), list[bool | None](out.converged)
         world = self.state["world"]
         dataset = _core.data_world_map(c2w, world["average_c2w"], world["scale"],
                                        to_dataset=True)

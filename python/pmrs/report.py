@@ -233,7 +233,7 @@ def plot_trajectory(
     if train is not None:
         ax.scatter(train[:, a], train[:, b], s=4, c="0.82", zorder=1, label="train")
     segs = np.stack([gt[:, [a, b]], pred[:, [a, b]]], axis=1)
-    ax.add_collection(LineCollection(segs, colors="0.55", linewidths=0.5, zorder=2))
+    ax.add_collection(LineCollection(list(segs), colors="0.55", linewidths=0.5, zorder=2))
     ax.plot(gt[:, a], gt[:, b], "-", color="green", linewidth=1.0, zorder=3)
     ax.scatter(gt[:, a], gt[:, b], s=8, c="green", zorder=3, label="ground truth")
     sc = ax.scatter(pred[:, a], pred[:, b], **sc_kw)
@@ -612,9 +612,10 @@ def plot_basin(
         pmrs.InvalidValueError: a rate outside ``[0, 1]`` or a non-finite magnitude.
     """
     m = np.asarray(magnitudes, dtype=np.float64)
-    if not isinstance(success_rate, (torch.Tensor, np.ndarray)):
-        success_rate = np.asarray(success_rate, dtype=np.float64)
-    rate = _to_numpy(success_rate, "success_rate").reshape(-1)
+    rates: torch.Tensor | np.ndarray = (
+        success_rate if isinstance(success_rate, (torch.Tensor, np.ndarray))
+        else np.asarray(success_rate, dtype=np.float64))
+    rate = _to_numpy(rates, "success_rate").reshape(-1)
     if m.ndim != 2 or m.shape[1] != 2 or m.shape[0] != rate.size or rate.size == 0:
         raise ShapeError(f"magnitudes: expected [(t, r_deg), ...] matching success_rate "
                          f"({rate.size}), got shape {_shape_str(m.shape)}")

@@ -20,7 +20,7 @@ at the identity; the logarithms go through the quaternion and stay accurate near
 
 from __future__ import annotations
 
-from typing import Union
+from typing import Union, cast
 
 import torch
 
@@ -255,4 +255,5 @@ def interpolate(a: torch.Tensor, b: torch.Tensor, s: _Fraction) -> torch.Tensor:
     if not isinstance(s, torch.Tensor) and isinstance(a, torch.Tensor):
         if isinstance(s, (int, float)) and not isinstance(s, bool):
             s = torch.tensor(float(s), dtype=a.dtype, device=a.device)
-    return _core.se3_interpolate(a, b, s)
+    # Anything else (e.g. a bool) goes to Rust as it is, which names it in its error.
+    return _core.se3_interpolate(a, b, cast(torch.Tensor, s))

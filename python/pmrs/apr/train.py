@@ -65,7 +65,6 @@ translation errors are reported in dataset units (metres).
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import torch
 
@@ -174,6 +174,7 @@ class NerfModel:
     def _scatter_table_grad(self, x01: torch.Tensor, grad: torch.Tensor) -> None:
         g = self._m.table_gradient(x01, grad.contiguous())
         table = self._table
+        assert table is not None  # hooks exist only once the table does
         if table.grad is None:
             table.grad = g
         else:
@@ -261,7 +262,8 @@ class NerfModel:
         """Render rays ``origins``, unit ``directions`` ``[R, 3]`` with appearance histograms
         ``[1, bins]`` or ``[R, bins]``. Differentiable with respect to the variables and the
         rays. ``pose=True`` adds the PoseMap features."""
-        d = self._m.render_rays(origins, directions, histogram, settings, pose=pose)
+        d: dict[str, Any] = self._m.render_rays(origins, directions, histogram, settings,
+                                                pose=pose)
         self._attach_pending()
         return RayRender(**d)
 

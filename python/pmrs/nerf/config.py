@@ -856,7 +856,7 @@ class TrainConfig:
                 raise ConfigError(
                     f"{name}: expected a {cls.__name__} or a table, got {_got(value)}"
                 )
-            value.validate()
+            typing.cast(_Section, value).validate()
 
 
 _SECTIONS: dict[str, type] = {
