@@ -210,7 +210,9 @@ def test_localizer_rejects_nonsense_images_with_named_errors(tmp_path):
         loc.localize_batch(torch.zeros(0, 4, 4, 3))
     path = tmp_path / "bad.safetensors"
     ckpt.save_checkpoint(path, {"w": torch.zeros(1)}, None, {"format": "pmrs-apr-1"})
-    with pytest.raises(pmrs.CheckpointError, match="apr, world, image_size"):
+    # The schema's own message (pm_apr::checkpoint, as pm-eval's).
+    with pytest.raises(pmrs.CheckpointError,
+                       match="bad.safetensors: invalid APR state: missing field `apr`"):
         Localizer.load(path)
 
 
