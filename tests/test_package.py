@@ -105,7 +105,8 @@ def test_the_readme_layout_table_names_existing_folders_and_every_crate():
     paths = re.findall(r"^\| `([^`]+)` \|", section, flags=re.M)
     for p in paths:
         assert (ROOT / p).exists(), p
-    crates = {f"crates/{p.name}" for p in (ROOT / "crates").iterdir() if (p / "Cargo.toml").is_file()}
+    crates = {f"crates/{p.name}" for p in (ROOT / "crates").iterdir()
+              if (p / "Cargo.toml").is_file()}
     assert crates <= set(paths), sorted(crates - set(paths))
 
 
@@ -144,10 +145,10 @@ def test_apr_checkpoint_schema_has_one_reader():
              "world": {"average_c2w": [[1.0 if i == j else 0.0 for j in range(4)]
                                        for i in range(4)], "scale": 1.0},
              "image_size": [40, 32], "extra": {"kept": True}}
-    normalised, net = core.apr_checkpoint_state(json.dumps(state), "checkpoint x", 4)
+    net = core.apr_checkpoint_state(json.dumps(state), "checkpoint x", 4)
+    # backbone: the schema's default for old checkpoints
     assert net == {"feature_dim": 8, "feature_stride": 4, "adapt_hidden": 4,
                    "backbone": "vgg16"}
-    assert json.loads(normalised)["apr"]["backbone"] == "vgg16"
     state["format"] = "pmrs-checkpoint-1"
     with pytest.raises(pmrs.CheckpointError, match="^checkpoint x is not an APR checkpoint"):
         core.apr_checkpoint_state(json.dumps(state), "checkpoint x")

@@ -157,8 +157,8 @@ class Localizer:
         # The schema's one reader (pm_apr::checkpoint, as pm-eval): format, required fields,
         # defaults (backbone vgg16 for old checkpoints; adapt_hidden from the state, else the
         # tensors, else the default).
-        _, net = _core.apr_checkpoint_state(json.dumps(state), f"checkpoint {checkpoint}",
-                                            None if adapt is None else int(adapt.shape[0]))
+        net = _core.apr_checkpoint_state(json.dumps(state), f"checkpoint {checkpoint}",
+                                         None if adapt is None else int(adapt.shape[0]))
         try:
             apr = AprNet(device=device, **net)
         except ConfigError as e:  # e.g. an unknown backbone

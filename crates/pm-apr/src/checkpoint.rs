@@ -219,6 +219,20 @@ pub struct DataState {
     pub eval_split: String,
 }
 
+impl DataState {
+    /// The dataset `kind` at `root` with the schema's defaults for every other field (those of
+    /// a state that leaves them out).
+    pub fn with_defaults(kind: String, root: String) -> Self {
+        Self {
+            kind,
+            root,
+            downsample: one(),
+            white_background: yes(),
+            eval_split: test_or_val(),
+        }
+    }
+}
+
 fn one() -> usize {
     1
 }
@@ -386,6 +400,11 @@ mod tests {
         let s = AprState::from_state(&state(), "checkpoint a").expect("valid");
         assert_eq!(s.apr.backbone, Backbone::Compact);
         assert_eq!(s.data.as_ref().map(|d| d.downsample), Some(1));
+        // A state's data section that gives only kind and root reads as `with_defaults`.
+        assert_eq!(
+            s.data,
+            Some(DataState::with_defaults("synthetic".into(), "x".into()))
+        );
         assert_eq!(s.network(None).adapt_hidden, DEFAULT_ADAPT_HIDDEN);
         assert_eq!(s.network(Some(4)).adapt_hidden, 4);
         let mut v = state();

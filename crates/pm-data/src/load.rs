@@ -97,15 +97,9 @@ pub fn load_scene(kind: &str, root: &Path, o: &LoadOptions) -> Result<LoadedScen
             format!("the {kind} dataset must be a folder"),
         ));
     }
-    let every = |mut train: usize, mut test: usize| {
-        if let Some(k) = o.train_every {
-            train = k;
-        }
-        if let Some(k) = o.test_every {
-            test = k;
-        }
-        (train, test)
-    };
+    // The kind's subsampling, overridden where the options give one.
+    let every =
+        |train: usize, test: usize| (o.train_every.unwrap_or(train), o.test_every.unwrap_or(test));
     let (frames, points) = match kind {
         "transforms" => (transforms::load(root, o.eval_split)?, None),
         "synthetic" | "7scenes" => {

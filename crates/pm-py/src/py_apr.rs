@@ -163,9 +163,9 @@ impl PyAprNet {
 }
 
 /// The APR checkpoint state `state_json` read through `pm_apr::checkpoint` (the schema's one
-/// owner): returns `(state_json, network)`, the state normalised by the schema (JSON) and the
-/// network configuration (`adapt1_channels`: the output channels of the checkpoint's
-/// `adapt1.conv1.weight`, where it has one). Raises `pmrs.CheckpointError` naming `source`.
+/// owner): returns the network configuration it gives (`adapt1_channels`: the output channels
+/// of the checkpoint's `adapt1.conv1.weight`, where it has one). Raises `pmrs.CheckpointError`
+/// naming `source`.
 #[pyfunction]
 #[pyo3(signature = (state_json, source, adapt1_channels = None))]
 fn apr_checkpoint_state<'py>(
@@ -173,20 +173,18 @@ fn apr_checkpoint_state<'py>(
     state_json: &str,
     source: &str,
     adapt1_channels: Option<i64>,
-) -> PyResult<(String, Bound<'py, PyDict>)> {
+) -> PyResult<Bound<'py, PyDict>> {
     let fail = |msg: String| crate::errors::raise(py, "CheckpointError", msg);
     let value: serde_json::Value = serde_json::from_str(state_json)
         .map_err(|e| fail(format!("{source}: its state is not JSON: {e}")))?;
     let state = AprState::from_state(&value, source).map_err(|e| fail(format!("{e:#}")))?;
     let net = state.network(adapt1_channels);
-    let normalised = serde_json::to_string(&state)
-        .map_err(|e| fail(format!("{source}: cannot serialise the APR state: {e}")))?;
     let d = PyDict::new(py);
     d.set_item("feature_dim", net.feature_dim)?;
     d.set_item("feature_stride", net.feature_stride)?;
     d.set_item("adapt_hidden", net.adapt_hidden)?;
     d.set_item("backbone", net.backbone.as_str())?;
-    Ok((normalised, d))
+    Ok(d)
 }
 
 /// The value of `state.format` in APR checkpoints (`pm_apr::checkpoint::APR_FORMAT`).

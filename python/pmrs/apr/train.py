@@ -542,32 +542,28 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
 def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
     """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``), checked against the
     schema its readers use (``pm_apr::checkpoint``) before anything is written."""
-    state = _model_state_fields(cfg, data, kind)
+    k = data.intrinsics
+    state = {"format": APR_FORMAT, "kind": kind,
+             "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride,
+                     "backbone": cfg.apr.backbone},
+             "world": data.world, "image_size": [k.width, k.height],
+             "intrinsics": [k.fx, k.fy, k.cx, k.cy],
+             "data": config_to_dict(cfg)["data"],
+             # The test frames PMNet_ud may see without poses (pmrs.data.split_unlabelled of the
+             # test split), so that pm-eval leaves them out of its scores.
+             "unlabelled": {"fraction": cfg.apr.unlabelled_fraction, "seed": cfg.seed},
+             "pose_format": "c2w 3x4 row-major, NeRF world, "
+             "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
+             # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
+             # folder of this one, and the render settings the APR was trained with.
+             "nerf": {"checkpoint": _relative_nerf(cfg),
+                      "render": {"near": data.near, "far": data.far,
+                                 "n_coarse": cfg.render.n_coarse, "n_fine": cfg.render.n_fine,
+                                 "background": cfg.render.background,
+                                 "march_steps": cfg.render.march_steps,
+                                 "min_transmittance": cfg.render.min_transmittance}}}
     _core.apr_checkpoint_state(json.dumps(state), "the APR state to be written")
     return state
-
-
-def _model_state_fields(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
-    k = data.intrinsics
-    return {"format": APR_FORMAT, "kind": kind,
-            "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride,
-                    "backbone": cfg.apr.backbone},
-            "world": data.world, "image_size": [k.width, k.height],
-            "intrinsics": [k.fx, k.fy, k.cx, k.cy],
-            "data": config_to_dict(cfg)["data"],
-            # The test frames PMNet_ud may see without poses (pmrs.data.split_unlabelled of the
-            # test split), so that pm-eval leaves them out of its scores.
-            "unlabelled": {"fraction": cfg.apr.unlabelled_fraction, "seed": cfg.seed},
-            "pose_format": "c2w 3x4 row-major, NeRF world, "
-            "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
-            # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
-            # folder of this one, and the render settings the APR was trained with.
-            "nerf": {"checkpoint": _relative_nerf(cfg),
-                     "render": {"near": data.near, "far": data.far,
-                                "n_coarse": cfg.render.n_coarse, "n_fine": cfg.render.n_fine,
-                                "background": cfg.render.background,
-                                "march_steps": cfg.render.march_steps,
-                                "min_transmittance": cfg.render.min_transmittance}}}
 
 
 def _relative_nerf(cfg: TrainConfig) -> str | None:
@@ -688,7 +684,8 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                "val_images": int(data.val_images.shape[0]),
                                "test_images": int(data.test_images.shape[0]),
                                "unlabelled_images": int(data.unlabelled_images.shape[0]),
-                               "losses": {"first": mean_or_nan(losses[:5]), "last": mean_or_nan(losses[-5:]),
+                               "losses": {"first": mean_or_nan(losses[:5]),
+                                          "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
     if not interrupted and (run_dir / "best.safetensors").is_file():

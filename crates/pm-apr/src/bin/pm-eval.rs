@@ -213,13 +213,9 @@ fn run(cli: &Cli) -> Result<()> {
     let device = eval::parse_device(&cli.device)?;
     let data = match (&state.data, &cli.data, &cli.kind) {
         (Some(d), _, _) => d.clone(),
-        (None, Some(root), Some(kind)) => eval::DataState {
-            kind: kind.clone(),
-            root: root.display().to_string(),
-            downsample: 1,
-            white_background: true,
-            eval_split: "test_or_val".into(),
-        },
+        (None, Some(root), Some(kind)) => {
+            eval::DataState::with_defaults(kind.clone(), root.display().to_string())
+        }
         (None, _, _) => bail!(
             "checkpoint {}: its state has no data section (the dataset it was trained on); \
              pass --data ROOT and --kind KIND",
