@@ -29,7 +29,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 
 RUST_SOURCES := Cargo.toml $(wildcard Cargo.lock) $(shell find crates build-support -name '*.rs' -o -name 'Cargo.toml' 2>/dev/null)
 
-.PHONY: demo test env build fmt lint rust-test py-test bench bench-render fuzz clean
+.PHONY: demo test env build fmt lint rust-test py-test bench bench-render bench-apr fuzz clean
 
 demo: build
 	$(PY) -m pmrs.demo
@@ -86,6 +86,10 @@ fuzz: build
 # Benchmarks (timings are measured here, never asserted in tests).
 bench-render: $(DEPS_STAMP) | $(VENV)/libtorch
 	$(CARGO) bench --locked -p pm-render $(BENCH_ARGS)
+
+# The hash encoding's fused kernels against its tch implementation (criterion).
+bench-apr: $(DEPS_STAMP) | $(VENV)/libtorch
+	$(CARGO) bench --locked -p pm-apr --bench hashgrid $(BENCH_ARGS)
 
 # Every benchmark, written into BENCHMARKS.md (about 2.5 hours since the accuracy section's
 # 3 seeds, not yet timed whole; BENCH_ARGS=--quick: much shorter; BENCH_ARGS="--only

@@ -399,17 +399,24 @@ impl HashEncoding {
     }
 
     /// [`encode`](Self::encode) as one fused Rust CPU kernel (float32, no gradient; rayon over
-    /// the positions). Same result up to float rounding.
+    /// blocks of positions). Same result up to float rounding.
+    ///
+    /// Within a block the loop runs level by level (all the block's positions at one level,
+    /// then the next), so that one level's table slice (at most `2^log2_table_size` rows)
+    /// stays in the core's cache while its random corner rows are gathered, instead of every
+    /// position touching all the levels' slices in turn; each level's features go to a
+    /// level-major scratch buffer that is transposed into the `[M, width]` rows at the end.
     pub fn encode_fused(&self, x01: &Tensor) -> Result<Tensor> {
         let x = self.fused_inputs(x01, "x01")?;
         let m = x.size()[0];
         let f = self.cfg.features_per_level as usize;
         let width = self.levels.len() * f;
         let table = self.table.f_detach()?.f_contiguous()?;
-        let out = Tensor::f_zeros([m, width as i64], (Kind::Float, Device::Cpu))?;
+        let out = Tensor::f_empty([m, width as i64], (Kind::Float, Device::Cpu))?;
         {
             // SAFETY: `x`, `table` are contiguous float32 CPU tensors alive for this block;
-            // `out` is freshly allocated and aliased by nothing else.
+            // `out` is freshly allocated and aliased by nothing else (every element is
+            // written below before it is read).
             let (xs, ts, os) = unsafe {
                 (
                     std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
@@ -419,21 +426,28 @@ impl HashEncoding {
             };
             let mask = (1u32 << self.cfg.log2_table_size).wrapping_sub(1);
             let levels = self.levels.as_slice();
-            os.par_chunks_mut(width * 256)
+            let block = ENCODE_BLOCK;
+            os.par_chunks_mut(width * block)
                 .enumerate()
-                .for_each(|(chunk, block)| {
-                    for (k, row) in block.chunks_mut(width).enumerate() {
-                        let i = chunk * 256 + k;
-                        let p = [xs[3 * i], xs[3 * i + 1], xs[3 * i + 2]];
-                        for (l, level) in levels.iter().enumerate() {
-                            let (idx, w) = corners(p, level, mask);
-                            let dst = &mut row[l * f..(l + 1) * f];
-                            for c in 0..8 {
-                                let src = &ts[idx[c] * f..(idx[c] + 1) * f];
-                                for j in 0..f {
-                                    dst[j] += w[c] * src[j];
-                                }
-                            }
+                .for_each(|(chunk, rows)| {
+                    let n = rows.len() / width;
+                    let xb = &xs[3 * chunk * block..3 * (chunk * block + n)];
+                    // scratch[l][k][j]: level l, position k, feature j.
+                    let mut scratch = vec![0f32; n * width];
+                    for (l, level) in levels.iter().enumerate() {
+                        let dst = &mut scratch[l * n * f..(l + 1) * n * f];
+                        match f {
+                            1 => encode_level::<1>(xb, ts, level, mask, dst),
+                            2 => encode_level::<2>(xb, ts, level, mask, dst),
+                            4 => encode_level::<4>(xb, ts, level, mask, dst),
+                            8 => encode_level::<8>(xb, ts, level, mask, dst),
+                            _ => encode_level_dyn(xb, ts, level, mask, f, dst),
+                        }
+                    }
+                    for (k, row) in rows.chunks_exact_mut(width).enumerate() {
+                        for l in 0..levels.len() {
+                            let src = &scratch[(l * n + k) * f..(l * n + k + 1) * f];
+                            row[l * f..(l + 1) * f].copy_from_slice(src);
                         }
                     }
                 });
@@ -485,20 +499,104 @@ impl HashEncoding {
                         offset: 0,
                         ..level.clone()
                     };
-                    for i in 0..m as usize {
-                        let p = [xs[3 * i], xs[3 * i + 1], xs[3 * i + 2]];
-                        let (idx, w) = corners(p, &local, mask);
-                        let src = &gs[i * width + l * f..i * width + (l + 1) * f];
-                        for c in 0..8 {
-                            let row = &mut dst[idx[c] * f..(idx[c] + 1) * f];
-                            for j in 0..f {
-                                row[j] += w[c] * src[j];
-                            }
-                        }
+                    match f {
+                        1 => scatter_level::<1>(xs, gs, &local, mask, l, width, dst),
+                        2 => scatter_level::<2>(xs, gs, &local, mask, l, width, dst),
+                        4 => scatter_level::<4>(xs, gs, &local, mask, l, width, dst),
+                        8 => scatter_level::<8>(xs, gs, &local, mask, l, width, dst),
+                        _ => scatter_level_dyn(xs, gs, &local, mask, l, f, width, dst),
                     }
                 });
         }
         Ok(grad)
+    }
+}
+
+/// Positions per parallel block of [`HashEncoding::encode_fused`]: large enough that a
+/// level's corner rows are mostly found in the cache, small enough that the scratch buffer
+/// (`ENCODE_BLOCK * width` floats, 2 MiB at 16 levels of 2 features) stays near the core.
+const ENCODE_BLOCK: usize = 16384;
+
+/// One level of [`HashEncoding::encode_fused`] for the positions `xb` (`[n, 3]` flat) into
+/// `dst` (`[n, F]` flat, zeroed), with `F` features per level known at compile time.
+#[inline(never)]
+fn encode_level<const F: usize>(xb: &[f32], ts: &[f32], level: &Level, mask: u32, dst: &mut [f32]) {
+    for (p, out) in xb.chunks_exact(3).zip(dst.chunks_exact_mut(F)) {
+        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
+        let mut acc = [0f32; F];
+        for c in 0..8 {
+            let src: &[f32; F] = ts[idx[c] * F..(idx[c] + 1) * F]
+                .try_into()
+                .expect("a row of F features");
+            for j in 0..F {
+                acc[j] += w[c] * src[j];
+            }
+        }
+        out.copy_from_slice(&acc);
+    }
+}
+
+/// [`encode_level`] for a feature count without a specialised kernel.
+fn encode_level_dyn(xb: &[f32], ts: &[f32], level: &Level, mask: u32, f: usize, dst: &mut [f32]) {
+    for (p, out) in xb.chunks_exact(3).zip(dst.chunks_exact_mut(f)) {
+        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
+        for c in 0..8 {
+            let src = &ts[idx[c] * f..(idx[c] + 1) * f];
+            for j in 0..f {
+                out[j] += w[c] * src[j];
+            }
+        }
+    }
+}
+
+/// Level `l` of [`HashEncoding::table_gradient_fused`]: scatter-add the level's slice of the
+/// output gradient rows `gs` (`[M, width]` flat) of the positions `xs` into the level's table
+/// slice `dst`, with `F` features per level known at compile time.
+#[inline(never)]
+fn scatter_level<const F: usize>(
+    xs: &[f32],
+    gs: &[f32],
+    level: &Level,
+    mask: u32,
+    l: usize,
+    width: usize,
+    dst: &mut [f32],
+) {
+    for (p, g) in xs.chunks_exact(3).zip(gs.chunks_exact(width)) {
+        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
+        let src: &[f32; F] = g[l * F..(l + 1) * F].try_into().expect("F features");
+        for c in 0..8 {
+            let row: &mut [f32; F] = (&mut dst[idx[c] * F..(idx[c] + 1) * F])
+                .try_into()
+                .expect("a row of F features");
+            for j in 0..F {
+                row[j] += w[c] * src[j];
+            }
+        }
+    }
+}
+
+/// [`scatter_level`] for a feature count without a specialised kernel.
+#[allow(clippy::too_many_arguments)]
+fn scatter_level_dyn(
+    xs: &[f32],
+    gs: &[f32],
+    level: &Level,
+    mask: u32,
+    l: usize,
+    f: usize,
+    width: usize,
+    dst: &mut [f32],
+) {
+    for (p, g) in xs.chunks_exact(3).zip(gs.chunks_exact(width)) {
+        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
+        let src = &g[l * f..(l + 1) * f];
+        for c in 0..8 {
+            let row = &mut dst[idx[c] * f..(idx[c] + 1) * f];
+            for j in 0..f {
+                row[j] += w[c] * src[j];
+            }
+        }
     }
 }
 
@@ -517,9 +615,10 @@ fn corners(p: [f32; 3], level: &Level, mask: u32) -> ([usize; 8], [f32; 8]) {
     let mut frac = [0f32; 3];
     for k in 0..3 {
         let pos = p[k].clamp(0.0, 1.0) * res;
-        let p0 = pos.floor().min(res - 1.0);
-        base[k] = p0 as i64;
-        frac[k] = pos - p0;
+        // pos >= 0, so truncation is the floor (and needs no libm call without SSE4.1).
+        let p0 = (pos as i64).min(level.resolution - 1);
+        base[k] = p0;
+        frac[k] = pos - p0 as f32;
     }
     let mut idx = [0usize; 8];
     let mut w = [0f32; 8];
@@ -1192,12 +1291,21 @@ mod tests {
     /// (backward scatter) with libtorch's autograd.
     #[test]
     fn fused_kernels_agree_with_tch() {
+        // Specialised (1, 2 features per level) and generic (3) kernels; more positions than
+        // one parallel block, so that the blocks' seams are covered too.
+        for features_per_level in [2, 1, 3] {
+            fused_kernels_agree_with_tch_at(features_per_level);
+        }
+    }
+
+    fn fused_kernels_agree_with_tch_at(features_per_level: i64) {
         tch::manual_seed(1);
         let vs = nn::VarStore::new(Device::Cpu);
         let cfg = HashConfig {
             levels: 6,
             log2_table_size: 12,
             max_resolution: 128,
+            features_per_level,
             ..small_hash()
         };
         let enc = HashEncoding::new(&vs.root(), cfg).expect("enc");
@@ -1208,7 +1316,8 @@ mod tests {
             ))
         });
         // Include points on the faces and outside the unit cube (clamped alike).
-        let x = Tensor::rand([3000, 3], (Kind::Float, Device::Cpu)) * 1.2 - 0.1;
+        let m = ENCODE_BLOCK as i64 + 1000;
+        let x = Tensor::rand([m, 3], (Kind::Float, Device::Cpu)) * 1.2 - 0.1;
         let _ = x.get(0).fill_(1.0);
         let _ = x.get(1).fill_(0.0);
         let (i1, w1) = enc.indices_weights(&x).expect("tch iw");
