@@ -94,7 +94,7 @@ def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
     pred = nerf.decode_pose(pm).double()
     t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
     sm = pm_metrics.summarize(t_err / data.scale, r_err)
-    return {"t": float(sm.t_err_median_m), "r": float(sm.r_err_median_deg),
+    return {"t": float(sm.median_t_err_m), "r": float(sm.median_r_err_deg),
             "grid": list(pm.shape[1:3]), "channels": int(pm.shape[3])}
 
 

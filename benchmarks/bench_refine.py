@@ -77,7 +77,7 @@ def medians(c2w: torch.Tensor, gt: torch.Tensor, scale: float) -> dict:
     t = t / scale
     ok = ((t < SUCCESS[0]) & (r < SUCCESS[1])).double().mean()
     summary = pm_metrics.summarize(t, r)
-    return {"t": summary.t_err_median_m, "r": summary.r_err_median_deg, "under": float(ok),
+    return {"t": summary.median_t_err_m, "r": summary.median_r_err_deg, "under": float(ok),
             "t_all": t.tolist(), "r_all": r.tolist()}
 
 

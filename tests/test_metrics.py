@@ -108,10 +108,10 @@ def test_summarize_matches_numpy():
     assert isinstance(s, metrics.PoseSummary)
     t, r = t_err.numpy(), r_err.numpy()
     assert s.n == 101
-    assert s.t_err_median_m == pytest.approx(np.median(t), abs=1e-15)
-    assert s.r_err_median_deg == pytest.approx(np.median(r), abs=1e-15)
-    assert s.t_err_mean_m == pytest.approx(t.mean(), rel=1e-14)
-    assert s.r_err_mean_deg == pytest.approx(r.mean(), rel=1e-14)
+    assert s.median_t_err_m == pytest.approx(np.median(t), abs=1e-15)
+    assert s.median_r_err_deg == pytest.approx(np.median(r), abs=1e-15)
+    assert s.mean_t_err_m == pytest.approx(t.mean(), rel=1e-14)
+    assert s.mean_r_err_deg == pytest.approx(r.mean(), rel=1e-14)
     assert list(s.recalls) == ["5cm_5deg", "2cm_2deg", "10cm_5deg", "25cm_2deg"]
     for key, (tm, rd) in zip(s.recalls, [(0.05, 5.0), (0.02, 2.0), (0.10, 5.0), (0.25, 2.0)]):
         count = int(np.sum((t <= tm) & (r <= rd)))
@@ -120,8 +120,8 @@ def test_summarize_matches_numpy():
 
     # Even count: the median is the mean of the two middle values; lists work too.
     s = metrics.summarize([0.4, 0.1, 0.3, 0.2], [4.0, 1.0, 3.0, 2.0])
-    assert s.t_err_median_m == pytest.approx(0.25)
-    assert s.r_err_median_deg == pytest.approx(2.5)
+    assert s.median_t_err_m == pytest.approx(0.25)
+    assert s.median_r_err_deg == pytest.approx(2.5)
     # Bounds are inclusive: 0.1 m / 1 deg counts for 10 cm / 5 deg.
     assert s.recalls == {"5cm_5deg": 0.0, "2cm_2deg": 0.0, "10cm_5deg": 0.25}
 
@@ -166,13 +166,13 @@ def test_outlier_analysis_matches_a_torch_reference():
     torch.testing.assert_close(out.distance_m, dist, rtol=0, atol=1e-12)
     want_idx = torch.argsort(dist, descending=True, stable=True)[:7]
     assert torch.equal(out.indices, want_idx)
-    assert out.t_err_mean_m == pytest.approx(t_err[want_idx].mean().item(), rel=1e-12)
-    assert out.r_err_mean_deg == pytest.approx(r_err[want_idx].mean().item(), rel=1e-12)
+    assert out.mean_t_err_m == pytest.approx(t_err[want_idx].mean().item(), rel=1e-12)
+    assert out.mean_r_err_deg == pytest.approx(r_err[want_idx].mean().item(), rel=1e-12)
     # Positions [N, 3] work as well as poses; top_k above N takes every test pose.
     out2 = metrics.outlier_analysis(train, test_pos, t_err.tolist(), r_err, k=3, top_k=100,
                                     seed=1)
     assert out2.indices.numel() == 40
-    assert out2.t_err_mean_m == pytest.approx(t_err.mean().item(), rel=1e-12)
+    assert out2.mean_t_err_m == pytest.approx(t_err.mean().item(), rel=1e-12)
     # Deterministic for a seed.
     out3 = metrics.outlier_analysis(train_c2w, test_c2w, t_err, r_err, k=3, top_k=7, seed=1)
     assert torch.equal(out3.centres, out.centres) and torch.equal(out3.indices, out.indices)
@@ -263,3 +263,21 @@ def test_cuda_poses_are_copied_to_the_host():
     assert t_gpu.device.type == "cpu"
     np.testing.assert_allclose(t_gpu.numpy(), t_cpu.numpy(), atol=1e-5)
     np.testing.assert_allclose(r_gpu.numpy(), r_cpu.numpy(), atol=1e-3)
+
+
+def test_one_set_of_error_names_from_summary_to_every_report():
+    """The summary's fields carry the names that every report writes (pm-eval's JSON
+    summary, the trainers' and the retrieval baseline's error dicts): one set of names."""
+    import dataclasses
+
+    from pmrs import retrieval
+
+    names = {f.name for f in dataclasses.fields(metrics.PoseSummary)} - {"recalls",
+                                                                          "recall_counts", "n"}
+    assert names == {"median_t_err_m", "mean_t_err_m", "median_r_err_deg", "mean_r_err_deg"}
+    gen = torch.Generator().manual_seed(0)
+    imgs = torch.rand(4, 8, 8, 3, generator=gen)
+    c2w = torch.eye(4, dtype=torch.float64)[:3].expand(4, 3, 4).clone()
+    c2w[:, :, 3] = torch.rand(4, 3, generator=gen, dtype=torch.float64)
+    out = retrieval.retrieval_errors(imgs[:2], c2w[:2], imgs[2:], c2w[2:])
+    assert names <= set(out), sorted(out)

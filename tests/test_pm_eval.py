@@ -104,10 +104,10 @@ def test_errors_match_python(apr_run, evaluated):
     s = report["summary"]
     assert s["n"] == len(scene.test) == report["data"]["n_frames"]
     want = pm_metrics.summarize(t_err, r_err)
-    assert s["median_t_err_m"] == pytest.approx(want.t_err_median_m, abs=1e-4)
-    assert s["median_r_err_deg"] == pytest.approx(want.r_err_median_deg, abs=1e-3)
-    assert s["mean_t_err_m"] == pytest.approx(want.t_err_mean_m, abs=1e-4)
-    assert s["mean_r_err_deg"] == pytest.approx(want.r_err_mean_deg, abs=1e-3)
+    assert s["median_t_err_m"] == pytest.approx(want.median_t_err_m, abs=1e-4)
+    assert s["median_r_err_deg"] == pytest.approx(want.median_r_err_deg, abs=1e-3)
+    assert s["mean_t_err_m"] == pytest.approx(want.mean_t_err_m, abs=1e-4)
+    assert s["mean_r_err_deg"] == pytest.approx(want.mean_r_err_deg, abs=1e-3)
     # Recalls: the three defaults, then the extra thresholds, in order.
     keys = [x["key"] for x in s["recalls"]]
     assert keys == ["5cm_5deg", "2cm_2deg", "10cm_5deg", "25cm_2deg", "100cm_30deg"]

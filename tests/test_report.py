@@ -298,7 +298,7 @@ def test_write_table_minimal_and_summary() -> None:
     assert text.splitlines()[2].split() == ["a", "1.000", "2.00"]
     assert "mean" not in text and "note" not in text
     summary = pmrs.metrics.PoseSummary(
-        n=3, t_err_median_m=0.5, t_err_mean_m=0.6, r_err_median_deg=5.0, r_err_mean_deg=6.0,
+        n=3, median_t_err_m=0.5, mean_t_err_m=0.6, median_r_err_deg=5.0, mean_r_err_deg=6.0,
         recalls={"5cm_5deg": 1 / 3},
     )
     row = report.row_from_summary("x", summary, note="n=3")

@@ -133,7 +133,7 @@ def test_median_errors_is_the_median_of_summarize():
     t = torch.tensor([4.0, 1.0, 3.0, 2.0], dtype=torch.float64)
     r = torch.tensor([10.0, 20.0, 30.0, 40.0], dtype=torch.float64)
     s = pm_metrics.summarize(t, r)
-    assert pm_metrics.median_errors(t, r) == (s.t_err_median_m, s.r_err_median_deg) == (2.5, 25.0)
+    assert pm_metrics.median_errors(t, r) == (s.median_t_err_m, s.median_r_err_deg) == (2.5, 25.0)
     nan = pm_metrics.median_errors(torch.tensor([1.0, float("nan")]), torch.tensor([1.0, 2.0]))
     assert all(x != x for x in nan)
 
@@ -156,8 +156,8 @@ def test_mean_pose_baseline_uses_the_median_of_summarize():
     pred = apr_train.pose12_to_c2w(apr_train._mean_pose12(Data)[None]).expand(4, 3, 4)
     t, r = pm_metrics.pose_errors(pred, Data.test_c2w.double())
     s = pm_metrics.summarize(t / 2.0, r)
-    assert e["median_t_err_m"] == pytest.approx(s.t_err_median_m, rel=1e-12)
-    assert e["median_r_err_deg"] == pytest.approx(s.r_err_median_deg, rel=1e-12)
+    assert e["median_t_err_m"] == pytest.approx(s.median_t_err_m, rel=1e-12)
+    assert e["median_r_err_deg"] == pytest.approx(s.median_r_err_deg, rel=1e-12)
     assert e["median_t_err_m"] != pytest.approx(float((t / 2.0).median()), rel=1e-9)
 
 

@@ -51,13 +51,13 @@ class PoseSummary:
 
     n: int
     """Number of poses."""
-    t_err_median_m: float
+    median_t_err_m: float
     """Median translation error in metres (the mean of the two middle values for even ``n``)."""
-    t_err_mean_m: float
+    mean_t_err_m: float
     """Mean translation error in metres."""
-    r_err_median_deg: float
+    median_r_err_deg: float
     """Median rotation error in degrees."""
-    r_err_mean_deg: float
+    mean_r_err_deg: float
     """Mean rotation error in degrees."""
     recalls: dict[str, float] = field(default_factory=dict)
     """Fraction in ``[0, 1]`` of poses within both thresholds, keyed like ``"5cm_5deg"``: the
@@ -78,9 +78,9 @@ class OutlierAnalysis:
     indices: torch.Tensor
     """Indices of the ``min(top_k, N)`` test poses farthest from the clusters, farthest first,
     ``[K]`` int64."""
-    t_err_mean_m: float
+    mean_t_err_m: float
     """Mean translation error (metres) over :attr:`indices`."""
-    r_err_mean_deg: float
+    mean_r_err_deg: float
     """Mean rotation error (degrees) over :attr:`indices`."""
 
 
@@ -143,7 +143,7 @@ def median_errors(
     if not (bool(torch.isfinite(t).all()) and bool(torch.isfinite(r).all())):
         return math.nan, math.nan
     s = summarize(t, r)
-    return s.t_err_median_m, s.r_err_median_deg
+    return s.median_t_err_m, s.median_r_err_deg
 
 
 def kmeans(

@@ -554,10 +554,10 @@ def row_from_summary(name: str, summary: Any, note: str | None = None) -> dict[s
     """A :func:`write_table` row from a :class:`pmrs.metrics.PoseSummary`."""
     row: dict[str, Any] = {
         "name": name,
-        "median_t_err_m": summary.t_err_median_m,
-        "median_r_err_deg": summary.r_err_median_deg,
-        "mean_t_err_m": summary.t_err_mean_m,
-        "mean_r_err_deg": summary.r_err_mean_deg,
+        "median_t_err_m": summary.median_t_err_m,
+        "median_r_err_deg": summary.median_r_err_deg,
+        "mean_t_err_m": summary.mean_t_err_m,
+        "mean_r_err_deg": summary.mean_r_err_deg,
         "recalls": dict(summary.recalls),
     }
     if note is not None:

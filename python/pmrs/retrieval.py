@@ -163,6 +163,6 @@ def retrieval_errors(train_images: torch.Tensor, train_c2w: torch.Tensor,
     pred, _, _ = RetrievalIndex(train_images, train_c2w, size).localize(query_images)
     t_err, r_err = _metrics.pose_errors(pred, query_c2w)
     s = _metrics.summarize(t_err / float(scale), r_err, thresholds)
-    return {"median_t_err_m": s.t_err_median_m, "median_r_err_deg": s.r_err_median_deg,
-            "mean_t_err_m": s.t_err_mean_m, "mean_r_err_deg": s.r_err_mean_deg,
+    return {"median_t_err_m": s.median_t_err_m, "median_r_err_deg": s.median_r_err_deg,
+            "mean_t_err_m": s.mean_t_err_m, "mean_r_err_deg": s.mean_r_err_deg,
             "recalls": dict(s.recalls), "n": s.n}

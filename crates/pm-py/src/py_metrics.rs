@@ -151,7 +151,7 @@ fn metrics_pose_errors(
 }
 
 /// Summary statistics; see `pmrs.metrics.summarize`. Returns a dict with `n`,
-/// `t_err_median_m`, `t_err_mean_m`, `r_err_median_deg`, `r_err_mean_deg`, `recalls`
+/// `median_t_err_m`, `mean_t_err_m`, `median_r_err_deg`, `mean_r_err_deg`, `recalls`
 /// (key -> fraction) and `recall_counts` (key -> count).
 #[pyfunction]
 #[pyo3(signature = (t_err_m, r_err_deg, thresholds = None))]
@@ -170,10 +170,10 @@ fn metrics_summarize(
     })?;
     let out = PyDict::new(py);
     out.set_item("n", s.n)?;
-    out.set_item("t_err_median_m", s.t_err_median_m)?;
-    out.set_item("t_err_mean_m", s.t_err_mean_m)?;
-    out.set_item("r_err_median_deg", s.r_err_median_deg)?;
-    out.set_item("r_err_mean_deg", s.r_err_mean_deg)?;
+    out.set_item("median_t_err_m", s.median_t_err_m)?;
+    out.set_item("mean_t_err_m", s.mean_t_err_m)?;
+    out.set_item("median_r_err_deg", s.median_r_err_deg)?;
+    out.set_item("mean_r_err_deg", s.mean_r_err_deg)?;
     let recalls = PyDict::new(py);
     let counts = PyDict::new(py);
     for rc in &s.recalls {
@@ -221,7 +221,7 @@ fn metrics_kmeans(
 
 /// The paper's outlier analysis; see `pmrs.metrics.outlier_analysis`. Returns a dict with
 /// `centres` `[k, 3]`, `distance_m` `[N]` (float64), `indices` `[K]` (int64, farthest first),
-/// `t_err_mean_m` and `r_err_mean_deg`.
+/// `mean_t_err_m` and `mean_r_err_deg`.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
 fn metrics_outlier_analysis(
@@ -259,8 +259,8 @@ fn metrics_outlier_analysis(
     out.set_item("centres", to_py(py, centres)?)?;
     out.set_item("distance_m", to_py(py, distance)?)?;
     out.set_item("indices", to_py(py, indices)?)?;
-    out.set_item("t_err_mean_m", a.t_err_mean_m)?;
-    out.set_item("r_err_mean_deg", a.r_err_mean_deg)?;
+    out.set_item("mean_t_err_m", a.mean_t_err_m)?;
+    out.set_item("mean_r_err_deg", a.mean_r_err_deg)?;
     Ok(out.into_any().unbind())
 }
 

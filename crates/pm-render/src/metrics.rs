@@ -423,13 +423,13 @@ pub struct PoseSummary {
     /// Number of poses.
     pub n: usize,
     /// Median translation error in metres.
-    pub t_err_median_m: f64,
+    pub median_t_err_m: f64,
     /// Mean translation error in metres.
-    pub t_err_mean_m: f64,
+    pub mean_t_err_m: f64,
     /// Median rotation error in degrees.
-    pub r_err_median_deg: f64,
+    pub median_r_err_deg: f64,
     /// Mean rotation error in degrees.
-    pub r_err_mean_deg: f64,
+    pub mean_r_err_deg: f64,
     /// Recalls at [`DEFAULT_THRESHOLDS`], then at each further threshold given (duplicates
     /// of earlier ones are left out).
     pub recalls: Vec<Recall>,
@@ -489,10 +489,10 @@ pub fn summarize(errors: &PoseErrors, extra: &[Threshold]) -> Result<PoseSummary
         .collect();
     Ok(PoseSummary {
         n,
-        t_err_median_m: median(&errors.t_err_m),
-        t_err_mean_m: mean(&errors.t_err_m),
-        r_err_median_deg: median(&errors.r_err_deg),
-        r_err_mean_deg: mean(&errors.r_err_deg),
+        median_t_err_m: median(&errors.t_err_m),
+        mean_t_err_m: mean(&errors.t_err_m),
+        median_r_err_deg: median(&errors.r_err_deg),
+        mean_r_err_deg: mean(&errors.r_err_deg),
         recalls,
     })
 }
@@ -693,9 +693,9 @@ pub struct OutlierAnalysis {
     /// first (ties: lower index first).
     pub indices: Vec<usize>,
     /// Mean translation error (metres) over `indices`.
-    pub t_err_mean_m: f64,
+    pub mean_t_err_m: f64,
     /// Mean rotation error (degrees) over `indices`.
-    pub r_err_mean_deg: f64,
+    pub mean_r_err_deg: f64,
 }
 
 /// The paper's outlier analysis (see the module docs): cluster `train_positions`, rank the test
@@ -761,14 +761,14 @@ pub fn outlier_analysis(
     order.sort_by(|&a, &b| distance_m[b].total_cmp(&distance_m[a]));
     order.truncate(opts.top_k.min(order.len()));
     let m = order.len() as f64;
-    let t_err_mean_m = order.iter().map(|&i| errors.t_err_m[i]).sum::<f64>() / m;
-    let r_err_mean_deg = order.iter().map(|&i| errors.r_err_deg[i]).sum::<f64>() / m;
+    let mean_t_err_m = order.iter().map(|&i| errors.t_err_m[i]).sum::<f64>() / m;
+    let mean_r_err_deg = order.iter().map(|&i| errors.r_err_deg[i]).sum::<f64>() / m;
     Ok(OutlierAnalysis {
         centres: km.centres,
         distance_m,
         indices: order,
-        t_err_mean_m,
-        r_err_mean_deg,
+        mean_t_err_m,
+        mean_r_err_deg,
     })
 }
 
@@ -896,10 +896,10 @@ mod tests {
         assert_eq!(counts, [3, 1, 4, 6]);
         assert_abs_diff_eq!(s.recalls[0].fraction, 0.5);
         assert_eq!(s.n, 6);
-        assert_abs_diff_eq!(s.t_err_median_m, 0.045, epsilon = 1e-15);
-        assert_abs_diff_eq!(s.r_err_median_deg, 2.5, epsilon = 1e-15);
-        assert_abs_diff_eq!(s.t_err_mean_m, 0.42 / 6.0, epsilon = 1e-15);
-        assert_abs_diff_eq!(s.r_err_mean_deg, 3.0, epsilon = 1e-15);
+        assert_abs_diff_eq!(s.median_t_err_m, 0.045, epsilon = 1e-15);
+        assert_abs_diff_eq!(s.median_r_err_deg, 2.5, epsilon = 1e-15);
+        assert_abs_diff_eq!(s.mean_t_err_m, 0.42 / 6.0, epsilon = 1e-15);
+        assert_abs_diff_eq!(s.mean_r_err_deg, 3.0, epsilon = 1e-15);
         // A duplicate of a default threshold is not repeated.
         let s = summarize(&errors, &[Threshold::new(0.05, 5.0).expect("th")]).expect("summary");
         assert_eq!(s.recalls.len(), 3);
@@ -1074,8 +1074,8 @@ mod tests {
         };
         let out = outlier_analysis(&train, &test, &errors, &opts).expect("analysis");
         assert_eq!(out.indices, vec![3, 1]);
-        assert_abs_diff_eq!(out.t_err_mean_m, 5.5);
-        assert_abs_diff_eq!(out.r_err_mean_deg, 55.0);
+        assert_abs_diff_eq!(out.mean_t_err_m, 5.5);
+        assert_abs_diff_eq!(out.mean_r_err_deg, 55.0);
         assert_abs_diff_eq!(out.distance_m[3], 7.0, epsilon = 0.15);
         assert_eq!(out.distance_m.len(), 7);
         // top_k above the number of test poses takes them all.
@@ -1091,7 +1091,7 @@ mod tests {
         .expect("analysis");
         assert_eq!(all.indices.len(), 7);
         assert_eq!(&all.indices[..3], &[3, 1, 5]);
-        assert_abs_diff_eq!(all.t_err_mean_m, 13.0 / 7.0, epsilon = 1e-12);
+        assert_abs_diff_eq!(all.mean_t_err_m, 13.0 / 7.0, epsilon = 1e-12);
     }
 
     #[test]

@@ -284,8 +284,8 @@ def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: flo
     pred = predict(apr, images_u8)
     t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
     s = pm_metrics.summarize(t_err / scale, r_err)
-    return {"median_t_err_m": s.t_err_median_m, "median_r_err_deg": s.r_err_median_deg,
-            "mean_t_err_m": s.t_err_mean_m, "mean_r_err_deg": s.r_err_mean_deg,
+    return {"median_t_err_m": s.median_t_err_m, "median_r_err_deg": s.median_r_err_deg,
+            "mean_t_err_m": s.mean_t_err_m, "mean_r_err_deg": s.mean_r_err_deg,
             "recalls": dict(s.recalls), "n": s.n}
 
 

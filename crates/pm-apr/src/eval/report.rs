@@ -38,10 +38,10 @@ impl From<&PoseSummary> for SummaryEntry {
     fn from(s: &PoseSummary) -> Self {
         Self {
             n: s.n,
-            median_t_err_m: s.t_err_median_m,
-            median_r_err_deg: s.r_err_median_deg,
-            mean_t_err_m: s.t_err_mean_m,
-            mean_r_err_deg: s.r_err_mean_deg,
+            median_t_err_m: s.median_t_err_m,
+            median_r_err_deg: s.median_r_err_deg,
+            mean_t_err_m: s.mean_t_err_m,
+            mean_r_err_deg: s.mean_r_err_deg,
             recalls: s
                 .recalls
                 .iter()
