@@ -45,7 +45,7 @@ from pmrs.apr import train as T
 from pmrs.apr.train import train_apr
 from pmrs.nerf import checkpoint as ckpt
 from pmrs.nerf.config import replace
-from pmrs.nerf.train import train
+from pmrs.nerf.train import settings_of, train
 from pmrs.refine import RefineOptions, refine
 
 SUCCESS = (0.05, 1.0)  # units, degrees
@@ -115,7 +115,7 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     n_all = data.test_images.shape[0]
     idx = torch.linspace(0, n_all - 1, min(n_images, n_all)).round().long().unique()
     images, gt = data.test_images[idx], data.test_c2w[idx].double()
-    k, s, scale = data.intrinsics, T._settings(cfg, data), data.scale
+    k, s, scale = data.intrinsics, settings_of(cfg, data), data.scale
     res: dict = {"scene": scene, "images": int(idx.numel()), "resolution": [k.width, k.height],
                  "budgets": budgets,
                  "defaults": RefineOptions().asdict(), "runs": {}}

@@ -469,3 +469,34 @@ def test_file_wrong_type_names_file_and_key(tmp_path):
     with pytest.raises(ConfigError, match=r"cfg\.toml: stage2\.batch_poses: expected an integer, "
                                           r"got 'eight' \(str\)"):
         config.load_config(path)
+
+
+def test_models_and_render_settings_are_built_from_their_sections():
+    """Every ``[model]`` key reaches the NeRF as set (the model is built from its section, not
+    from a hand-copied argument list), and the render settings come from ``[render]`` and the
+    scene's bounds through one builder, which the APR trainer uses too."""
+    from types import SimpleNamespace
+
+    from pmrs.apr import train as apr_train
+    from pmrs.nerf import train as nerf_train
+
+    changed = {"width": 16, "depth": 2, "skip": 1, "pos_freqs": 3, "dir_freqs": 2,
+               "appearance_dim": 4, "histogram_bins": 6, "transient": False,
+               "transient_dim": 3, "pose_feature_dim": 8, "field": "hash", "hash_levels": 3,
+               "hash_log2_table_size": 11, "hash_features_per_level": 1,
+               "hash_base_resolution": 4, "hash_max_resolution": 32, "hash_bound": 1.5,
+               "occupancy_resolution": 8, "hash_pose_freqs": 1}
+    model_keys = {f.name for f in dataclasses.fields(config.ModelConfig)}
+    assert set(changed) == model_keys, "a new [model] key needs a value here"
+    defaults = dataclasses.asdict(config.ModelConfig())
+    assert all(changed[k] != defaults[k] for k in changed)
+    cfg = config.replace(config.default_config(), **{f"model.{k}": v for k, v in changed.items()})
+    assert nerf_train.build_model(cfg, "cpu").config == changed
+
+    cfg = config.replace(cfg, **{"render.march_steps": 17, "render.min_transmittance": 0.01,
+                                 "render.n_coarse": 5, "render.n_fine": 7,
+                                 "render.background": 0.25})
+    s = nerf_train.settings_of(cfg, SimpleNamespace(near=0.5, far=3.0), seed=4)
+    assert (s.near, s.far, s.n_coarse, s.n_fine, s.background, s.march_steps,
+            s.min_transmittance, s.seed) == (0.5, 3.0, 5, 7, 0.25, 17, 0.01, 4)
+    assert apr_train.settings_of is nerf_train.settings_of

@@ -152,7 +152,7 @@ def main() -> int:
         out = loc.apr(apr_train._f32(img).to(device), features=True)
         c2w_pred = apr_train.pose12_to_c2w(out.pose)
         hist = pmrs.nerf.luminance_histogram(apr_train._f32(img))
-        settings = apr_train._settings(cfg, data)
+        settings = nerf_train.settings_of(cfg, data)
         stride = cfgmod.posemap_stride_for(cfg.render.posemap_stride, data.intrinsics.height,
                                            data.intrinsics.width)
         rendered = nerf.render_image(c2w_pred[0], data.intrinsics, hist, settings,

@@ -79,10 +79,11 @@ from .. import metrics as pm_metrics
 from .. import rvs as pm_rvs
 from ..camera import Intrinsics, image_rays
 from ..errors import CheckpointError, ConfigError
-from ..nerf import NerfModel, RenderSettings, luminance_histogram
+from ..nerf import NerfModel, luminance_histogram
 from ..nerf import checkpoint as ckpt
 from ..nerf.config import TrainConfig, config_to_dict, posemap_stride_for, save_config
-from ..nerf.train import ensure_builtin_scene, build_model, load_scene, resolve_device
+from ..nerf.train import (build_model, ensure_builtin_scene, load_scene, resolve_device,
+                          settings_of)
 from ..run import RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
@@ -214,13 +215,6 @@ def _apr_seed(cfg: TrainConfig, stage: int, step: int) -> int:
     return step_seed(cfg.seed + cfg.apr.seed, stage, step)
 
 
-def _settings(cfg: TrainConfig, data: AprData, **changes) -> RenderSettings:
-    r = cfg.render
-    return RenderSettings(near=data.near, far=data.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
-                          background=r.background, march_steps=r.march_steps,
-                          min_transmittance=r.min_transmittance, **changes)
-
-
 def _upsampled(x: torch.Tensor, k: Intrinsics) -> torch.Tensor:
     """``[B, h, w, 3]`` renders resized bilinearly to the APR input size (a no-op at full
     resolution), clamped to ``[0, 1]``."""
@@ -242,7 +236,7 @@ def _render_small(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.T
     ``apr.render_downsample`` (1: full resolution), upsampled bilinearly to the APR input
     size."""
     k, small = data.intrinsics, _render_intrinsics(cfg, data)
-    s = _settings(cfg, data)
+    s = settings_of(cfg, data)
     out = []
     for i in range(c2w.shape[0]):
         out.append(nerf.render_image(c2w[i], small, hist[i:i + 1], s,
@@ -257,12 +251,12 @@ def _render_grad(nerf: NerfModel, cfg: TrainConfig, data: AprData, c2w: torch.Te
     k, small = data.intrinsics, _render_intrinsics(cfg, data)
     rays = image_rays(c2w, small)
     out = nerf.render_rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), hist,
-                           _settings(cfg, data))
+                           settings_of(cfg, data))
     return _upsampled(out.rgb.reshape(1, small.height, small.width, 3), k)
 
 
 def _posemap(nerf, cfg, data, c2w, hist, *, grad: bool) -> torch.Tensor:
-    s = _settings(cfg, data, detach_weights=not grad)
+    s = settings_of(cfg, data, detach_weights=not grad)
     k = data.intrinsics
     return nerf.render_posemap(c2w, k, hist, s, stride=posemap_stride_for(
         cfg.render.posemap_stride, k.height, k.width))

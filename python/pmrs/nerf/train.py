@@ -19,12 +19,13 @@ Run directory layout::
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 
@@ -146,20 +147,10 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
 
 
 def build_model(cfg: TrainConfig, device: str) -> NerfModel:
-    """A freshly initialised model of ``cfg.model`` (seeded by ``cfg.seed``)."""
-    m = cfg.model
+    """A freshly initialised model of ``cfg.model`` (seeded by ``cfg.seed``): every field of
+    the ``[model]`` section is a constructor argument of :class:`NerfModel`, passed as is."""
     torch.manual_seed(cfg.seed)
-    return NerfModel(width=m.width, depth=m.depth, skip=m.skip, pos_freqs=m.pos_freqs,
-                     dir_freqs=m.dir_freqs, appearance_dim=m.appearance_dim,
-                     histogram_bins=m.histogram_bins, transient=m.transient,
-                     transient_dim=m.transient_dim, pose_feature_dim=m.pose_feature_dim,
-                     field=m.field, hash_levels=m.hash_levels,
-                     hash_log2_table_size=m.hash_log2_table_size,
-                     hash_features_per_level=m.hash_features_per_level,
-                     hash_base_resolution=m.hash_base_resolution,
-                     hash_max_resolution=m.hash_max_resolution, hash_bound=m.hash_bound,
-                     occupancy_resolution=m.occupancy_resolution,
-                     hash_pose_freqs=m.hash_pose_freqs, device=device)
+    return NerfModel(**dataclasses.asdict(cfg.model), device=device)
 
 
 def resolve_device(device: str) -> str:
@@ -168,7 +159,16 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def settings_of(cfg: TrainConfig, scene: SceneTensors, **changes: Any) -> RenderSettings:
+class _Bounds(Protocol):
+    near: float
+    far: float
+
+
+def settings_of(cfg: TrainConfig, scene: _Bounds, **changes: Any) -> RenderSettings:
+    """The render settings of ``cfg.render`` for a scene's ``near`` / ``far`` bounds (a
+    :class:`SceneTensors`, the APR trainer's data, anything with the two), with ``changes``
+    (keyword arguments of :meth:`RenderSettings.replace`). The one place that builds them
+    from the ``[render]`` section."""
     r = cfg.render
     s = RenderSettings(near=scene.near, far=scene.far, n_coarse=r.n_coarse, n_fine=r.n_fine,
                        background=r.background, march_steps=r.march_steps,
