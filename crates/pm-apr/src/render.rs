@@ -10,7 +10,7 @@
 //! the camera pose (L_posemap).
 
 use crate::hashgrid::{HashField, OccupancyGrid};
-use crate::nerf::{NerfH, PoseBranch, TransientOutput, BETA_MIN};
+use crate::nerf::{FieldOutput, NerfH, PoseBranch, TransientOutput, BETA_MIN};
 use crate::{AprError, Result};
 use pm_render::composite::{composite, CompositeOptions};
 use pm_render::sampling::{self, NERFW_LAST_DELTA};
@@ -286,6 +286,83 @@ pub fn render_rays(
 /// Steps marched per pass of [`render_rays_hash`] before early termination is re-checked.
 pub const MARCH_SEGMENT: i64 = 32;
 
+/// Packed samples per evaluation of the hash field in [`render_rays_hash`]. A segment of many
+/// rays packs up to `rays * MARCH_SEGMENT` samples (about 900 000 for 8 renders of a 45x80
+/// image); evaluated at once, each `[M, width]` activation is hundreds of MB, far above the
+/// allocator's mmap threshold, so every one is mapped, zero-filled by the kernel and unmapped
+/// again. In pieces of this size they stay in the reused heap and nearer the cache.
+pub const EVAL_CHUNK: i64 = 65536;
+
+/// Rays per pass of [`render_rays_hash`]: the per-segment tensors of a pass (`[rays,
+/// MARCH_SEGMENT, 3]` positions, masks, densities) stay within the cores' caches; more rays
+/// are rendered in several passes and joined.
+pub const RAY_CHUNK: i64 = 4096;
+
+/// [`HashField::evaluate`] of packed samples `[M, 3]` in pieces of at most `chunk` samples,
+/// concatenated (the same values; differentiable through the concatenation). `histogram`
+/// is per sample (`[M, bins]`) or shared (`[1, bins]`).
+fn evaluate_chunked(
+    field: &HashField,
+    points: &Tensor,
+    dirs: &Tensor,
+    histogram: &Tensor,
+    pose_input: bool,
+    chunk: i64,
+) -> Result<FieldOutput> {
+    let m = points.size()[0];
+    if m <= chunk {
+        return field.evaluate(points, dirs, histogram, pose_input);
+    }
+    let per_sample = histogram.size()[0] == m;
+    let mut parts = Vec::new();
+    let mut start = 0;
+    while start < m {
+        let len = chunk.min(m - start);
+        let hist = if per_sample {
+            histogram.f_narrow(0, start, len)?
+        } else {
+            histogram.shallow_clone()
+        };
+        parts.push(field.evaluate(
+            &points.f_narrow(0, start, len)?,
+            &dirs.f_narrow(0, start, len)?,
+            &hist,
+            pose_input,
+        )?);
+        start += len;
+    }
+    let cat = |get: &dyn Fn(&FieldOutput) -> &Tensor| -> Result<Tensor> {
+        let v: Vec<&Tensor> = parts.iter().map(get).collect();
+        Ok(Tensor::f_cat(&v, 0)?)
+    };
+    let transient = if parts[0].transient.is_some() {
+        let t = |get: &dyn Fn(&TransientOutput) -> &Tensor| -> Result<Tensor> {
+            let v = parts
+                .iter()
+                .map(|o| o.transient.as_ref().map(get))
+                .collect::<Option<Vec<&Tensor>>>()
+                .ok_or_else(|| AprError::Config {
+                    arg: "transient".into(),
+                    message: "the field returned transient outputs for some samples only".into(),
+                })?;
+            Ok(Tensor::f_cat(&v, 0)?)
+        };
+        Some(TransientOutput {
+            sigma: t(&|o| &o.sigma)?,
+            rgb: t(&|o| &o.rgb)?,
+            beta: t(&|o| &o.beta)?,
+        })
+    } else {
+        None
+    };
+    Ok(FieldOutput {
+        sigma: cat(&|o| &o.sigma)?,
+        rgb: cat(&|o| &o.rgb)?,
+        features: cat(&|o| &o.features)?,
+        transient,
+    })
+}
+
 /// Render rays through the hash field: `settings.steps()` uniform steps between near and far
 /// (stratified jitter with `seed`), of which only those in occupied cells of `grid` are
 /// evaluated, packed, in segments of [`MARCH_SEGMENT`] steps; rays whose transmittance has
@@ -311,15 +388,105 @@ pub fn render_rays_hash(
         });
     }
     let rays = pm_render::check::ndim("origins", origins, 2, "[R, 3]")?[0];
-    let kind = origins.f_kind()?;
-    let dev = origins.device();
     let hs = histogram.size();
     let per_ray = hs.len() == 2 && hs[0] == rays && rays != 1;
     let steps = s.steps();
     let (near, far) = sampling::near_far_constant(rays, s.near, s.far, origins)?;
+    // The samples' depths of every ray are drawn at once (the jitter stream does not depend
+    // on how the rays are then split into passes).
     let t = sampling::stratified(&near, &far, steps, false, s.seed)?;
     let dt = (s.far - s.near) / steps as f64;
     let deltas = sampling::deltas(&t, dt)?;
+    let pass = |start: i64, len: i64| -> Result<RenderedRays> {
+        let cut = |x: &Tensor| x.f_narrow(0, start, len);
+        let hist = if per_ray {
+            cut(histogram)?
+        } else {
+            histogram.shallow_clone()
+        };
+        let rays_in = RaysIn {
+            origins: &cut(origins)?,
+            directions: &cut(directions)?,
+            histogram: &hist,
+            per_ray,
+            t: &cut(&t)?,
+            deltas: &cut(&deltas)?,
+        };
+        march_hash(field, grid, pose, &rays_in, s)
+    };
+    if rays <= RAY_CHUNK {
+        return pass(0, rays);
+    }
+    let mut parts = Vec::new();
+    let mut start = 0;
+    while start < rays {
+        let len = RAY_CHUNK.min(rays - start);
+        parts.push(pass(start, len)?);
+        start += len;
+    }
+    concat_rendered(parts)
+}
+
+/// The rays of one pass of [`render_rays_hash`], with their sample depths and spacings.
+struct RaysIn<'a> {
+    origins: &'a Tensor,
+    directions: &'a Tensor,
+    histogram: &'a Tensor,
+    per_ray: bool,
+    t: &'a Tensor,
+    deltas: &'a Tensor,
+}
+
+/// Passes of [`render_rays_hash`] joined along the rays.
+fn concat_rendered(parts: Vec<RenderedRays>) -> Result<RenderedRays> {
+    let cat = |get: &dyn Fn(&RenderedRays) -> Option<&Tensor>| -> Result<Option<Tensor>> {
+        let v: Option<Vec<&Tensor>> = parts.iter().map(get).collect();
+        Ok(match v {
+            Some(v) if !v.is_empty() => Some(Tensor::f_cat(&v, 0)?),
+            _ => None,
+        })
+    };
+    let need = |t: Option<Tensor>| {
+        t.ok_or_else(|| AprError::Config {
+            arg: "rays".into(),
+            message: "a render pass returned no output".into(),
+        })
+    };
+    let transient = if parts.iter().all(|p| p.transient.is_some()) && !parts.is_empty() {
+        Some(TransientRender {
+            rgb: need(cat(&|p| p.transient.as_ref().map(|t| &t.rgb))?)?,
+            beta: need(cat(&|p| p.transient.as_ref().map(|t| &t.beta))?)?,
+            sigma: need(cat(&|p| p.transient.as_ref().map(|t| &t.sigma))?)?,
+        })
+    } else {
+        None
+    };
+    Ok(RenderedRays {
+        rgb: need(cat(&|p| Some(&p.rgb))?)?,
+        rgb_coarse: need(cat(&|p| Some(&p.rgb_coarse))?)?,
+        depth: need(cat(&|p| Some(&p.depth))?)?,
+        opacity: need(cat(&|p| Some(&p.opacity))?)?,
+        pose_features: cat(&|p| p.pose_features.as_ref())?,
+        samples: parts.iter().map(|p| p.samples).sum(),
+        transient,
+    })
+}
+
+/// One pass of [`render_rays_hash`] over `r`'s rays.
+fn march_hash(
+    field: &HashField,
+    grid: &OccupancyGrid,
+    pose: Option<&PoseBranch>,
+    r: &RaysIn<'_>,
+    s: &RenderSettings,
+) -> Result<RenderedRays> {
+    let (origins, directions, histogram, per_ray) =
+        (r.origins, r.directions, r.histogram, r.per_ray);
+    let (t, deltas) = (r.t, r.deltas);
+    let rays = origins.size()[0];
+    let steps = t.size()[1];
+    let kind = origins.f_kind()?;
+    let dev = origins.device();
     let zeros = |shape: &[i64]| Tensor::f_zeros(shape, (kind, dev));
     let mut trans = Tensor::f_ones([rays], (kind, dev))?;
     let mut trans_all = trans.shallow_clone();
@@ -360,7 +527,7 @@ pub fn render_rays_hash(
         } else {
             histogram.shallow_clone()
         };
-        let out = field.evaluate(&p, &d, &hist, pose.is_some())?;
+        let out = evaluate_chunked(field, &p, &d, &hist, pose.is_some(), EVAL_CHUNK)?;
         let dl = d_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let tl = t_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let dense = |v: &Tensor| -> Result<Tensor> {
@@ -507,9 +674,104 @@ fn composite_transient(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::hashgrid::HashConfig;
     use crate::nerf::NerfHConfig;
     use pm_render::camera::{posemap_rays, Intrinsics};
     use tch::{nn, Device, Kind};
+
+    /// More rays than one pass are rendered in passes of [`RAY_CHUNK`] and joined: the same
+    /// colours, depths, PoseMap features, transient outputs and sample count as two renders
+    /// split elsewhere, jitter included (the depths are drawn for all rays at once).
+    #[test]
+    fn a_render_in_passes_equals_the_render_split_elsewhere() {
+        use crate::hashgrid::testing::{small_field, small_hash};
+        use crate::hashgrid::OccupancyGrid;
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let field = HashField::new(&vs.root(), small_field(), small_hash()).expect("field");
+        let grid = OccupancyGrid::new(&vs.root().sub("occ"), 8, 1.0).expect("grid");
+        let pose = PoseBranch::new(&vs.root().sub("pose"), field.feature_width(), 8).expect("pose");
+        let o = (Kind::Float, Device::Cpu);
+        let n = RAY_CHUNK + 5;
+        let origins = Tensor::rand([n, 3], o) * 0.4 - 0.2;
+        let dirs = Tensor::randn([n, 3], o);
+        let dirs = &dirs / dirs.norm_scalaropt_dim(2.0, [-1], true);
+        let hist = Tensor::rand([n, 10], o);
+        let s = RenderSettings {
+            near: 0.05,
+            far: 1.5,
+            march_steps: 40,
+            transient: true,
+            seed: Some(9),
+            ..Default::default()
+        };
+        let all = tch::no_grad(|| {
+            render_rays_hash(&field, &grid, Some(&pose), &origins, &dirs, &hist, &s)
+        })
+        .expect("all");
+        // Reference: the same rays in two calls split at 2000, each with the slice of the
+        // depths that the one call drew (a call draws its own jitter from the seed).
+        let (near, far) = sampling::near_far_constant(n, s.near, s.far, &origins).expect("nf");
+        let t = sampling::stratified(&near, &far, 40, false, s.seed).expect("t");
+        let part = |a: i64, len: i64| {
+            let rays = RaysIn {
+                origins: &origins.narrow(0, a, len),
+                directions: &dirs.narrow(0, a, len),
+                histogram: &hist.narrow(0, a, len),
+                per_ray: true,
+                t: &t.narrow(0, a, len),
+                deltas: &sampling::deltas(&t.narrow(0, a, len), (s.far - s.near) / 40.0)
+                    .expect("deltas"),
+            };
+            tch::no_grad(|| march_hash(&field, &grid, Some(&pose), &rays, &s)).expect("part")
+        };
+        let joined = concat_rendered(vec![part(0, 2000), part(2000, n - 2000)]).expect("join");
+        let same =
+            |a: &Tensor, b: &Tensor| a.size() == b.size() && a.allclose(b, 1e-5, 1e-6, false);
+        assert!(same(&all.rgb, &joined.rgb));
+        assert!(same(&all.depth, &joined.depth));
+        assert!(same(&all.opacity, &joined.opacity));
+        assert!(same(
+            all.pose_features.as_ref().expect("f"),
+            joined.pose_features.as_ref().expect("f")
+        ));
+        let (ta, tj) = (all.transient.expect("ta"), joined.transient.expect("tj"));
+        assert!(same(&ta.rgb, &tj.rgb) && same(&ta.beta, &tj.beta) && same(&ta.sigma, &tj.sigma));
+        assert_eq!(all.samples, joined.samples);
+        assert!(all.samples > 0);
+    }
+
+    /// The hash field evaluated in pieces gives the values of one evaluation: shared and
+    /// per-sample histograms, with the transient branch and the pose-branch input.
+    #[test]
+    fn chunked_evaluation_matches_one_evaluation() {
+        use crate::hashgrid::testing::{small_field, small_hash};
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let hash = HashConfig {
+            pose_freqs: 2,
+            ..small_hash()
+        };
+        let field = HashField::new(&vs.root(), small_field(), hash).expect("field");
+        let o = (Kind::Float, Device::Cpu);
+        let m = 50;
+        let p = Tensor::rand([m, 3], o) * 1.6 - 0.8;
+        let d = Tensor::randn([m, 3], o);
+        let d = &d / d.norm_scalaropt_dim(2.0, [-1], true);
+        for hist in [Tensor::rand([1, 10], o), Tensor::rand([m, 10], o)] {
+            let one = field.evaluate(&p, &d, &hist, true).expect("one");
+            let parts = evaluate_chunked(&field, &p, &d, &hist, true, 7).expect("chunked");
+            let same =
+                |a: &Tensor, b: &Tensor| a.size() == b.size() && a.allclose(b, 1e-6, 1e-6, false);
+            assert!(same(&one.sigma, &parts.sigma));
+            assert!(same(&one.rgb, &parts.rgb));
+            assert!(same(&one.features, &parts.features));
+            let (t1, t2) = (one.transient.expect("t1"), parts.transient.expect("t2"));
+            assert!(
+                same(&t1.sigma, &t2.sigma) && same(&t1.rgb, &t2.rgb) && same(&t1.beta, &t2.beta)
+            );
+        }
+    }
 
     fn small() -> NerfHConfig {
         NerfHConfig {
