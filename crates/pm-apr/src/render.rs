@@ -10,7 +10,7 @@
 //! the camera pose (L_posemap).
 
 use crate::hashgrid::{HashField, OccupancyGrid};
-use crate::nerf::{FieldOutput, NerfH, PoseBranch, TransientOutput, BETA_MIN};
+use crate::nerf::{NerfH, PoseBranch, TransientOutput, BETA_MIN};
 use crate::{AprError, Result};
 use pm_render::composite::{composite, CompositeOptions};
 use pm_render::sampling::{self, NERFW_LAST_DELTA};
@@ -286,82 +286,13 @@ pub fn render_rays(
 /// Steps marched per pass of [`render_rays_hash`] before early termination is re-checked.
 pub const MARCH_SEGMENT: i64 = 32;
 
-/// Packed samples per evaluation of the hash field in [`render_rays_hash`]. A segment of many
-/// rays packs up to `rays * MARCH_SEGMENT` samples (about 900 000 for 8 renders of a 45x80
-/// image); evaluated at once, each `[M, width]` activation is hundreds of MB, far above the
-/// allocator's mmap threshold, so every one is mapped, zero-filled by the kernel and unmapped
-/// again. In pieces of this size they stay in the reused heap and nearer the cache.
-pub const EVAL_CHUNK: i64 = 65536;
-
-/// Rays per pass of [`render_rays_hash`]: the per-segment tensors of a pass (`[rays,
-/// MARCH_SEGMENT, 3]` positions, masks, densities) stay within the cores' caches; more rays
-/// are rendered in several passes and joined.
-pub const RAY_CHUNK: i64 = 4096;
-
-/// [`HashField::evaluate`] of packed samples `[M, 3]` in pieces of at most `chunk` samples,
-/// concatenated (the same values; differentiable through the concatenation). `histogram`
-/// is per sample (`[M, bins]`) or shared (`[1, bins]`).
-fn evaluate_chunked(
-    field: &HashField,
-    points: &Tensor,
-    dirs: &Tensor,
-    histogram: &Tensor,
-    pose_input: bool,
-    chunk: i64,
-) -> Result<FieldOutput> {
-    let m = points.size()[0];
-    if m <= chunk {
-        return field.evaluate(points, dirs, histogram, pose_input);
-    }
-    let per_sample = histogram.size()[0] == m;
-    let mut parts = Vec::new();
-    let mut start = 0;
-    while start < m {
-        let len = chunk.min(m - start);
-        let hist = if per_sample {
-            histogram.f_narrow(0, start, len)?
-        } else {
-            histogram.shallow_clone()
-        };
-        parts.push(field.evaluate(
-            &points.f_narrow(0, start, len)?,
-            &dirs.f_narrow(0, start, len)?,
-            &hist,
-            pose_input,
-        )?);
-        start += len;
-    }
-    let cat = |get: &dyn Fn(&FieldOutput) -> &Tensor| -> Result<Tensor> {
-        let v: Vec<&Tensor> = parts.iter().map(get).collect();
-        Ok(Tensor::f_cat(&v, 0)?)
-    };
-    let transient = if parts[0].transient.is_some() {
-        let t = |get: &dyn Fn(&TransientOutput) -> &Tensor| -> Result<Tensor> {
-            let v = parts
-                .iter()
-                .map(|o| o.transient.as_ref().map(get))
-                .collect::<Option<Vec<&Tensor>>>()
-                .ok_or_else(|| AprError::Config {
-                    arg: "transient".into(),
-                    message: "the field returned transient outputs for some samples only".into(),
-                })?;
-            Ok(Tensor::f_cat(&v, 0)?)
-        };
-        Some(TransientOutput {
-            sigma: t(&|o| &o.sigma)?,
-            rgb: t(&|o| &o.rgb)?,
-            beta: t(&|o| &o.beta)?,
-        })
-    } else {
-        None
-    };
-    Ok(FieldOutput {
-        sigma: cat(&|o| &o.sigma)?,
-        rgb: cat(&|o| &o.rgb)?,
-        features: cat(&|o| &o.features)?,
-        transient,
-    })
-}
+/// Rays per pass of [`render_rays_hash`]; more rays are rendered in several passes and
+/// joined. A segment of a pass packs at most `RAY_CHUNK * MARCH_SEGMENT` = 65536 samples, so
+/// every per-sample tensor of a field evaluation stays at a few MB. Evaluated at once, the
+/// ~900 000 samples of 8 renders of a 45x80 image made each `[M, width]` activation hundreds
+/// of MB, far above the allocator's mmap threshold: every one was mapped, zero-filled by the
+/// kernel and unmapped again.
+pub const RAY_CHUNK: i64 = 2048;
 
 /// Render rays through the hash field: `settings.steps()` uniform steps between near and far
 /// (stratified jitter with `seed`), of which only those in occupied cells of `grid` are
@@ -439,34 +370,34 @@ struct RaysIn<'a> {
 
 /// Passes of [`render_rays_hash`] joined along the rays.
 fn concat_rendered(parts: Vec<RenderedRays>) -> Result<RenderedRays> {
-    let cat = |get: &dyn Fn(&RenderedRays) -> Option<&Tensor>| -> Result<Option<Tensor>> {
-        let v: Option<Vec<&Tensor>> = parts.iter().map(get).collect();
-        Ok(match v {
-            Some(v) if !v.is_empty() => Some(Tensor::f_cat(&v, 0)?),
-            _ => None,
-        })
+    let cat = |v: Vec<&Tensor>| -> Result<Tensor> { Ok(Tensor::f_cat(&v, 0)?) };
+    let all = |get: fn(&RenderedRays) -> &Tensor| cat(parts.iter().map(get).collect());
+    let pose_features = match parts
+        .iter()
+        .map(|p| p.pose_features.as_ref())
+        .collect::<Option<Vec<_>>>()
+    {
+        Some(v) => Some(cat(v)?),
+        None => None,
     };
-    let need = |t: Option<Tensor>| {
-        t.ok_or_else(|| AprError::Config {
-            arg: "rays".into(),
-            message: "a render pass returned no output".into(),
-        })
-    };
-    let transient = if parts.iter().all(|p| p.transient.is_some()) && !parts.is_empty() {
-        Some(TransientRender {
-            rgb: need(cat(&|p| p.transient.as_ref().map(|t| &t.rgb))?)?,
-            beta: need(cat(&|p| p.transient.as_ref().map(|t| &t.beta))?)?,
-            sigma: need(cat(&|p| p.transient.as_ref().map(|t| &t.sigma))?)?,
-        })
-    } else {
-        None
+    let transient = match parts
+        .iter()
+        .map(|p| p.transient.as_ref())
+        .collect::<Option<Vec<_>>>()
+    {
+        Some(v) => Some(TransientRender {
+            rgb: cat(v.iter().map(|t| &t.rgb).collect())?,
+            beta: cat(v.iter().map(|t| &t.beta).collect())?,
+            sigma: cat(v.iter().map(|t| &t.sigma).collect())?,
+        }),
+        None => None,
     };
     Ok(RenderedRays {
-        rgb: need(cat(&|p| Some(&p.rgb))?)?,
-        rgb_coarse: need(cat(&|p| Some(&p.rgb_coarse))?)?,
-        depth: need(cat(&|p| Some(&p.depth))?)?,
-        opacity: need(cat(&|p| Some(&p.opacity))?)?,
-        pose_features: cat(&|p| p.pose_features.as_ref())?,
+        rgb: all(|p| &p.rgb)?,
+        rgb_coarse: all(|p| &p.rgb_coarse)?,
+        depth: all(|p| &p.depth)?,
+        opacity: all(|p| &p.opacity)?,
+        pose_features,
         samples: parts.iter().map(|p| p.samples).sum(),
         transient,
     })
@@ -527,7 +458,7 @@ fn march_hash(
         } else {
             histogram.shallow_clone()
         };
-        let out = evaluate_chunked(field, &p, &d, &hist, pose.is_some(), EVAL_CHUNK)?;
+        let out = field.evaluate(&p, &d, &hist, pose.is_some())?;
         let dl = d_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let tl = t_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let dense = |v: &Tensor| -> Result<Tensor> {
@@ -674,7 +605,6 @@ fn composite_transient(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hashgrid::HashConfig;
     use crate::nerf::NerfHConfig;
     use pm_render::camera::{posemap_rays, Intrinsics};
     use tch::{nn, Device, Kind};
@@ -739,38 +669,6 @@ mod tests {
         assert!(same(&ta.rgb, &tj.rgb) && same(&ta.beta, &tj.beta) && same(&ta.sigma, &tj.sigma));
         assert_eq!(all.samples, joined.samples);
         assert!(all.samples > 0);
-    }
-
-    /// The hash field evaluated in pieces gives the values of one evaluation: shared and
-    /// per-sample histograms, with the transient branch and the pose-branch input.
-    #[test]
-    fn chunked_evaluation_matches_one_evaluation() {
-        use crate::hashgrid::testing::{small_field, small_hash};
-        tch::manual_seed(3);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let hash = HashConfig {
-            pose_freqs: 2,
-            ..small_hash()
-        };
-        let field = HashField::new(&vs.root(), small_field(), hash).expect("field");
-        let o = (Kind::Float, Device::Cpu);
-        let m = 50;
-        let p = Tensor::rand([m, 3], o) * 1.6 - 0.8;
-        let d = Tensor::randn([m, 3], o);
-        let d = &d / d.norm_scalaropt_dim(2.0, [-1], true);
-        for hist in [Tensor::rand([1, 10], o), Tensor::rand([m, 10], o)] {
-            let one = field.evaluate(&p, &d, &hist, true).expect("one");
-            let parts = evaluate_chunked(&field, &p, &d, &hist, true, 7).expect("chunked");
-            let same =
-                |a: &Tensor, b: &Tensor| a.size() == b.size() && a.allclose(b, 1e-6, 1e-6, false);
-            assert!(same(&one.sigma, &parts.sigma));
-            assert!(same(&one.rgb, &parts.rgb));
-            assert!(same(&one.features, &parts.features));
-            let (t1, t2) = (one.transient.expect("t1"), parts.transient.expect("t2"));
-            assert!(
-                same(&t1.sigma, &t2.sigma) && same(&t1.rgb, &t2.rgb) && same(&t1.beta, &t2.beta)
-            );
-        }
     }
 
     fn small() -> NerfHConfig {

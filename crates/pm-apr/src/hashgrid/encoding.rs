@@ -365,6 +365,7 @@ impl HashEncoding {
         let m = x.size()[0];
         let f = self.cfg.features_per_level as usize;
         let width = self.levels.len() * f;
+        let (encode, _) = kernels(f)?;
         let table = self.table.f_detach()?.f_contiguous()?;
         let out = Tensor::f_empty([m, width as i64], (Kind::Float, Device::Cpu))?;
         {
@@ -390,13 +391,7 @@ impl HashEncoding {
                     let mut scratch = vec![0f32; n * width];
                     for (l, level) in levels.iter().enumerate() {
                         let dst = &mut scratch[l * n * f..(l + 1) * n * f];
-                        match f {
-                            1 => encode_level::<1>(xb, ts, level, mask, dst),
-                            2 => encode_level::<2>(xb, ts, level, mask, dst),
-                            4 => encode_level::<4>(xb, ts, level, mask, dst),
-                            8 => encode_level::<8>(xb, ts, level, mask, dst),
-                            _ => encode_level_dyn(xb, ts, level, mask, f, dst),
-                        }
+                        encode(xb, ts, level, mask, dst);
                     }
                     for (k, row) in rows.chunks_exact_mut(width).enumerate() {
                         for l in 0..levels.len() {
@@ -417,6 +412,7 @@ impl HashEncoding {
         let m = x.size()[0];
         let f = self.cfg.features_per_level as usize;
         let width = self.levels.len() * f;
+        let (_, scatter) = kernels(f)?;
         let g = grad_out.f_detach()?.f_contiguous()?;
         if g.size() != [m, width as i64] || g.f_kind()? != Kind::Float {
             return Err(RenderError::Shape {
@@ -453,13 +449,7 @@ impl HashEncoding {
                         offset: 0,
                         ..level.clone()
                     };
-                    match f {
-                        1 => scatter_level::<1>(xs, gs, &local, mask, l, width, dst),
-                        2 => scatter_level::<2>(xs, gs, &local, mask, l, width, dst),
-                        4 => scatter_level::<4>(xs, gs, &local, mask, l, width, dst),
-                        8 => scatter_level::<8>(xs, gs, &local, mask, l, width, dst),
-                        _ => scatter_level_dyn(xs, gs, &local, mask, l, f, width, dst),
-                    }
+                    scatter(xs, gs, &local, mask, l, width, dst);
                 });
         }
         Ok(grad)
@@ -471,8 +461,31 @@ impl HashEncoding {
 /// (`ENCODE_BLOCK * width` floats, 2 MiB at 16 levels of 2 features) stays near the core.
 const ENCODE_BLOCK: usize = 16384;
 
+type EncodeKernel = fn(&[f32], &[f32], &Level, u32, &mut [f32]);
+type ScatterKernel = fn(&[f32], &[f32], &Level, u32, usize, usize, &mut [f32]);
+
+/// The forward and backward kernels specialised for `f` features per level (the values
+/// [`HashConfig::validate`] allows).
+fn kernels(f: usize) -> Result<(EncodeKernel, ScatterKernel)> {
+    macro_rules! specialised {
+        ($($n:literal),*) => {
+            match f {
+                $($n => (encode_level::<$n> as EncodeKernel, scatter_level::<$n> as ScatterKernel),)*
+                _ => {
+                    return Err(config_err(
+                        "hash.features_per_level",
+                        format!("expected 1..=8, got {f}"),
+                    ))
+                }
+            }
+        };
+    }
+    Ok(specialised!(1, 2, 3, 4, 5, 6, 7, 8))
+}
+
 /// One level of [`HashEncoding::encode_fused`] for the positions `xb` (`[n, 3]` flat) into
-/// `dst` (`[n, F]` flat, zeroed), with `F` features per level known at compile time.
+/// `dst` (`[n, F]` flat, every element written), with `F` features per level known at compile
+/// time.
 #[inline(never)]
 fn encode_level<const F: usize>(xb: &[f32], ts: &[f32], level: &Level, mask: u32, dst: &mut [f32]) {
     for (p, out) in xb.chunks_exact(3).zip(dst.chunks_exact_mut(F)) {
@@ -487,19 +500,6 @@ fn encode_level<const F: usize>(xb: &[f32], ts: &[f32], level: &Level, mask: u32
             }
         }
         out.copy_from_slice(&acc);
-    }
-}
-
-/// [`encode_level`] for a feature count without a specialised kernel.
-fn encode_level_dyn(xb: &[f32], ts: &[f32], level: &Level, mask: u32, f: usize, dst: &mut [f32]) {
-    for (p, out) in xb.chunks_exact(3).zip(dst.chunks_exact_mut(f)) {
-        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
-        for c in 0..8 {
-            let src = &ts[idx[c] * f..(idx[c] + 1) * f];
-            for j in 0..f {
-                out[j] += w[c] * src[j];
-            }
-        }
     }
 }
 
@@ -524,30 +524,6 @@ fn scatter_level<const F: usize>(
                 .try_into()
                 .expect("a row of F features");
             for j in 0..F {
-                row[j] += w[c] * src[j];
-            }
-        }
-    }
-}
-
-/// [`scatter_level`] for a feature count without a specialised kernel.
-#[allow(clippy::too_many_arguments)]
-fn scatter_level_dyn(
-    xs: &[f32],
-    gs: &[f32],
-    level: &Level,
-    mask: u32,
-    l: usize,
-    f: usize,
-    width: usize,
-    dst: &mut [f32],
-) {
-    for (p, g) in xs.chunks_exact(3).zip(gs.chunks_exact(width)) {
-        let (idx, w) = corners([p[0], p[1], p[2]], level, mask);
-        let src = &g[l * f..(l + 1) * f];
-        for c in 0..8 {
-            let row = &mut dst[idx[c] * f..(idx[c] + 1) * f];
-            for j in 0..f {
                 row[j] += w[c] * src[j];
             }
         }
@@ -695,8 +671,8 @@ mod tests {
     /// (backward scatter) with libtorch's autograd.
     #[test]
     fn fused_kernels_agree_with_tch() {
-        // Specialised (1, 2 features per level) and generic (3) kernels; more positions than
-        // one parallel block, so that the blocks' seams are covered too.
+        // Kernels specialised for 1, 2 and 3 features per level; more positions than one
+        // parallel block, so that the blocks' seams are covered too.
         for features_per_level in [2, 1, 3] {
             fused_kernels_agree_with_tch_at(features_per_level);
         }
