@@ -6,7 +6,9 @@ Uses the NeRF-P and the Exp. 4 model (seed 0) of the *accuracy* section
 (``benchmarks/bench_accuracy.py``, ``out/bench_accuracy/<scene>``), trained here first with
 the same settings when missing. Scenes: lego (50x50) and fox (45x80), shared data.
 
-Measured, on ``--images`` evenly spaced labelled test frames, 2 threads:
+Measured, on ``--images`` evenly spaced labelled test frames (``--split val``: the training
+split's validation frames instead, to choose settings without looking at a test frame),
+2 threads:
 - initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees; the
   median of ``pmrs.metrics.summarize``, the mean of the two middle values) at ``--budgets``
   iterations (default method and settings of :class:`pmrs.refine.RefineOptions`; the second
@@ -129,24 +131,33 @@ PARTS = ("budgets", "retrieval", "floor", "adam", "basin")
 
 def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path,
               extras: bool = True, overrides: dict | None = None,
-              parts: tuple[str, ...] = PARTS) -> dict:
+              parts: tuple[str, ...] = PARTS, split: str = "test") -> dict:
     """One scene; ``extras``: also the Adam comparison and the basin; ``parts``: which of
-    :data:`PARTS` to run (the floor needs the second budget's run)."""
+    :data:`PARTS` to run (the floor needs the second budget's run); ``split``: ``"test"``
+    (the labelled test frames, what is reported) or ``"val"`` (the training split's
+    validation frames, for choosing settings: the Exp. 4 model was selected on them and the
+    NeRF-P saw them in training, so their figures are optimistic, but no test frame is
+    looked at)."""
     cfg = ensure_runs(scene, quick, runs, overrides)
     data = T.load_apr_data(cfg)
     nerf = T.load_nerf(cfg, "cpu")
     apr = T.build_apr(cfg, "cpu", announce=False)
     apr.load_state_dict(ckpt.read_tensors(Path(cfg.run_dir) / "exp4_s0" / "best.safetensors"))
-    n_all = data.test_images.shape[0]
+    frames, frames_c2w = (data.test_images, data.test_c2w) if split == "test" else \
+        (data.val_images, data.val_c2w)
+    n_all = frames.shape[0]
     idx = torch.linspace(0, n_all - 1, min(n_images, n_all)).round().long().unique()
-    images, gt = data.test_images[idx], data.test_c2w[idx].double()
+    images, gt = frames[idx], frames_c2w[idx].double()
     k, s, scale = data.intrinsics, settings_of(cfg, data), data.scale
-    res: dict = {"scene": scene, "images": int(idx.numel()), "resolution": [k.width, k.height],
+    res: dict = {"scene": scene, "split": split, "images": int(idx.numel()),
+                 "resolution": [k.width, k.height],
                  "budgets": budgets,
                  "defaults": RefineOptions().asdict(), "runs": {}}
     init_apr = T.predict(apr, images)
-    db_images = torch.cat([data.train_images, data.val_images], 0)
-    db_c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
+    # Retrieval's database: the labelled training frames, and the validation frames too when
+    # the queries are test frames (a validation query must not find itself).
+    db_images = torch.cat([data.train_images] + ([data.val_images] if split == "test" else []))
+    db_c2w = torch.cat([data.train_c2w] + ([data.val_c2w] if split == "test" else []))
     init_ret = pm_retrieval.RetrievalIndex(db_images, db_c2w).localize(images)[0]
     res["init"] = {"apr": medians(init_apr, gt, scale), "retrieval": medians(init_ret, gt, scale)}
     print(f"  {scene}: {idx.numel()} images; Exp. 4 {res['init']['apr']['t']:.3f} / "
@@ -257,7 +268,9 @@ def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
             and k.count("_") == 2)
         sc = res["scene"]
         a, rt = res["init"]["apr"], res["init"]["retrieval"]
-        lines += [f"**{sc}** ({res['images']} labelled test frames, "
+        frames = "training-split validation frames" if res.get("split") == "val" else \
+            "labelled test frames"
+        lines += [f"**{sc}** ({res['images']} {frames}, "
                   f"{res['resolution'][0]}x{res['resolution'][1]}; medians in dataset units / "
                   "deg; 'under' = share under 0.05 units and 1 deg)", "",
                   "| start | refinement | median t | median r (deg) | under | iterations | "
@@ -325,6 +338,9 @@ def main() -> None:
     p.add_argument("--merge", type=Path, action="append", default=[], metavar="JSON",
                    help="results of an earlier run (its --json) to merge this run's into, "
                         "scene by scene; this run's parts win")
+    p.add_argument("--split", choices=("test", "val"), default="test",
+                   help="frames to refine: the labelled test frames (reported) or the "
+                        "training split's validation frames (for choosing settings)")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     parts = tuple(x for x in args.parts.split(",") if x)
@@ -348,7 +364,7 @@ def main() -> None:
             continue
         t0 = time.perf_counter()
         r = run_scene(scene, args.quick, args.images, budgets, args.out, extras=scene == extras,
-                      overrides=overrides.get(scene), parts=parts)
+                      overrides=overrides.get(scene), parts=parts, split=args.split)
         r["overrides"] = overrides.get(scene, {})
         r["s"] = time.perf_counter() - t0
         results.append(r)

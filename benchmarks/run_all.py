@@ -7,6 +7,7 @@ Sections, in this order (each run as its own script, in this process's environme
   refine     test-time refinement from Exp. 4 and retrieval  (bench_refine.py; after accuracy)
   backbones  APR backbones from scratch: val error vs time  (bench_backbones.py)
   aprstep    APR step time, fused encoding Jacobian vs tch   (bench_apr_step.py; after accuracy)
+  distributed  2 processes against 1 (torchrun, gloo)      (bench_distributed.py)
   render     full PoseMap rendering, 240x427 and 480x854     (bench_render.py)
   apr        APR inference: pm-eval vs eager PyTorch vs roof (bench_apr.py)
   composite  compositing throughput against plain PyTorch   (bench_composite.py)
@@ -45,6 +46,7 @@ TITLES = {
     "refine": "Test-time pose refinement against NeRF-P (lego, fox): from the APR and retrieval",
     "backbones": "APR backbones trained from scratch: validation error against training time",
     "aprstep": "APR training step: fused encoding Jacobian against libtorch's autograd",
+    "distributed": "Data-parallel training on torch.distributed: 2 processes against 1",
     "render": "Full PoseMap rendering against plain PyTorch",
     "apr": "APR inference: pm-eval against eager PyTorch and the FLOP roof",
     "composite": "Compositing throughput (pm-render) against plain PyTorch",
@@ -97,6 +99,8 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
         cmd = ["benchmarks/bench_refine.py", *q, "--json", str(js)]
     elif name == "aprstep":
         cmd = ["benchmarks/bench_apr_step.py", *q, "--json", str(js)]
+    elif name == "distributed":
+        cmd = ["benchmarks/bench_distributed.py", *q, "--json", str(js)]
     else:
         cmd = ["benchmarks/bench_accuracy.py", *q, "--json", str(js)]
     r = subprocess.run([sys.executable, *cmd], cwd=ROOT, capture_output=True, text=True)
@@ -129,6 +133,10 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
         import bench_apr_step
 
         body = bench_apr_step.markdown(json.loads(js.read_text()))
+    elif name == "distributed":
+        import bench_distributed
+
+        body = bench_distributed.markdown(json.loads(js.read_text()))
     else:
         import bench_accuracy
 

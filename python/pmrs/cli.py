@@ -12,12 +12,16 @@ Commands::
 ``--set`` overrides any configuration value with a dotted key (``--set stage1.steps=100``);
 ``--resume`` continues the newest checkpoint of the run directory (its saved ``config.toml``
 is used when no ``--config``/``--preset`` is given). Ctrl-C writes a checkpoint first.
+
+The three training commands train data-parallel when started by ``torchrun`` (``torchrun
+--nproc_per_node=N -m pmrs nerf train ...``; :mod:`pmrs.distributed`); rank 0 reports.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -73,6 +77,9 @@ def _run_options(t: argparse.ArgumentParser) -> None:
     t.add_argument("--resume", action="store_true",
                    help="continue from the newest checkpoint of the run")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--stop-after", type=int, metavar="N",
+                   help="stop after N steps in all as if interrupted (a checkpoint is written; "
+                        "continue with --resume)")
 
 
 def _load_cfg(args: argparse.Namespace):
@@ -92,20 +99,38 @@ def _load_cfg(args: argparse.Namespace):
     return cfgmod.load_config(path, preset=args.preset, overrides=overrides)
 
 
-def _print_apr(summary: dict) -> int:
+def _main_rank() -> bool:
+    """Whether this process reports (rank 0 of a torchrun launch, or no launcher)."""
+    return os.environ.get("RANK", "0") == "0"
+
+
+def _print(*args: object) -> None:
+    if _main_rank():
+        print(*args)
+
+
+def _stopped(step: int, stop_after: int | None) -> int:
+    """Report a stop: 0 for the one ``--stop-after`` asked for, 130 for Ctrl-C."""
+    if stop_after is not None and step >= stop_after:
+        _print(f"stopped after step {step} (--stop-after); continue with --resume")
+        return 0
+    _print(f"interrupted at step {step}; resume with --resume")
+    return 130
+
+
+def _print_apr(summary: dict, stop_after: int | None = None) -> int:
     summary.pop("model", None)
-    print(f"run: {summary['run_dir']}  device: {summary['device']}  "
-          f"train {summary['train_images']} / val {summary['val_images']} / test "
-          f"{summary['test_images']} / unlabelled {summary['unlabelled_images']} images")
-    print(f"time: {summary['train_s']:.1f} s training ({summary['steps']} steps)")
+    _print(f"run: {summary['run_dir']}  device: {summary['device']}  "
+           f"train {summary['train_images']} / val {summary['val_images']} / test "
+           f"{summary['test_images']} / unlabelled {summary['unlabelled_images']} images")
+    _print(f"time: {summary['train_s']:.1f} s training ({summary['steps']} steps)")
     if summary["interrupted"]:
-        print("interrupted; resume with --resume")
-        return 130
+        return _stopped(summary["step"], stop_after)
     t = summary.get("test") or {}
     b = summary["mean_pose_baseline"]
-    print(f"test (best validation model): median {t.get('median_t_err_m', float('nan')):.3f} m, "
-          f"{t.get('median_r_err_deg', float('nan')):.2f} deg  |  mean training pose: "
-          f"{b['median_t_err_m']:.3f} m, {b['median_r_err_deg']:.2f} deg")
+    _print(f"test (best validation model): median {t.get('median_t_err_m', float('nan')):.3f} m, "
+           f"{t.get('median_r_err_deg', float('nan')):.2f} deg  |  mean training pose: "
+           f"{b['median_t_err_m']:.3f} m, {b['median_r_err_deg']:.2f} deg")
     return 0
 
 
@@ -113,20 +138,20 @@ def _nerf_train(args: argparse.Namespace) -> int:
     from .nerf.train import train
 
     cfg = _load_cfg(args)
-    summary = train(cfg, resume=args.resume, progress=not args.no_progress)
+    summary = train(cfg, resume=args.resume, progress=not args.no_progress,
+                    stop_after=args.stop_after)
     summary.pop("model", None)
     final = summary.get("final") or {}
-    print(f"run: {summary['run_dir']}  device: {summary['device']}  "
-          f"resolution: {summary['resolution'][0]}x{summary['resolution'][1]}")
+    _print(f"run: {summary['run_dir']}  device: {summary['device']}  "
+           f"resolution: {summary['resolution'][0]}x{summary['resolution'][1]}")
     t = summary["times"]
-    print(f"time: stage 1 {t['stage1_s']:.1f} s, stage 2 {t['stage2_s']:.1f} s")
+    _print(f"time: stage 1 {t['stage1_s']:.1f} s, stage 2 {t['stage2_s']:.1f} s")
     if summary["interrupted"]:
-        print(f"interrupted at step {summary['global_step']}; resume with --resume")
-        return 130
+        return _stopped(summary["global_step"], args.stop_after)
     if "psnr" in final:
-        print(f"held-out PSNR: {final['psnr']:.2f} dB over {summary['eval_images']} views")
+        _print(f"held-out PSNR: {final['psnr']:.2f} dB over {summary['eval_images']} views")
     if "median_t_err_m" in final:
-        print(f"pose decoder on held-out PoseMaps: median {final['median_t_err_m']:.3f} m, "
+        _print(f"pose decoder on held-out PoseMaps: median {final['median_t_err_m']:.3f} m, "
               f"{final['median_r_err_deg']:.2f} deg")
     return 0
 
@@ -146,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(args, "train_fraction", None) is not None:
                 args.overrides.append(f"apr.train_fraction={args.train_fraction}")
             return _print_apr(fn(_load_cfg(args), resume=args.resume,
-                                 progress=not args.no_progress))
+                                 progress=not args.no_progress, stop_after=args.stop_after),
+                              args.stop_after)
         if args.command == "refine":
             from .refine import RefineOptions, refine_pose_file
 

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["write_atomic", "progress", "LineProgress", "step_seed", "lr_schedule",
-           "mean_or_nan", "StopRequest", "RunLog"]
+           "mean_or_nan", "StopRequest", "RunLog", "NullLog"]
 
 
 def step_seed(cfg: Any, stage: int, step: int) -> int:
@@ -93,6 +93,19 @@ class RunLog:
     def close(self) -> None:
         self.tb.flush()
         self.tb.close()
+
+
+class NullLog:
+    """A :class:`RunLog` that writes nothing (the ranks other than 0 of a distributed run)."""
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        pass
+
+    def record(self, entry: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> None:

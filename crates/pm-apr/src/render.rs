@@ -45,6 +45,10 @@ pub struct RenderSettings {
     /// Hash field only: early ray termination, a ray stops once its transmittance falls below
     /// this (0: never).
     pub min_transmittance: f64,
+    /// Index of the first ray in the `seed`'s stream: rays `first_ray..` of a batch get the
+    /// jitter they get when the whole batch is rendered at once (a rank's share of a batch in
+    /// distributed training). 0 for a whole batch.
+    pub first_ray: u64,
 }
 
 impl Default for RenderSettings {
@@ -61,6 +65,7 @@ impl Default for RenderSettings {
             transient: false,
             march_steps: 0,
             min_transmittance: 1e-4,
+            first_ray: 0,
         }
     }
 }
@@ -205,7 +210,7 @@ pub fn render_rays(
         )?),
         None => None,
     };
-    let t_c = sampling::stratified(&near, &far, s.n_coarse, false, s.seed)?;
+    let t_c = sampling::stratified_at(&near, &far, s.n_coarse, false, s.seed, s.first_ray)?;
     let out_c = coarse.forward(
         &sampling::points(origins, directions, &t_c)?,
         directions,
@@ -222,11 +227,12 @@ pub fn render_rays(
         &opts_c,
     )?;
     let t_f = if s.n_fine > 0 {
-        sampling::importance(
+        sampling::importance_at(
             &t_c,
             &comp_c.weights.f_detach()?,
             s.n_fine,
             s.seed.map(|x| x ^ 0x9e37),
+            s.first_ray,
         )?
     } else {
         t_c.f_detach()?
@@ -325,7 +331,7 @@ pub fn render_rays_hash(
     let (near, far) = sampling::near_far_constant(rays, s.near, s.far, origins)?;
     // The samples' depths of every ray are drawn at once (the jitter stream does not depend
     // on how the rays are then split into passes).
-    let t = sampling::stratified(&near, &far, steps, false, s.seed)?;
+    let t = sampling::stratified_at(&near, &far, steps, false, s.seed, s.first_ray)?;
     let dt = (s.far - s.near) / steps as f64;
     let deltas = sampling::deltas(&t, dt)?;
     let pass = |start: i64, len: i64| -> Result<RenderedRays> {

@@ -20,8 +20,17 @@ pub const NERFW_LAST_DELTA: f64 = 1e2;
 
 /// Uniform [0, 1) numbers of the given shape, seeded, as a tensor like `like`.
 pub fn seeded_uniform(shape: &[i64], seed: u64, like: &Tensor) -> Result<Tensor> {
+    seeded_uniform_at(shape, seed, 0, like)
+}
+
+/// [`seeded_uniform`] from position `skip` of the seed's stream: the numbers `skip..` of
+/// the stream, so that `seeded_uniform_at(&[k, n], seed, i * n, ..)` is rows `i..i + k` of
+/// `seeded_uniform(&[rows, n], seed, ..)` (a share of a batch drawn as the whole batch).
+pub fn seeded_uniform_at(shape: &[i64], seed: u64, skip: u64, like: &Tensor) -> Result<Tensor> {
     let count: i64 = shape.iter().product();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // One f64 takes one u64, two of ChaCha's 32-bit words.
+    rng.set_word_pos(u128::from(skip) * 2);
     let data: Vec<f64> = (0..count).map(|_| rng.gen::<f64>()).collect();
     Ok(Tensor::from_slice(&data)
         .f_view(shape)?
@@ -117,6 +126,20 @@ pub fn stratified(
     lindisp: bool,
     jitter_seed: Option<u64>,
 ) -> Result<Tensor> {
+    stratified_at(near, far, n, lindisp, jitter_seed, 0)
+}
+
+/// [`stratified`] for rays `first_ray..` of a batch whose jitter is drawn from `jitter_seed`:
+/// each ray gets the jitter it gets in the whole batch (a rank's share in distributed
+/// training).
+pub fn stratified_at(
+    near: &Tensor,
+    far: &Tensor,
+    n: i64,
+    lindisp: bool,
+    jitter_seed: Option<u64>,
+    first_ray: u64,
+) -> Result<Tensor> {
     let s = check::ndim("near", near, 1, "[R]")?;
     check::non_empty("near", &s, "[R]")?;
     let f = check::ndim("far", far, 1, "[R]")?;
@@ -167,7 +190,7 @@ pub fn stratified(
                 .f_mul_scalar(0.5)?;
             let upper = Tensor::f_cat(&[&mids, &t.f_narrow(1, n - 1, 1)?], 1)?;
             let lower = Tensor::f_cat(&[&t.f_narrow(1, 0, 1)?, &mids], 1)?;
-            let u = seeded_uniform(&t.size(), seed, &t)?;
+            let u = seeded_uniform_at(&t.size(), seed, first_ray * n as u64, &t)?;
             Ok(lower.f_add(&upper.f_sub(&lower)?.f_mul(&u)?)?)
         }
         Some(_) => Ok(t),
@@ -199,6 +222,18 @@ pub fn points(origins: &Tensor, directions: &Tensor, t: &Tensor) -> Result<Tenso
 /// `eps` is added to the weights (no empty pdf); without a seed the CDF is sampled at evenly
 /// spaced quantiles (deterministic). Returns `[R, n]` (not sorted, no gradient).
 pub fn sample_pdf(bins: &Tensor, weights: &Tensor, n: i64, seed: Option<u64>) -> Result<Tensor> {
+    sample_pdf_at(bins, weights, n, seed, 0)
+}
+
+/// [`sample_pdf`] for rays `first_ray..` of a batch drawn from `seed` (see
+/// [`stratified_at`]).
+pub fn sample_pdf_at(
+    bins: &Tensor,
+    weights: &Tensor,
+    n: i64,
+    seed: Option<u64>,
+    first_ray: u64,
+) -> Result<Tensor> {
     let w = check::ndim("weights", weights, 2, "[R, M]")?;
     check::non_empty("weights", &w, "[R, M]")?;
     let b = check::ndim("bins", bins, 2, "[R, M + 1]")?;
@@ -234,7 +269,7 @@ pub fn sample_pdf(bins: &Tensor, weights: &Tensor, n: i64, seed: Option<u64>) ->
             1,
         )?; // [R, M+1]
         let u = match seed {
-            Some(s) => seeded_uniform(&[r, n], s, &cdf)?,
+            Some(s) => seeded_uniform_at(&[r, n], s, first_ray * n as u64, &cdf)?,
             None => Tensor::f_linspace(0.0, 1.0, n, (cdf.f_kind()?, cdf.device()))?
                 .f_unsqueeze(0)?
                 .f_expand([r, n], false)?
@@ -265,6 +300,18 @@ pub fn importance(
     n_fine: i64,
     seed: Option<u64>,
 ) -> Result<Tensor> {
+    importance_at(t_coarse, weights, n_fine, seed, 0)
+}
+
+/// [`importance`] for rays `first_ray..` of a batch drawn from `seed` (see
+/// [`stratified_at`]).
+pub fn importance_at(
+    t_coarse: &Tensor,
+    weights: &Tensor,
+    n_fine: i64,
+    seed: Option<u64>,
+    first_ray: u64,
+) -> Result<Tensor> {
     let s = check::ndim("t_coarse", t_coarse, 2, "[R, N]")?;
     let w = check::ndim("weights", weights, 2, "[R, N]")?;
     if w != s {
@@ -289,7 +336,7 @@ pub fn importance(
         .f_narrow(1, 0, n - 1)?
         .f_add(&t.f_narrow(1, 1, n - 1)?)?
         .f_mul_scalar(0.5)?; // [R, N-1]
-    let fine = sample_pdf(&mids, &weights.f_narrow(1, 1, n - 2)?, n_fine, seed)?;
+    let fine = sample_pdf_at(&mids, &weights.f_narrow(1, 1, n - 2)?, n_fine, seed, first_ray)?;
     let (sorted, _) = Tensor::f_cat(&[t, fine], 1)?.f_sort(1, false)?;
     Ok(sorted)
 }
@@ -323,6 +370,27 @@ mod tests {
             max_relative = 1e-12
         );
         assert!(stratified(&far, &near, 0, false, None).is_err());
+    }
+
+    #[test]
+    fn a_share_of_a_batch_gets_the_whole_batch_jitter() {
+        // Rays 3..7 of a 9-ray batch, drawn on their own from `first_ray = 3`, equal those
+        // rows of the whole batch: stratified jitter and importance draws alike.
+        let near = Tensor::linspace(0.5, 1.3, 9, O);
+        let far = near.shallow_clone() + 4.0;
+        let all = stratified(&near, &far, 7, false, Some(5)).expect("all");
+        let part = stratified_at(&near.narrow(0, 3, 4), &far.narrow(0, 3, 4), 7, false, Some(5), 3)
+            .expect("part");
+        assert!(part.equal(&all.narrow(0, 3, 4)));
+        let w = Tensor::rand([9, 7], O) + 0.1;
+        let all_f = importance(&all, &w, 5, Some(8)).expect("f");
+        let part_f = importance_at(&all.narrow(0, 3, 4), &w.narrow(0, 3, 4), 5, Some(8), 3)
+            .expect("pf");
+        assert!(part_f.equal(&all_f.narrow(0, 3, 4)));
+        // Odd counts: the stream position is in numbers, not in 64-number blocks.
+        let u = seeded_uniform(&[5, 3], 2, &near).expect("u");
+        let v = seeded_uniform_at(&[1, 4], 2, 11, &near).expect("v");
+        assert!(v.view([-1]).equal(&u.view([-1]).narrow(0, 11, 4)));
     }
 
     #[test]

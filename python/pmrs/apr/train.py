@@ -84,7 +84,9 @@ from ..nerf import checkpoint as ckpt
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 from ..nerf.train import (build_model, ensure_builtin_scene, load_scene, resolve_device,
                           settings_of)
-from ..run import RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
+from .. import distributed
+from ..distributed import Context
+from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
                triplet_loss)
@@ -272,10 +274,12 @@ def predict(apr: AprNet, images_u8: torch.Tensor, batch: int = 16) -> torch.Tens
     return torch.cat(out, 0) if out else torch.zeros(0, 3, 4, dtype=torch.float64)
 
 
-def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: float
-             ) -> dict[str, Any]:
-    """Median / mean errors (``t_err_m`` in dataset units, ``r_err_deg``) and recalls."""
-    pred = predict(apr, images_u8)
+def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: float,
+             ctx: Context | None = None) -> dict[str, Any]:
+    """Median / mean errors (``t_err_m`` in dataset units, ``r_err_deg``) and recalls
+    (``ctx``: each rank predicts its share of the images)."""
+    ctx = ctx or Context()
+    pred = ctx.gather_cat(predict(apr, images_u8[ctx.share(images_u8.shape[0])]))
     t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
     s = pm_metrics.summarize(t_err / scale, r_err)
     return {"median_t_err_m": s.median_t_err_m, "median_r_err_deg": s.median_r_err_deg,
@@ -310,11 +314,17 @@ def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
 
 class _RvsPool:
     """``apr.rvs_pool`` RVS views (perturbed training poses, NeRF renders, PoseMaps), drawn
-    afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps."""
+    afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps. A view is
+    rendered when a step first reads it (:meth:`images_of`, :meth:`posemaps_of`): only what the
+    losses read, and in a distributed run each rank renders and keeps only the views of its
+    shares, not a copy of the pool."""
 
     def __init__(self) -> None:
         self.index = -1
-        self.images = self.c2w = self.posemaps = self.hist = None
+        self.c2w: Any = None
+        self.hist: Any = None
+        self._images: dict[int, torch.Tensor] = {}
+        self._posemaps: dict[int, torch.Tensor] = {}
         self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
 
     def get(self, nerf, cfg, data, step, device):
@@ -328,14 +338,29 @@ class _RvsPool:
             c2w = pm_rvs.perturb_poses(data.train_c2w[idx], trans * data.scale, rot,
                                        seed=_apr_seed(cfg, 12, index),
                                        clamp_positions=data.train_c2w)
-            hist = data.train_hist[idx]
-            with torch.no_grad():
-                self.images = _u8(_render_small(nerf, cfg, data, c2w.to(device),
-                                                hist.to(device)).cpu())
-                self.posemaps = _posemap(nerf, cfg, data, c2w.to(device), hist.to(device),
-                                         grad=False).cpu()
-            self.c2w, self.hist, self.index = c2w, hist, index
+            self.c2w, self.hist, self.index = c2w, data.train_hist[idx], index
+            self._images, self._posemaps = {}, {}
         return self
+
+    def images_of(self, nerf, cfg, data, j: list[int], device) -> torch.Tensor:
+        """The renders ``[len(j), H, W, 3]`` uint8 of views ``j``."""
+        todo = sorted({i for i in j if i not in self._images})
+        if todo:
+            with torch.no_grad():
+                r = _u8(_render_small(nerf, cfg, data, self.c2w[todo].to(device),
+                                      self.hist[todo].to(device)).cpu())
+            self._images.update({i: r[n] for n, i in enumerate(todo)})
+        return torch.stack([self._images[i] for i in j])
+
+    def posemaps_of(self, nerf, cfg, data, j: list[int], device) -> torch.Tensor:
+        """The PoseMaps of views ``j`` at their RVS poses."""
+        todo = sorted({i for i in j if i not in self._posemaps})
+        if todo:
+            with torch.no_grad():
+                pm = _posemap(nerf, cfg, data, self.c2w[todo].to(device),
+                              self.hist[todo].to(device), grad=False).cpu()
+            self._posemaps.update({i: pm[n] for n, i in enumerate(todo)})
+        return torch.stack([self._posemaps[i] for i in j])
 
 
 class _RenderCache:
@@ -390,21 +415,30 @@ def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
             else 0.0}
 
 
-def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
+def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     a = cfg.apr
     w = _weights(cfg, step)
     for g in opt.param_groups:
         g["lr"] = lr_schedule(a.lr, a.lr_final, step, a.steps)
     gen = torch.Generator().manual_seed(_apr_seed(cfg, 10, step))
     n = data.train_images.shape[0]
-    idx = torch.randperm(n, generator=gen)[:a.batch_size].tolist()
+    # Every rank draws the whole batch and keeps its share (pmrs.distributed); ``frac`` is
+    # each term's share of the batch it averages over.
+    batch = torch.randperm(n, generator=gen)[:a.batch_size].tolist()
+    idx = batch[ctx.share(len(batch))]
+    frac = {"pose": ctx.weight(len(batch)), "posemap": ctx.weight(len(batch))}
     images = _f32(data.train_images[idx]).to(device)
     gt = data.train_c2w[idx].to(device)
     out = apr(images, train=True, features=w["image"] > 0)
     terms: dict[str, torch.Tensor] = {"pose": pose_loss(out.pose, gt)}
     extra: dict[str, float] = {}
     if w["image"] > 0:
-        k = a.image_pairs if a.image_pairs else len(idx)
+        # The first image_pairs of the batch (in a distributed run: of the rank's share,
+        # their number its share of image_pairs; the negatives come from the share).
+        k_all = a.image_pairs if a.image_pairs else len(batch)
+        k = min(len(idx), len(range(k_all)[ctx.share(k_all)])) if ctx.active else k_all
+        frac["image"] = k / k_all
+    if w["image"] > 0 and k >= 2:
         rendered = cache.renders(nerf, cfg, data, idx[:k], device)
         # Rendered and RVS views are normalised with the running statistics of the real
         # images (batch norm in evaluation mode): a batch of 2-4 renders has statistics of its
@@ -419,21 +453,35 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
         terms["posemap"] = posemap_loss(pm_pred, cache.posemap(nerf, cfg, data, idx, device))
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
         p = pool.get(nerf, cfg, data, step, device)
-        j = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
-        r_out = apr(_f32(p.images[j]).to(device), train=False)
-        terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
-        if w["rvs_posemap"] > 0:
-            pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), p.hist[j].to(device),
-                            grad=True)
-            terms["rvs_posemap"] = posemap_l2_loss(pm_r, p.posemaps[j].to(device))
-    return {**_optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio), **extra}
+        j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
+        j = j_all[ctx.share(len(j_all))]
+        frac["rvs"] = frac["rvs_posemap"] = ctx.weight(len(j_all))
+        if j:
+            r_out = apr(_f32(p.images_of(nerf, cfg, data, j, device)).to(device), train=False)
+            terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
+            if w["rvs_posemap"] > 0:
+                pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose),
+                                p.hist[j].to(device), grad=True)
+                terms["rvs_posemap"] = posemap_l2_loss(
+                    pm_r, p.posemaps_of(nerf, cfg, data, j, device).to(device))
+    stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac)
+    _sync_buffers(apr, ctx)
+    if w["image"] > 0 and ctx.active:  # the same keys on every rank, for the reduction
+        extra = ctx.mean(extra or {k: 0.0 for k in TRIPLET_STATS}, frac["image"])
+    return {**stats, **extra}
 
 
-def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
+def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     f = cfg.finetune
     gen = torch.Generator().manual_seed(_apr_seed(cfg, 20, step))
     u = data.unlabelled_images.shape[0]
-    idx = torch.randint(u, (f.batch_size,), generator=gen).tolist()
+    batch = torch.randint(u, (f.batch_size,), generator=gen).tolist()
+    idx = batch[ctx.share(len(batch))]
+    frac = {"image": ctx.weight(len(batch))}
+    if f.experiment == 6 and f.w_posemap > 0:
+        frac["posemap"] = ctx.weight(len(batch))
+    if not idx:  # an empty share (batch_size < world size): only the anchor below
+        return _ud_anchor_only(apr, cfg, data, opt, gen, device, ctx, frac)
     images = _f32(data.unlabelled_images[idx]).to(device)
     hist = data.unlabelled_hist[idx].to(device)
     out = apr(images, train=False)
@@ -453,16 +501,43 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool):
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    if f.w_pose > 0:
-        # The L_pose anchor: labelled training images (batch norm in evaluation mode, as for
-        # the unlabelled ones) keep the model where its labels are while the self-supervised
-        # terms, bounded against it, adapt it to the unlabelled views.
-        n = data.train_images.shape[0]
-        j = torch.randperm(n, generator=gen)[:f.pose_batch].tolist()
+    _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms)
+    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
+                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio,
+                     ctx=ctx, frac=frac)
+
+
+def _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms) -> None:
+    """The L_pose anchor of PMNet_ud: labelled training images (batch norm in evaluation
+    mode, as for the unlabelled ones) keep the model where its labels are while the
+    self-supervised terms, bounded against it, adapt it to the unlabelled views."""
+    f = cfg.finetune
+    if f.w_pose <= 0:
+        return
+    n = data.train_images.shape[0]
+    batch = torch.randperm(n, generator=gen)[:f.pose_batch].tolist()
+    j = batch[ctx.share(len(batch))]
+    frac["pose"] = ctx.weight(len(batch))
+    if j:
         lab = apr(_f32(data.train_images[j]).to(device), train=False)
         terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
+
+
+def _ud_anchor_only(apr, cfg, data, opt, gen, device, ctx, frac):
+    f = cfg.finetune
+    terms: dict[str, torch.Tensor] = {}
+    _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms)
     return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
-                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio)
+                                  "pose": f.w_pose},
+                     cfg.apr.grad_clip, cfg.apr.max_grad_ratio, ctx=ctx, frac=frac)
+
+
+def _sync_buffers(apr: AprNet, ctx) -> None:
+    """Batch norm's running statistics averaged over the ranks (each rank normalised its own
+    share), so that every rank evaluates the same model."""
+    if ctx.active:
+        ctx.average_([v for k, v in apr.named_parameters().items()
+                      if k.endswith(("running_mean", "running_var"))])
 
 
 def _norm(grads) -> torch.Tensor:
@@ -479,8 +554,12 @@ terms. L_rvs is not bounded: it is L_pose's own L2 on rendered views (measured o
 gradient is 1.5-3x L_pose's throughout, as a second batch of the same loss would be)."""
 
 
+TRIPLET_STATS = ("triplet_active", "triplet_d_pos", "triplet_d_neg")
+
+
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
-              clip: float, max_ratio: float) -> dict[str, float]:
+              clip: float, max_ratio: float, *, ctx: Context | None = None,
+              frac: dict[str, float] | None = None) -> dict[str, float]:
     """One optimiser step on the weighted terms, with loss balancing.
 
     Each term's gradient ``g_k = d(w_k L_k) / d(params)`` is taken on its own. With
@@ -490,14 +569,32 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     ``max_ratio``); the step uses ``g_pose + sum_k s_k g_k``, then the global norm is clipped to
     ``clip`` (unless 0). Returns the loss, each term ``L_k``, its gradient norm before scaling
     ``gnorm_k``, its scale ``scale_k`` and share ``share_k`` (against L_pose), and the global
-    gradient norm before clipping."""
-    active = [k for k, v in terms.items() if weights.get(k, 0.0) > 0]
+    gradient norm before clipping.
+
+    Distributed (``ctx``, :mod:`pmrs.distributed`): ``terms`` are this rank's means over its
+    share, ``frac[k]`` that share's fraction of term ``k``'s batch, and the keys of ``frac``
+    the terms of the step on every rank (a rank whose share is empty lacks them in
+    ``terms``). Each term's gradient is summed over the ranks with these weights before
+    anything else, so balancing, clipping and the step see the whole batch's gradient."""
+    ctx = ctx or Context()
+    keys = frac if frac is not None else terms
+    # The order of ``weights`` (the same on every rank) fixes the order of the sums.
+    active = [k for k in weights if k in keys and weights[k] > 0]
     params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
     opt.zero_grad(set_to_none=True)
-    per: dict[str, tuple] = {}
-    for i, k in enumerate(active):
-        per[k] = torch.autograd.grad(weights[k] * terms[k], params,
-                                     retain_graph=i < len(active) - 1, allow_unused=True)
+    per: dict[str, Any] = {}
+    local = [k for k in active if k in terms and terms[k].requires_grad]
+    for k in active:
+        g: tuple[torch.Tensor | None, ...]
+        if k in terms and terms[k].requires_grad:
+            last = k == local[-1]
+            g = torch.autograd.grad(weights[k] * terms[k], params, retain_graph=not last,
+                                    allow_unused=True)
+        else:
+            # Absent on this rank (an empty share), or constant: e.g. a PoseMap at a predicted
+            # pose whose rays all miss the occupied cells has no path to the parameters.
+            g = (None,) * len(params)
+        per[k] = ctx.reduce_grads(g, frac[k], params) if ctx.active and frac else g
     norms = {k: _norm(g) for k, g in per.items()}
     ref = norms.get("pose")
     scale = {k: 1.0 for k in active}
@@ -508,18 +605,21 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     for j, p in enumerate(params):
         acc = None
         for k in active:
-            g = per[k][j]
-            if g is not None:
-                g = g * scale[k] if scale[k] != 1.0 else g
-                acc = g if acc is None else acc + g
+            gk = per[k][j]
+            if gk is not None:
+                gk = gk * scale[k] if scale[k] != 1.0 else gk
+                acc = gk if acc is None else acc + gk
         p.grad = acc
     with_grad = [p for p in params if p.grad is not None]
     norm = torch.nn.utils.clip_grad_norm_(with_grad, clip if clip > 0 else float("inf")) \
         if with_grad else torch.zeros(())
     opt.step()
-    loss = sum(scale[k] * weights[k] * float(terms[k].detach()) for k in active)
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    if ctx.active and frac:
+        values = ctx.mean({k: values.get(k, 0.0) * frac[k] for k in frac}, 1.0)
+    loss = sum(scale[k] * weights[k] * values[k] for k in active)
     stats = {"loss": float(loss), "grad_norm": float(norm)}
-    stats.update({f"L_{k}": float(v.detach()) for k, v in terms.items()})
+    stats.update({f"L_{k}": v for k, v in values.items()})
     for k in active:
         stats[f"gnorm_{k}"] = float(norms[k])
         stats[f"scale_{k}"] = scale[k]
@@ -571,12 +671,13 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     is_ud = kind == "pmnet_ud"
     sect = cfg.finetune if is_ud else cfg.apr
     run_dir = Path(cfg.run_dir) / sect.run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    device_name = resolve_device(cfg.device)
+    ctx = distributed.context(resolve_device(cfg.device))
+    ctx.main_first(lambda: run_dir.mkdir(parents=True, exist_ok=True))
+    device_name = ctx.device(resolve_device(cfg.device))
     device = torch.device(device_name)
     t0 = time.perf_counter()
     nerf = load_nerf(cfg, device_name)
-    data = load_apr_data(cfg)
+    data = ctx.main_first(lambda: load_apr_data(cfg))
     if is_ud and data.unlabelled_images.shape[0] == 0:
         raise ConfigError("apr.unlabelled_fraction: PMNet_ud needs unlabelled images, got none")
     apr = build_apr(cfg, device_name, announce=not is_ud)
@@ -603,11 +704,14 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     done, history, best = 0, [], None
     if resume:
         # A run killed before its first complete checkpoint starts again from step 0.
-        path, state = ckpt.resume_checkpoint(run_dir, tensors, {"apr": opt}, missing_ok=True)
+        # (Rank 0 first: it removes temporaries and sets unreadable checkpoints aside.)
+        path, state = ctx.main_first(lambda: ckpt.resume_checkpoint(
+            run_dir, tensors, {"apr": opt}, missing_ok=True))
         if path is not None:
             done, history, best = int(state["step"]), list(state["history"]), state["best"]
-    save_config(cfg, run_dir / "config.toml")
-    log = RunLog(run_dir, purge_step=done if resume else None)
+    if ctx.main:
+        save_config(cfg, run_dir / "config.toml")
+    log = RunLog(run_dir, purge_step=done if resume else None) if ctx.main else NullLog()
     cache, pool = _RenderCache.for_run(cfg), _RvsPool()
     if is_ud:
         pool.teacher = teacher
@@ -617,26 +721,34 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     step_fn = _ud_step if is_ud else _apr_step
     state_extra = _model_state(cfg, data, kind)
 
+    best_tensors: dict[str, torch.Tensor] | None = None
+
     def save(n: int) -> None:
-        ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, n), tensors, {"apr": opt},
-                             {"step": n, "history": history, "best": best,
-                              "config": config_to_dict(cfg), **state_extra})
+        if ctx.main:  # every rank holds the same state; rank 0 writes it
+            ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, n), tensors, {"apr": opt},
+                                 {"step": n, "history": history, "best": best,
+                                  "config": config_to_dict(cfg), **state_extra})
 
     def validate(n: int) -> None:
         nonlocal best
-        e = evaluate(apr, data.val_images, data.val_c2w, data.scale) \
+        e = evaluate(apr, data.val_images, data.val_c2w, data.scale, ctx) \
             if data.val_images.shape[0] else evaluate(apr, data.train_images, data.train_c2w,
-                                                     data.scale)
+                                                     data.scale, ctx)
         e["step"], e["score"] = n, _score(e, val_ref)
         history.append(e)
         log.record({"split": "val", **e})
         log.scalars(n, {f"val/{k}": v for k, v in e.items() if k.startswith("median")})
         # PMNet_ud with select = "last" keeps the model fine-tuning produced (the latest
         # validation), else the best validation score is kept.
+        nonlocal best_tensors
         if best is None or e["score"] < best["score"] or keep_last:
             best = e
-            ckpt.save_checkpoint(run_dir / "best.safetensors", tensors, None,
-                                 {"step": n, "val": e, **state_extra})
+            # Every rank keeps the best model in memory for the final test evaluation (the
+            # other ranks need not see rank 0's files, e.g. on another machine).
+            best_tensors = {k: v.detach().clone() for k, v in tensors.items()}
+            if ctx.main:
+                ckpt.save_checkpoint(run_dir / "best.safetensors", tensors, None,
+                                     {"step": n, "val": e, **state_extra})
 
     if is_ud and done == 0:
         # The starting model's validation (select = "val": kept unless a later one validates
@@ -644,11 +756,12 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         validate(0)
     stop = StopRequest()
     interrupted = False
-    bar = run_progress(steps, done, kind, progress)
+    bar = run_progress(steps, done, kind, progress and ctx.main)
     t_train = time.perf_counter()
+    n = done
     try:
         for step in range(done, steps):
-            stats = step_fn(apr, nerf, cfg, data, opt, step, device, cache, pool)
+            stats = step_fn(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx)
             losses.append(stats["loss"])
             n = step + 1
             bar.update(1)
@@ -661,7 +774,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                 validate(n)
             if n % sect.checkpoint_every == 0 or n == steps:
                 save(n)
-            if stop.requested or (stop_after is not None and n >= stop_after):
+            if ctx.any(stop.requested) or (stop_after is not None and n >= stop_after):
                 save(n)
                 interrupted = n < steps
                 break
@@ -672,7 +785,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     train_s = time.perf_counter() - t_train
     summary: dict[str, Any] = {"kind": kind, "experiment": sect.experiment,
                                "run_dir": str(run_dir), "device": device_name,
-                               "interrupted": interrupted, "steps": steps,
+                               "interrupted": interrupted, "steps": steps, "step": n,
                                "train_s": train_s, "load_s": t_train - t0,
                                "train_images": int(data.train_images.shape[0]),
                                "val_images": int(data.val_images.shape[0]),
@@ -682,10 +795,18 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                           "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
-    if not interrupted and (run_dir / "best.safetensors").is_file():
-        apr.load_state_dict(ckpt.read_tensors(run_dir / "best.safetensors"))
-        summary["test"] = evaluate(apr, data.test_images, data.test_c2w, data.scale)
-        write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if ctx.active:
+        summary["world_size"] = ctx.world
+        summary["reduced_bytes"] = ctx.reduced_bytes
+    if not interrupted and (best_tensors is not None or
+                            (run_dir / "best.safetensors").is_file()):
+        # (A resumed run whose best model predates the resume reads it from the file.)
+        apr.load_state_dict(best_tensors if best_tensors is not None else
+                            ckpt.read_tensors(run_dir / "best.safetensors"))
+        summary["test"] = evaluate(apr, data.test_images, data.test_c2w, data.scale, ctx)
+        if ctx.main:
+            write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    ctx.barrier()
     summary["model"] = apr
     return summary
 

@@ -71,6 +71,10 @@ class RenderSettings:
             (``0``: ``n_coarse + n_fine``); only steps in occupied cells are evaluated.
         min_transmittance: hash field only: early ray termination once a ray's transmittance
             falls below this (``0``: never).
+        first_ray: index of the first ray in ``seed``'s stream: rays ``first_ray..`` of a
+            batch get the jitter they get when the whole batch is rendered at once (a rank's
+            share in distributed training; :mod:`pmrs.distributed`). For
+            :meth:`NerfModel.render_posemap` the rays are pose-major, one per grid cell.
     """
 
     near: float
@@ -84,6 +88,7 @@ class RenderSettings:
     transient: bool = False
     march_steps: int = 0
     min_transmittance: float = 1e-4
+    first_ray: int = 0
 
     def replace(self, **changes) -> "RenderSettings":
         """A copy with some fields changed."""

@@ -37,7 +37,9 @@ from ..camera import Intrinsics
 from ..errors import ConfigError, DatasetError
 from . import NerfModel, RenderSettings, luminance_histogram, nerfw_loss, psnr
 from . import checkpoint as ckpt
-from ..run import RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
+from .. import distributed
+from ..distributed import Context
+from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 
@@ -214,32 +216,39 @@ def _pose_batch(cfg: TrainConfig, scene: SceneTensors, step: int, device: torch.
 
 
 @torch.no_grad()
-def evaluate_psnr(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> dict[str, Any]:
+def evaluate_psnr(model: NerfModel, cfg: TrainConfig, scene: SceneTensors,
+                  ctx: Context | None = None) -> dict[str, Any]:
     """PSNR (dB) of the static fine render of each held-out view; returns the mean and the
-    per-view values."""
+    per-view values (``ctx``: each rank renders its share of the views)."""
+    ctx = ctx or Context()
     dev = model.device
     settings = settings_of(cfg, scene)
     values = []
-    for i in range(scene.test_images.shape[0]):
+    for i in range(scene.test_images.shape[0])[ctx.share(scene.test_images.shape[0])]:
         out = model.render_image(scene.test_c2w[i].to(dev), scene.test_intrinsics[i],
                                  scene.test_histograms[i:i + 1].to(dev), settings,
                                  chunk=cfg.render.chunk)
         values.append(psnr(out.rgb.cpu().clamp(0, 1), scene.test_images[i]))
+    values = [v for part in ctx.gather(values) for v in part]
     return {"psnr": sum(values) / len(values), "psnr_per_view": values}
 
 
 @torch.no_grad()
-def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> dict[str, Any]:
+def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors,
+                  ctx: Context | None = None) -> dict[str, Any]:
     """The pose decoder on PoseMaps rendered at the held-out poses: median translation error in
-    dataset units (``t_err_m``) and rotation error in degrees (``r_err_deg``)."""
+    dataset units (``t_err_m``) and rotation error in degrees (``r_err_deg``) (``ctx``: each
+    rank renders its share of the poses)."""
+    ctx = ctx or Context()
     dev = model.device
     settings = settings_of(cfg, scene)
-    pm = model.render_posemap(scene.test_c2w.to(dev), scene.intrinsics,
-                              scene.test_histograms.to(dev), settings,
+    share = ctx.share(scene.test_c2w.shape[0])
+    pm = model.render_posemap(scene.test_c2w[share].to(dev), scene.intrinsics,
+                              scene.test_histograms[share].to(dev), settings,
                               stride=posemap_stride_for(
                                   cfg.render.posemap_stride, scene.intrinsics.height,
                                   scene.intrinsics.width))
-    pred = model.decode_pose(pm).cpu().double()
+    pred = ctx.gather_cat(model.decode_pose(pm).cpu().double())
     t_err, r_err = pm_metrics.pose_errors(pred, scene.test_c2w.double())
     t_err_m = t_err / scene.scale  # the world set-up is a similarity: scale back to metres
     t_med, r_med = pm_metrics.median_errors(t_err_m, r_err)
@@ -247,13 +256,20 @@ def evaluate_pose(model: NerfModel, cfg: TrainConfig, scene: SceneTensors) -> di
             "posemap_shape": list(pm.shape)}
 
 
-def _stage1_step(model, cfg, scene, opt, step, device):
+def _params(opt) -> list[torch.Tensor]:
+    return [p for g in opt.param_groups for p in g["params"]]
+
+
+def _stage1_step(model, cfg, scene, opt, step, device, ctx: Context):
     s1 = cfg.stage1
     for g in opt.param_groups:
         g["lr"] = lr_schedule(s1.lr, s1.lr_final, step, s1.steps)
     gen = torch.Generator().manual_seed(step_seed(cfg, 1, step))
-    o, d, hist, target = _ray_batch(scene, s1.batch_rays, gen, device)
-    settings = settings_of(cfg, scene, seed=step_seed(cfg, 4, step), transient=cfg.model.transient)
+    # Every rank draws the whole batch and keeps its share (pmrs.distributed).
+    share = ctx.share(s1.batch_rays)
+    o, d, hist, target = (x[share] for x in _ray_batch(scene, s1.batch_rays, gen, device))
+    settings = settings_of(cfg, scene, seed=step_seed(cfg, 4, step), transient=cfg.model.transient,
+                           first_ray=share.start)
     hashed = cfg.model.field == "hash"
     if hashed and step % s1.occupancy_every == 0:
         model.update_occupancy(step=march_step(settings), decay=s1.occupancy_decay,
@@ -272,26 +288,33 @@ def _stage1_step(model, cfg, scene, opt, step, device):
     loss = 0.5 * coarse + fine
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    w = ctx.weight(s1.batch_rays)
+    ctx.reduce_param_grads(_params(opt), w)
     opt.step()
-    return {"loss": float(loss.detach()), "psnr": psnr(shown, target), "lr": opt.param_groups[0]["lr"]}
+    stats = ctx.mean({"loss": float(loss.detach()), "psnr": psnr(shown, target)}, w)
+    return {**stats, "lr": opt.param_groups[0]["lr"]}
 
 
-def _stage2_step(model, cfg, scene, opt, step, device):
+def _stage2_step(model, cfg, scene, opt, step, device, ctx: Context):
     s2 = cfg.stage2
     for g in opt.param_groups:
         g["lr"] = lr_schedule(s2.lr, s2.lr_final, step, s2.steps)
-    c2w, hist = _pose_batch(cfg, scene, step, device)
-    settings = settings_of(cfg, scene, seed=step_seed(cfg, 5, step))
-    pm = model.render_posemap(c2w, scene.intrinsics, hist, settings,
-                              stride=posemap_stride_for(
-                                  cfg.render.posemap_stride, scene.intrinsics.height,
-                                  scene.intrinsics.width))
+    share = ctx.share(s2.batch_poses)
+    c2w, hist = (x[share] for x in _pose_batch(cfg, scene, step, device))
+    k = scene.intrinsics
+    stride = posemap_stride_for(cfg.render.posemap_stride, k.height, k.width)
+    cells = (k.height // stride) * (k.width // stride)  # rays per PoseMap
+    settings = settings_of(cfg, scene, seed=step_seed(cfg, 5, step),
+                           first_ray=share.start * cells)
+    pm = model.render_posemap(c2w, k, hist, settings, stride=stride)
     pred = model.decode_pose(pm)
     loss = torch.mean((pred - c2w[:, :3, :4].reshape(-1, 12)) ** 2)
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    w = ctx.weight(s2.batch_poses)
+    ctx.reduce_param_grads(_params(opt), w)
     opt.step()
-    return {"loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"]}
+    return {**ctx.mean({"loss": float(loss.detach())}, w), "lr": opt.param_groups[0]["lr"]}
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
@@ -312,11 +335,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     the mean training loss of the first and last 5 steps run by this call, per stage.
     """
     run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    device_name = resolve_device(cfg.device)
+    ctx = distributed.context(resolve_device(cfg.device))
+    ctx.main_first(lambda: run_dir.mkdir(parents=True, exist_ok=True))
+    device_name = ctx.device(resolve_device(cfg.device))
     device = torch.device(device_name)
     t_start = time.perf_counter()
-    scene = load_scene_tensors(cfg, run_dir)
+    scene = ctx.main_first(lambda: load_scene_tensors(cfg, run_dir))
     model = build_model(cfg, device_name)
     opt1 = torch.optim.Adam(model.parameters("color"), lr=cfg.stage1.lr)
     opt2 = torch.optim.Adam(model.parameters("pose"), lr=cfg.stage2.lr)
@@ -326,16 +350,19 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     stage, done, history, saved_train_s = 1, 0, [], {}
     if resume:
         # A run killed before its first complete checkpoint starts again from step 0.
-        path, state = ckpt.resume_checkpoint(run_dir, tensors, optimizers, missing_ok=True)
+        # (Rank 0 first: it removes temporaries and sets unreadable checkpoints aside.)
+        path, state = ctx.main_first(lambda: ckpt.resume_checkpoint(
+            run_dir, tensors, optimizers, missing_ok=True))
     if resume and path is not None:
         if state.get("config", {}).get("model") != config_to_dict(cfg)["model"]:
             raise ConfigError(f"resume: the model configuration differs from the one of {path}")
         stage, done, history = int(state["stage"]), int(state["step"]), list(state["history"])
         saved_train_s = dict(state.get("train_s", {}))
-    save_config(cfg, run_dir / "config.toml")
+    if ctx.main:
+        save_config(cfg, run_dir / "config.toml")
     steps = {1: cfg.stage1.steps, 2: cfg.stage2.steps}
     global_done = (done if stage == 1 else steps[1] + done)
-    log = RunLog(run_dir, purge_step=global_done if resume else None)
+    log = RunLog(run_dir, purge_step=global_done if resume else None) if ctx.main else NullLog()
     times = {"load_s": time.perf_counter() - t_start, "stage1_s": 0.0, "stage2_s": 0.0}
 
     def save(stage_: int, step_: int) -> Path:
@@ -343,15 +370,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
                  "config": config_to_dict(cfg), "history": history,
                  "train_s": {str(k): v for k, v in train_s.items()}}
         path = ckpt.checkpoint_path(run_dir, global_done)
-        ckpt.save_checkpoint(path, tensors, optimizers, state)
+        if ctx.main:  # every rank holds the same state; rank 0 writes it
+            ckpt.save_checkpoint(path, tensors, optimizers, state)
         return path
 
     def evaluate(stage_: int, step_: int) -> dict[str, Any]:
         entry: dict[str, Any] = {"stage": stage_, "step": step_, "global_step": global_done,
                                  "train_s": train_s[stage_]}
-        entry.update(evaluate_psnr(model, cfg, scene))
+        entry.update(evaluate_psnr(model, cfg, scene, ctx))
         if stage_ == 2:
-            entry.update(evaluate_pose(model, cfg, scene))
+            entry.update(evaluate_pose(model, cfg, scene, ctx))
         history.append({k: v for k, v in entry.items() if k != "psnr_per_view"})
         log.record(entry)
         log.scalars(global_done, {"eval/psnr": entry["psnr"],
@@ -368,7 +396,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     train_s = {k: float(saved_train_s.get(str(k), 0.0)) for k in (1, 2)}
     losses: dict[int, list[float]] = {1: [], 2: []}
     stop = StopRequest()
-    bar = run_progress(steps[1] + steps[2], global_done, "nerf", progress)
+    bar = run_progress(steps[1] + steps[2], global_done, "nerf", progress and ctx.main)
     try:
         for st in (1, 2):
             if st < stage:
@@ -382,7 +410,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
             t0 = time.perf_counter()
             for step in range(first, steps[st]):
                 t_step = time.perf_counter()
-                stats = step_fn(model, cfg, scene, opt, step, device)
+                stats = step_fn(model, cfg, scene, opt, step, device, ctx)
                 train_s[st] += time.perf_counter() - t_step
                 losses[st].append(stats["loss"])
                 global_done += 1
@@ -395,7 +423,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
                     evaluate(st, n)
                 if n % s_cfg.checkpoint_every == 0 or n == steps[st]:
                     save(st, n)
-                if stop.requested or (stop_after is not None and global_done >= stop_after):
+                if ctx.any(stop.requested) or (stop_after is not None and
+                                               global_done >= stop_after):
                     save(st, n)
                     interrupted = True
                     break
@@ -423,6 +452,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         final = [h for h in history if h["global_step"] == global_done]
         summary["final"] = final[-1] if final else history[-1] if history else None
         summary["history"] = history
-    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if ctx.active:
+        summary["world_size"] = ctx.world
+        summary["reduced_bytes"] = ctx.reduced_bytes
+    if ctx.main:
+        write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    ctx.barrier()  # the other ranks may go on to read what rank 0 wrote
     summary["model"] = model
     return summary

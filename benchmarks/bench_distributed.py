@@ -1,0 +1,154 @@
+"""Data-parallel training (``pmrs.distributed``): 2 processes against 1 on this machine, for
+the NeRF steps (stage 1 colour, stage 2 pose branch) and the APR steps (PMNet, Exp. 4), with
+the communication volume per step, and what N devices would give.
+
+Each configuration is launched as a user would (``torchrun --standalone --nproc_per_node=N
+-m pmrs ...``) on a generated scene (64x48, 60 training frames), the same steps for every
+world size: one process with all the machine's threads, and N processes sharing them
+(``OMP_NUM_THREADS`` = cores / N). Times are the training steps' own (evaluation and
+checkpoints excluded: ``train_s`` of the NeRF checkpoint; the APR's ``train_s`` with one
+validation at the end); bytes are what each rank's gradient all-reduces carried
+(``reduced_bytes`` of the summary) per step.
+
+    python benchmarks/bench_distributed.py [--quick] [--procs 1,2] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pmrs
+from pmrs import config as cfgmod
+from pmrs.nerf import checkpoint as ckpt
+
+
+def make_config(base: Path, quick: bool) -> Path:
+    root = base / "dataset"
+    pmrs.synthetic.write_dataset(root, seed=0, width=64, height=48, train_sequences=2,
+                                 test_sequences=1, frames_per_sequence=30)
+    s1, s2, apr = (20, 6, 6) if quick else (120, 40, 40)
+    cfg = cfgmod.load_config(preset="quick", overrides=[
+        f"data.root={root}", f"run_dir={base / 'unused'}", "data.downsample=1",
+        "data.max_eval_images=2", "model.field=hash", "model.pose_feature_dim=64",
+        f"stage1.steps={s1}", "stage1.batch_rays=2048", f"stage1.eval_every={s1}",
+        f"stage1.checkpoint_every={s1}", f"stage2.steps={s2}", "stage2.batch_poses=4",
+        f"stage2.eval_every={s2}", f"stage2.checkpoint_every={s2}",
+        "apr.experiment=4", f"apr.steps={apr}", "apr.batch_size=8", "apr.posemap_start=0",
+        "apr.w_image=0.1", "apr.image_pairs=4", "apr.rvs_batch=2", "apr.rvs_pool=8",
+        f"apr.eval_every={apr}", f"apr.checkpoint_every={apr}", "device=cpu"])
+    path = base / "config.toml"
+    cfgmod.save_config(cfg, path)
+    return path
+
+
+def launch(n: int, args: list[str], cwd: Path) -> float:
+    cores = os.cpu_count() or 1
+    env = {**os.environ, "OMP_NUM_THREADS": str(max(1, cores // n)), "PYTHONUNBUFFERED": "1"}
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+           f"--nproc_per_node={n}", "-m", "pmrs", *args, "--no-progress"]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
+def run(procs: list[int], quick: bool) -> dict:
+    base = Path(tempfile.mkdtemp(prefix="pmrs-dist-"))
+    config = make_config(base, quick)
+    cfg = cfgmod.load_config(config)
+    res: dict = {"cores": os.cpu_count(), "runs": {}, "steps": {
+        "stage1": cfg.stage1.steps, "stage2": cfg.stage2.steps, "apr": cfg.apr.steps},
+        "batch": {"stage1_rays": cfg.stage1.batch_rays, "stage2_poses": cfg.stage2.batch_poses,
+                  "apr_images": cfg.apr.batch_size}}
+    for n in procs:
+        run_dir = base / f"run{n}"
+        wall_n = launch(n, ["nerf", "train", "--config", str(config), "--run-dir",
+                            str(run_dir)], base)
+        state = ckpt.read_state(ckpt.latest_checkpoint(run_dir))
+        sn = json.loads((run_dir / "summary.json").read_text())
+        wall_a = launch(n, ["apr", "train", "--config", str(config), "--run-dir",
+                            str(run_dir)], base)
+        sa = json.loads((run_dir / "apr" / "summary.json").read_text())
+        steps_n = cfg.stage1.steps + cfg.stage2.steps
+        res["runs"][n] = {
+            "stage1_s_per_step": state["train_s"]["1"] / cfg.stage1.steps,
+            "stage2_s_per_step": state["train_s"]["2"] / cfg.stage2.steps,
+            "apr_s_per_step": sa["train_s"] / cfg.apr.steps,
+            "nerf_bytes_per_step": sn.get("reduced_bytes", 0) / steps_n,
+            "apr_bytes_per_step": sa.get("reduced_bytes", 0) / cfg.apr.steps,
+            "parameters": sn["parameters"], "wall_nerf_s": wall_n, "wall_apr_s": wall_a,
+            "psnr": sn["final"]["psnr"], "apr_test_t": sa["test"]["median_t_err_m"],
+        }
+        r = res["runs"][n]
+        print(f"  {n} process(es): stage 1 {r['stage1_s_per_step'] * 1e3:.0f} ms/step, stage 2 "
+              f"{r['stage2_s_per_step'] * 1e3:.0f}, APR {r['apr_s_per_step'] * 1e3:.0f}; "
+              f"all-reduce {r['nerf_bytes_per_step'] / 1e6:.2f} MB (NeRF), "
+              f"{r['apr_bytes_per_step'] / 1e6:.2f} MB (APR) per step", flush=True)
+    return res
+
+
+def markdown(res: dict) -> str:
+    runs = {int(k): v for k, v in res["runs"].items()}
+    one = runs.get(1)
+    lines = [f"Generated scene 64x48, 60 training frames; batches: {res['batch']['stage1_rays']} "
+             f"rays (stage 1), {res['batch']['stage2_poses']} PoseMap poses (stage 2), "
+             f"{res['batch']['apr_images']} images (APR, Exp. 4 with every term from step 0); "
+             f"steps {res['steps']['stage1']} / {res['steps']['stage2']} / "
+             f"{res['steps']['apr']}; {res['cores']} cores shared by the processes "
+             "(`OMP_NUM_THREADS` = cores / processes).", "",
+             "| processes | stage 1 ms/step | stage 2 ms/step | APR ms/step | speed-up "
+             "(stage 1 / 2 / APR) | all-reduce per step (NeRF / APR) |",
+             "|---:|---:|---:|---:|---|---|"]
+    for n, r in sorted(runs.items()):
+        sp = (f"{one['stage1_s_per_step'] / r['stage1_s_per_step']:.2f}x / "
+              f"{one['stage2_s_per_step'] / r['stage2_s_per_step']:.2f}x / "
+              f"{one['apr_s_per_step'] / r['apr_s_per_step']:.2f}x") if one else ""
+        lines.append(f"| {n} | {r['stage1_s_per_step'] * 1e3:.0f} | "
+                     f"{r['stage2_s_per_step'] * 1e3:.0f} | {r['apr_s_per_step'] * 1e3:.0f} | "
+                     f"{sp} | {r['nerf_bytes_per_step'] / 1e6:.2f} MB / "
+                     f"{r['apr_bytes_per_step'] / 1e6:.2f} MB |")
+    multi = [r for n, r in runs.items() if n > 1]
+    if multi:
+        b_nerf = max(r["nerf_bytes_per_step"] for r in multi)
+        b_apr = max(r["apr_bytes_per_step"] for r in multi)
+        lines += ["", "What N devices would give (an estimate from these figures, not a "
+                  "measurement): a ring all-reduce moves 2 (N - 1) / N times the buffer per "
+                  "rank, so at a link bandwidth `bw` a step's communication takes about",
+                  "", "| N | NeRF step, 10 GB/s (PCIe) | NeRF, 100 GB/s (NVLink) | APR, 10 GB/s "
+                  "| APR, 100 GB/s |", "|---:|---:|---:|---:|---:|"]
+        for n in (2, 4, 8):
+            f = 2 * (n - 1) / n
+            lines.append(f"| {n} | {f * b_nerf / 10e9 * 1e3:.2f} ms | "
+                         f"{f * b_nerf / 100e9 * 1e3:.3f} ms | {f * b_apr / 10e9 * 1e3:.2f} ms | "
+                         f"{f * b_apr / 100e9 * 1e3:.3f} ms |")
+        lines += ["", "so N devices divide the per-device step time by about N while a step "
+                  "takes well above these times. Every rank repeats, instead of sharing, the "
+                  "optimiser step and the hash field's occupancy-grid update (every "
+                  "`stage1.occupancy_every` steps)."]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--procs", default="1,2")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    res = run([int(x) for x in args.procs.split(",")], args.quick)
+    print(markdown(res))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
