@@ -200,7 +200,11 @@ impl Default for RefineConfig {
         Self {
             method: Method::Lm,
             iterations: 30,
-            levels: 2,
+            // Chosen on lego's training-split validation frames from the Exp. 4 model's
+            // predictions (BENCHMARKS.md, *refinement*): 1-4 levels at 30 iterations gave
+            // 0.124 / 0.054 / 0.049 / 0.058 units (1.41 / 0.50 / 0.46 / 0.63 deg); at 10
+            // iterations 3 levels 0.069 / 0.87 against 0.113 / 1.44 with 2.
+            levels: 3,
             coarse_fraction: 0.5,
             lr: 0.02,
             lr_final: 0.002,

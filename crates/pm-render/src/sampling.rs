@@ -336,7 +336,13 @@ pub fn importance_at(
         .f_narrow(1, 0, n - 1)?
         .f_add(&t.f_narrow(1, 1, n - 1)?)?
         .f_mul_scalar(0.5)?; // [R, N-1]
-    let fine = sample_pdf_at(&mids, &weights.f_narrow(1, 1, n - 2)?, n_fine, seed, first_ray)?;
+    let fine = sample_pdf_at(
+        &mids,
+        &weights.f_narrow(1, 1, n - 2)?,
+        n_fine,
+        seed,
+        first_ray,
+    )?;
     let (sorted, _) = Tensor::f_cat(&[t, fine], 1)?.f_sort(1, false)?;
     Ok(sorted)
 }
@@ -379,13 +385,20 @@ mod tests {
         let near = Tensor::linspace(0.5, 1.3, 9, O);
         let far = near.shallow_clone() + 4.0;
         let all = stratified(&near, &far, 7, false, Some(5)).expect("all");
-        let part = stratified_at(&near.narrow(0, 3, 4), &far.narrow(0, 3, 4), 7, false, Some(5), 3)
-            .expect("part");
+        let part = stratified_at(
+            &near.narrow(0, 3, 4),
+            &far.narrow(0, 3, 4),
+            7,
+            false,
+            Some(5),
+            3,
+        )
+        .expect("part");
         assert!(part.equal(&all.narrow(0, 3, 4)));
         let w = Tensor::rand([9, 7], O) + 0.1;
         let all_f = importance(&all, &w, 5, Some(8)).expect("f");
-        let part_f = importance_at(&all.narrow(0, 3, 4), &w.narrow(0, 3, 4), 5, Some(8), 3)
-            .expect("pf");
+        let part_f =
+            importance_at(&all.narrow(0, 3, 4), &w.narrow(0, 3, 4), 5, Some(8), 3).expect("pf");
         assert!(part_f.equal(&all_f.narrow(0, 3, 4)));
         // Odd counts: the stream position is in numbers, not in 64-number blocks.
         let u = seeded_uniform(&[5, 3], 2, &near).expect("u");
