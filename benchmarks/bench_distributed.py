@@ -79,22 +79,36 @@ def run(procs: list[int], quick: bool) -> dict:
         wall_a = launch(n, ["apr", "train", "--config", str(config), "--run-dir",
                             str(run_dir)], base)
         sa = json.loads((run_dir / "apr" / "summary.json").read_text())
-        steps_n = cfg.stage1.steps + cfg.stage2.steps
-        res["runs"][n] = {
-            "stage1_s_per_step": state["train_s"]["1"] / cfg.stage1.steps,
-            "stage2_s_per_step": state["train_s"]["2"] / cfg.stage2.steps,
-            "apr_s_per_step": sa["train_s"] / cfg.apr.steps,
-            "nerf_bytes_per_step": sn.get("reduced_bytes", 0) / steps_n,
-            "apr_bytes_per_step": sa.get("reduced_bytes", 0) / cfg.apr.steps,
-            "parameters": sn["parameters"], "wall_nerf_s": wall_n, "wall_apr_s": wall_a,
-            "psnr": sn["final"]["psnr"], "apr_test_t": sa["test"]["median_t_err_m"],
-        }
+        res["runs"][n] = collect(run_dir, cfg, state, sn, sa)
+        res["runs"][n].update(wall_nerf_s=wall_n, wall_apr_s=wall_a)
         r = res["runs"][n]
         print(f"  {n} process(es): stage 1 {r['stage1_s_per_step'] * 1e3:.0f} ms/step, stage 2 "
               f"{r['stage2_s_per_step'] * 1e3:.0f}, APR {r['apr_s_per_step'] * 1e3:.0f}; "
-              f"all-reduce {r['nerf_bytes_per_step'] / 1e6:.2f} MB (NeRF), "
+              f"all-reduce {r['stage1_bytes_per_step'] / 1e6:.2f} / "
+              f"{r['stage2_bytes_per_step'] / 1e6:.2f} MB (NeRF stages), "
               f"{r['apr_bytes_per_step'] / 1e6:.2f} MB (APR) per step", flush=True)
     return res
+
+
+def collect(run_dir: Path, cfg, state: dict, sn: dict, sa: dict) -> dict:
+    """One world size's figures from its NeRF checkpoint state and the two summaries. A
+    stage's gradient all-reduce carries its trainable parameters in float32 (and one flag per
+    tensor): the NeRF's measured total is split into the stages by their parameter counts."""
+    s1, s2 = cfg.stage1.steps, cfg.stage2.steps
+    c, p = sn["parameters"]["color"], sn["parameters"]["pose"]
+    total = sn.get("reduced_bytes", 0)
+    share1 = c * s1 / (c * s1 + p * s2)
+    return {
+        "stage1_s_per_step": state["train_s"]["1"] / s1,
+        "stage2_s_per_step": state["train_s"]["2"] / s2,
+        "apr_s_per_step": sa["train_s"] / cfg.apr.steps,
+        "stage1_bytes_per_step": total * share1 / s1,
+        "stage2_bytes_per_step": total * (1 - share1) / s2,
+        "nerf_bytes_measured_over_params": total / (4 * (c * s1 + p * s2)) if total else 0.0,
+        "apr_bytes_per_step": sa.get("reduced_bytes", 0) / cfg.apr.steps,
+        "parameters": sn["parameters"], "psnr": sn["final"]["psnr"],
+        "apr_test_t": sa["test"]["median_t_err_m"],
+    }
 
 
 def markdown(res: dict) -> str:
@@ -107,7 +121,7 @@ def markdown(res: dict) -> str:
              f"{res['steps']['apr']}; {res['cores']} cores shared by the processes "
              "(`OMP_NUM_THREADS` = cores / processes).", "",
              "| processes | stage 1 ms/step | stage 2 ms/step | APR ms/step | speed-up "
-             "(stage 1 / 2 / APR) | all-reduce per step (NeRF / APR) |",
+             "(stage 1 / 2 / APR) | all-reduce per step (stage 1 / 2 / APR) |",
              "|---:|---:|---:|---:|---|---|"]
     for n, r in sorted(runs.items()):
         sp = (f"{one['stage1_s_per_step'] / r['stage1_s_per_step']:.2f}x / "
@@ -115,26 +129,31 @@ def markdown(res: dict) -> str:
               f"{one['apr_s_per_step'] / r['apr_s_per_step']:.2f}x") if one else ""
         lines.append(f"| {n} | {r['stage1_s_per_step'] * 1e3:.0f} | "
                      f"{r['stage2_s_per_step'] * 1e3:.0f} | {r['apr_s_per_step'] * 1e3:.0f} | "
-                     f"{sp} | {r['nerf_bytes_per_step'] / 1e6:.2f} MB / "
+                     f"{sp} | {r['stage1_bytes_per_step'] / 1e6:.2f} / "
+                     f"{r['stage2_bytes_per_step'] / 1e6:.2f} / "
                      f"{r['apr_bytes_per_step'] / 1e6:.2f} MB |")
     multi = [r for n, r in runs.items() if n > 1]
     if multi:
-        b_nerf = max(r["nerf_bytes_per_step"] for r in multi)
+        b_nerf = max(r["stage1_bytes_per_step"] for r in multi)
         b_apr = max(r["apr_bytes_per_step"] for r in multi)
         lines += ["", "What N devices would give (an estimate from these figures, not a "
                   "measurement): a ring all-reduce moves 2 (N - 1) / N times the buffer per "
                   "rank, so at a link bandwidth `bw` a step's communication takes about",
-                  "", "| N | NeRF step, 10 GB/s (PCIe) | NeRF, 100 GB/s (NVLink) | APR, 10 GB/s "
+                  "", "| N | stage-1 step, 10 GB/s (PCIe) | stage 1, 100 GB/s (NVLink) | APR, 10 GB/s "
                   "| APR, 100 GB/s |", "|---:|---:|---:|---:|---:|"]
         for n in (2, 4, 8):
             f = 2 * (n - 1) / n
             lines.append(f"| {n} | {f * b_nerf / 10e9 * 1e3:.2f} ms | "
                          f"{f * b_nerf / 100e9 * 1e3:.3f} ms | {f * b_apr / 10e9 * 1e3:.2f} ms | "
                          f"{f * b_apr / 100e9 * 1e3:.3f} ms |")
+        p = multi[0]["parameters"]
         lines += ["", "so N devices divide the per-device step time by about N while a step "
                   "takes well above these times. Every rank repeats, instead of sharing, the "
                   "optimiser step and the hash field's occupancy-grid update (every "
-                  "`stage1.occupancy_every` steps)."]
+                  "`stage1.occupancy_every` steps). Stage 1's all-reduce is the whole colour "
+                  f"field's gradient ({p['color'] / 1e6:.1f} M numbers, most of them the hash "
+                  "table's, dense although a step touches few entries); stage 2's is the pose "
+                  f"branch and decoder ({p['pose'] / 1e6:.2f} M)."]
     return "\n".join(lines) + "\n"
 
 

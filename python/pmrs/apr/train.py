@@ -314,10 +314,11 @@ def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
 
 class _RvsPool:
     """``apr.rvs_pool`` RVS views (perturbed training poses, NeRF renders, PoseMaps), drawn
-    afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps. A view is
-    rendered when a step first reads it (:meth:`images_of`, :meth:`posemaps_of`): only what the
-    losses read, and in a distributed run each rank renders and keeps only the views of its
-    shares, not a copy of the pool."""
+    afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps. One process
+    renders the whole pool at each refresh (its PoseMaps in one batch); in a distributed run
+    each rank renders a view when one of its shares first reads it (:meth:`images_of`,
+    :meth:`posemaps_of`), so the pool is sharded, not copied. (The two give the same views up
+    to float rounding: a batched render's matrix products may round differently.)"""
 
     def __init__(self) -> None:
         self.index = -1
@@ -327,7 +328,7 @@ class _RvsPool:
         self._posemaps: dict[int, torch.Tensor] = {}
         self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
 
-    def get(self, nerf, cfg, data, step, device):
+    def get(self, nerf, cfg, data, step, device, ctx: Context | None = None):
         a = cfg.apr
         index = step // a.rvs_refresh_every
         if index != self.index:
@@ -340,6 +341,10 @@ class _RvsPool:
                                        clamp_positions=data.train_c2w)
             self.c2w, self.hist, self.index = c2w, data.train_hist[idx], index
             self._images, self._posemaps = {}, {}
+            if ctx is None or not ctx.active:
+                every = list(range(a.rvs_pool))
+                self.images_of(nerf, cfg, data, every, device)
+                self.posemaps_of(nerf, cfg, data, every, device)
         return self
 
     def images_of(self, nerf, cfg, data, j: list[int], device) -> torch.Tensor:
@@ -452,7 +457,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
             device), grad=True)
         terms["posemap"] = posemap_loss(pm_pred, cache.posemap(nerf, cfg, data, idx, device))
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
-        p = pool.get(nerf, cfg, data, step, device)
+        p = pool.get(nerf, cfg, data, step, device, ctx)
         j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
         j = j_all[ctx.share(len(j_all))]
         frac["rvs"] = frac["rvs_posemap"] = ctx.weight(len(j_all))
