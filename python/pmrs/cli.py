@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -99,13 +98,11 @@ def _load_cfg(args: argparse.Namespace):
     return cfgmod.load_config(path, preset=args.preset, overrides=overrides)
 
 
-def _main_rank() -> bool:
-    """Whether this process reports (rank 0 of a torchrun launch, or no launcher)."""
-    return os.environ.get("RANK", "0") == "0"
-
-
 def _print(*args: object) -> None:
-    if _main_rank():
+    """``print`` on the process that reports (rank 0 of a torchrun launch)."""
+    from .distributed import is_main_process
+
+    if is_main_process():
         print(*args)
 
 

@@ -41,7 +41,7 @@ from typing import Any, Sequence
 
 import torch
 
-__all__ = ["Context", "context", "world_size_from_env"]
+__all__ = ["Context", "context", "world_size_from_env", "is_main_process"]
 
 
 def world_size_from_env() -> int:
@@ -50,6 +50,12 @@ def world_size_from_env() -> int:
         return max(1, int(os.environ.get("WORLD_SIZE", "1")))
     except ValueError:
         return 1
+
+
+def is_main_process() -> bool:
+    """Whether this process is rank 0 by the environment torchrun sets (``RANK``), or was not
+    started by a launcher: the one that reports."""
+    return os.environ.get("RANK", "0") == "0"
 
 
 @dataclass
@@ -86,10 +92,19 @@ class Context:
         hi = (self.rank + 1) * n // self.world
         return slice(lo, hi)
 
+    def count(self, n: int) -> int:
+        """How many of ``n`` items are this rank's."""
+        s = self.share(n)
+        return s.stop - s.start
+
     def weight(self, n: int) -> float:
         """This rank's share of ``n`` items as a fraction (the weight of its mean loss)."""
-        s = self.share(n)
-        return (s.stop - s.start) / n if n else 0.0
+        return self.count(n) / n if n else 0.0
+
+    def summary(self) -> dict[str, int]:
+        """What a run's summary records of the process group (nothing for one process)."""
+        return {"world_size": self.world, "reduced_bytes": self.reduced_bytes} \
+            if self.active else {}
 
     def reduce_grads(self, grads: Sequence[torch.Tensor | None], weight: float,
                      like: Sequence[torch.Tensor]) -> list[torch.Tensor | None]:

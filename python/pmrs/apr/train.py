@@ -312,26 +312,51 @@ def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
             + e["median_r_err_deg"] / max(ref["median_r_err_deg"], 1e-9))
 
 
+class _Views:
+    """NeRF renders (kept as uint8) and PoseMaps at fixed poses ``c2w`` with histograms
+    ``hist``, each made when a step first reads it (the NeRF is frozen), in the order the
+    reads ask for them."""
+
+    def __init__(self, c2w: torch.Tensor, hist: torch.Tensor) -> None:
+        self.c2w, self.hist = c2w, hist
+        self._images: dict[int, torch.Tensor] = {}
+        self._posemaps: dict[int, torch.Tensor] = {}
+
+    def _read(self, store: dict[int, torch.Tensor], idx: list[int], make) -> torch.Tensor:
+        todo = list(dict.fromkeys(i for i in idx if i not in store))
+        if todo:
+            with torch.no_grad():
+                store.update(zip(todo, make(self.c2w[todo], self.hist[todo])))
+        return torch.stack([store[i] for i in idx])
+
+    def renders(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
+        """Renders ``[len(idx), H, W, 3]`` float32 in ``[0, 1]`` of views ``idx``."""
+        return _f32(self._read(self._images, idx, lambda c, h: _u8(_render_small(
+            nerf, cfg, data, c.to(device), h.to(device)).cpu()))).to(device)
+
+    def posemaps(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
+        """PoseMaps of views ``idx``."""
+        return self._read(self._posemaps, idx, lambda c, h: _posemap(
+            nerf, cfg, data, c.to(device), h.to(device), grad=False).cpu()).to(device)
+
+
 class _RvsPool:
-    """``apr.rvs_pool`` RVS views (perturbed training poses, NeRF renders, PoseMaps), drawn
+    """``apr.rvs_pool`` RVS views (perturbed training poses, their :class:`_Views`), drawn
     afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps. One process
     renders the whole pool at each refresh (its PoseMaps in one batch); in a distributed run
-    each rank renders a view when one of its shares first reads it (:meth:`images_of`,
-    :meth:`posemaps_of`), so the pool is sharded, not copied. (The two give the same views up
-    to float rounding: a batched render's matrix products may round differently.)"""
+    each rank renders a view when one of its shares first reads it, so the pool is sharded,
+    not copied. (The two give the same views up to float rounding: a batched render's matrix
+    products may round differently.)"""
 
     def __init__(self) -> None:
         self.index = -1
-        self.c2w: Any = None
-        self.hist: Any = None
-        self._images: dict[int, torch.Tensor] = {}
-        self._posemaps: dict[int, torch.Tensor] = {}
+        self.views: _Views | None = None
         self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
 
-    def get(self, nerf, cfg, data, step, device, ctx: Context | None = None):
+    def get(self, nerf, cfg, data, step, device, ctx: Context | None = None) -> _Views:
         a = cfg.apr
         index = step // a.rvs_refresh_every
-        if index != self.index:
+        if self.views is None or index != self.index:
             gen = torch.Generator().manual_seed(_apr_seed(cfg, 11, index))
             idx = torch.randint(data.train_c2w.shape[0], (a.rvs_pool,), generator=gen)
             trans = a.rvs_trans_m if a.rvs_trans_m is not None else cfg.stage2.perturb_trans_m
@@ -339,74 +364,28 @@ class _RvsPool:
             c2w = pm_rvs.perturb_poses(data.train_c2w[idx], trans * data.scale, rot,
                                        seed=_apr_seed(cfg, 12, index),
                                        clamp_positions=data.train_c2w)
-            self.c2w, self.hist, self.index = c2w, data.train_hist[idx], index
-            self._images, self._posemaps = {}, {}
+            self.views, self.index = _Views(c2w, data.train_hist[idx]), index
             if ctx is None or not ctx.active:
                 every = list(range(a.rvs_pool))
-                self.images_of(nerf, cfg, data, every, device)
-                self.posemaps_of(nerf, cfg, data, every, device)
-        return self
-
-    def images_of(self, nerf, cfg, data, j: list[int], device) -> torch.Tensor:
-        """The renders ``[len(j), H, W, 3]`` uint8 of views ``j``."""
-        todo = sorted({i for i in j if i not in self._images})
-        if todo:
-            with torch.no_grad():
-                r = _u8(_render_small(nerf, cfg, data, self.c2w[todo].to(device),
-                                      self.hist[todo].to(device)).cpu())
-            self._images.update({i: r[n] for n, i in enumerate(todo)})
-        return torch.stack([self._images[i] for i in j])
-
-    def posemaps_of(self, nerf, cfg, data, j: list[int], device) -> torch.Tensor:
-        """The PoseMaps of views ``j`` at their RVS poses."""
-        todo = sorted({i for i in j if i not in self._posemaps})
-        if todo:
-            with torch.no_grad():
-                pm = _posemap(nerf, cfg, data, self.c2w[todo].to(device),
-                              self.hist[todo].to(device), grad=False).cpu()
-            self._posemaps.update({i: pm[n] for n, i in enumerate(todo)})
-        return torch.stack([self._posemaps[i] for i in j])
+                self.views.renders(nerf, cfg, data, every, device)
+                self.views.posemaps(nerf, cfg, data, every, device)
+        return self.views
 
 
-class _RenderCache:
-    """NeRF renders at the true training poses, made on first use (the NeRF is frozen). One
-    cache per NeRF checkpoint and data configuration is shared by the runs of a process (e.g.
-    the demo's experiments)."""
+_SHARED_VIEWS: dict[str, _Views] = {}
 
-    _shared: dict[str, "_RenderCache"] = {}
 
-    def __init__(self) -> None:
-        self.images: dict[int, torch.Tensor] = {}
-        self.posemaps: dict[int, torch.Tensor] = {}
-
-    @classmethod
-    def for_run(cls, cfg: TrainConfig) -> "_RenderCache":
-        d = config_to_dict(cfg)
-        key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
-                          d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"],
-                          d["apr"]["render_downsample"]],
-                         sort_keys=True)
-        return cls._shared.setdefault(key, cls())
-
-    def renders(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
-        todo = [i for i in idx if i not in self.images]
-        if todo:
-            with torch.no_grad():
-                r = _render_small(nerf, cfg, data, data.train_c2w[todo].to(device),
-                                  data.train_hist[todo].to(device)).cpu()
-            for j, i in enumerate(todo):
-                self.images[i] = _u8(r[j])
-        return torch.stack([_f32(self.images[i]) for i in idx]).to(device)
-
-    def posemap(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
-        todo = [i for i in idx if i not in self.posemaps]
-        if todo:
-            with torch.no_grad():
-                pm = _posemap(nerf, cfg, data, data.train_c2w[todo].to(device),
-                              data.train_hist[todo].to(device), grad=False).cpu()
-            for j, i in enumerate(todo):
-                self.posemaps[i] = pm[j]
-        return torch.stack([self.posemaps[i] for i in idx]).to(device)
+def _training_views(cfg: TrainConfig, data: AprData) -> _Views:
+    """The :class:`_Views` at the true training poses. One per NeRF checkpoint and data
+    configuration is shared by the runs of a process (e.g. the demo's experiments)."""
+    d = config_to_dict(cfg)
+    key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
+                      d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"],
+                      d["apr"]["render_downsample"]],
+                     sort_keys=True)
+    if key not in _SHARED_VIEWS:
+        _SHARED_VIEWS[key] = _Views(data.train_c2w, data.train_hist)
+    return _SHARED_VIEWS[key]
 
 
 def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
@@ -420,7 +399,9 @@ def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
             else 0.0}
 
 
-def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
+def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
+              ctx: Context | None = None):
+    ctx = ctx or Context()
     a = cfg.apr
     w = _weights(cfg, step)
     for g in opt.param_groups:
@@ -441,7 +422,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
         # The first image_pairs of the batch (in a distributed run: of the rank's share,
         # their number its share of image_pairs; the negatives come from the share).
         k_all = a.image_pairs if a.image_pairs else len(batch)
-        k = min(len(idx), len(range(k_all)[ctx.share(k_all)])) if ctx.active else k_all
+        k = min(len(idx), ctx.count(k_all))
         frac["image"] = k / k_all
     if w["image"] > 0 and k >= 2:
         rendered = cache.renders(nerf, cfg, data, idx[:k], device)
@@ -455,20 +436,20 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     if w["posemap"] > 0:
         pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(out.pose), data.train_hist[idx].to(
             device), grad=True)
-        terms["posemap"] = posemap_loss(pm_pred, cache.posemap(nerf, cfg, data, idx, device))
+        terms["posemap"] = posemap_loss(pm_pred, cache.posemaps(nerf, cfg, data, idx, device))
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
         p = pool.get(nerf, cfg, data, step, device, ctx)
         j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
         j = j_all[ctx.share(len(j_all))]
         frac["rvs"] = frac["rvs_posemap"] = ctx.weight(len(j_all))
         if j:
-            r_out = apr(_f32(p.images_of(nerf, cfg, data, j, device)).to(device), train=False)
+            r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
             terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
             if w["rvs_posemap"] > 0:
                 pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose),
                                 p.hist[j].to(device), grad=True)
-                terms["rvs_posemap"] = posemap_l2_loss(
-                    pm_r, p.posemaps_of(nerf, cfg, data, j, device).to(device))
+                terms["rvs_posemap"] = posemap_l2_loss(pm_r,
+                                                       p.posemaps(nerf, cfg, data, j, device))
     stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac)
     _sync_buffers(apr, ctx)
     if w["image"] > 0 and ctx.active:  # the same keys on every rank, for the reduction
@@ -476,7 +457,9 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     return {**stats, **extra}
 
 
-def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
+def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
+             ctx: Context | None = None):
+    ctx = ctx or Context()
     f = cfg.finetune
     gen = torch.Generator().manual_seed(_apr_seed(cfg, 20, step))
     u = data.unlabelled_images.shape[0]
@@ -485,8 +468,27 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     frac = {"image": ctx.weight(len(batch))}
     if f.experiment == 6 and f.w_posemap > 0:
         frac["posemap"] = ctx.weight(len(batch))
-    if not idx:  # an empty share (batch_size < world size): only the anchor below
-        return _ud_anchor_only(apr, cfg, data, opt, gen, device, ctx, frac)
+    # An empty share (batch_size < world size) has the anchor's term alone.
+    terms = _ud_terms(apr, nerf, cfg, data, idx, device, pool.teacher) if idx else {}
+    if f.w_pose > 0:
+        # The L_pose anchor: labelled training images (batch norm in evaluation mode, as for
+        # the unlabelled ones) keep the model where its labels are while the self-supervised
+        # terms, bounded against it, adapt it to the unlabelled views.
+        n = data.train_images.shape[0]
+        anchor = torch.randperm(n, generator=gen)[:f.pose_batch].tolist()
+        j = anchor[ctx.share(len(anchor))]
+        frac["pose"] = ctx.weight(len(anchor))
+        if j:
+            lab = apr(_f32(data.train_images[j]).to(device), train=False)
+            terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
+    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
+                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio,
+                     ctx=ctx, frac=frac)
+
+
+def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher) -> dict[str, torch.Tensor]:
+    """PMNet_ud's self-supervised terms on unlabelled images ``idx``."""
+    f = cfg.finetune
     images = _f32(data.unlabelled_images[idx]).to(device)
     hist = data.unlabelled_hist[idx].to(device)
     out = apr(images, train=False)
@@ -494,10 +496,9 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
     renders = torch.cat([_render_grad(nerf, cfg, data, c2w[i:i + 1], hist[i:i + 1])
                          for i in range(len(idx))], 0)
     # The feature-metric term compares features of a frozen copy of the starting model
-    # (pool.teacher, DFNet's fixed feature extractor): its gradient reaches the APR only
+    # (``teacher``, DFNet's fixed feature extractor): its gradient reaches the APR only
     # through the render at the predicted pose. With the APR's own, changing features the
     # loss could fall by making real and rendered features alike instead of moving the pose.
-    teacher = pool.teacher
     with torch.no_grad():
         f_real = teacher(images, features=True).features
     terms = {"image": feature_loss(f_real, teacher(renders, features=True).features)}
@@ -506,35 +507,7 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx):
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms)
-    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
-                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio,
-                     ctx=ctx, frac=frac)
-
-
-def _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms) -> None:
-    """The L_pose anchor of PMNet_ud: labelled training images (batch norm in evaluation
-    mode, as for the unlabelled ones) keep the model where its labels are while the
-    self-supervised terms, bounded against it, adapt it to the unlabelled views."""
-    f = cfg.finetune
-    if f.w_pose <= 0:
-        return
-    n = data.train_images.shape[0]
-    batch = torch.randperm(n, generator=gen)[:f.pose_batch].tolist()
-    j = batch[ctx.share(len(batch))]
-    frac["pose"] = ctx.weight(len(batch))
-    if j:
-        lab = apr(_f32(data.train_images[j]).to(device), train=False)
-        terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
-
-
-def _ud_anchor_only(apr, cfg, data, opt, gen, device, ctx, frac):
-    f = cfg.finetune
-    terms: dict[str, torch.Tensor] = {}
-    _ud_anchor(apr, cfg, data, gen, device, ctx, frac, terms)
-    return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
-                                  "pose": f.w_pose},
-                     cfg.apr.grad_clip, cfg.apr.max_grad_ratio, ctx=ctx, frac=frac)
+    return terms
 
 
 def _sync_buffers(apr: AprNet, ctx) -> None:
@@ -676,9 +649,10 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     is_ud = kind == "pmnet_ud"
     sect = cfg.finetune if is_ud else cfg.apr
     run_dir = Path(cfg.run_dir) / sect.run_name
-    ctx = distributed.context(resolve_device(cfg.device))
+    dev = resolve_device(cfg.device)
+    ctx = distributed.context(dev)
     ctx.main_first(lambda: run_dir.mkdir(parents=True, exist_ok=True))
-    device_name = ctx.device(resolve_device(cfg.device))
+    device_name = ctx.device(dev)
     device = torch.device(device_name)
     t0 = time.perf_counter()
     nerf = load_nerf(cfg, device_name)
@@ -717,7 +691,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     if ctx.main:
         save_config(cfg, run_dir / "config.toml")
     log = RunLog(run_dir, purge_step=done if resume else None) if ctx.main else NullLog()
-    cache, pool = _RenderCache.for_run(cfg), _RvsPool()
+    cache, pool = _training_views(cfg, data), _RvsPool()
     if is_ud:
         pool.teacher = teacher
     keep_last = is_ud and cfg.finetune.select == "last"
@@ -800,9 +774,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                           "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
-    if ctx.active:
-        summary["world_size"] = ctx.world
-        summary["reduced_bytes"] = ctx.reduced_bytes
+    summary.update(ctx.summary())
     if not interrupted and (best_tensors is not None or
                             (run_dir / "best.safetensors").is_file()):
         # (A resumed run whose best model predates the resume reads it from the file.)

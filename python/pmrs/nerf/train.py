@@ -260,7 +260,8 @@ def _params(opt) -> list[torch.Tensor]:
     return [p for g in opt.param_groups for p in g["params"]]
 
 
-def _stage1_step(model, cfg, scene, opt, step, device, ctx: Context):
+def _stage1_step(model, cfg, scene, opt, step, device, ctx: Context | None = None):
+    ctx = ctx or Context()
     s1 = cfg.stage1
     for g in opt.param_groups:
         g["lr"] = lr_schedule(s1.lr, s1.lr_final, step, s1.steps)
@@ -295,7 +296,8 @@ def _stage1_step(model, cfg, scene, opt, step, device, ctx: Context):
     return {**stats, "lr": opt.param_groups[0]["lr"]}
 
 
-def _stage2_step(model, cfg, scene, opt, step, device, ctx: Context):
+def _stage2_step(model, cfg, scene, opt, step, device, ctx: Context | None = None):
+    ctx = ctx or Context()
     s2 = cfg.stage2
     for g in opt.param_groups:
         g["lr"] = lr_schedule(s2.lr, s2.lr_final, step, s2.steps)
@@ -335,9 +337,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     the mean training loss of the first and last 5 steps run by this call, per stage.
     """
     run_dir = Path(cfg.run_dir)
-    ctx = distributed.context(resolve_device(cfg.device))
+    dev = resolve_device(cfg.device)
+    ctx = distributed.context(dev)
     ctx.main_first(lambda: run_dir.mkdir(parents=True, exist_ok=True))
-    device_name = ctx.device(resolve_device(cfg.device))
+    device_name = ctx.device(dev)
     device = torch.device(device_name)
     t_start = time.perf_counter()
     scene = ctx.main_first(lambda: load_scene_tensors(cfg, run_dir))
@@ -452,9 +455,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
         final = [h for h in history if h["global_step"] == global_done]
         summary["final"] = final[-1] if final else history[-1] if history else None
         summary["history"] = history
-    if ctx.active:
-        summary["world_size"] = ctx.world
-        summary["reduced_bytes"] = ctx.reduced_bytes
+    summary.update(ctx.summary())
     if ctx.main:
         write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     ctx.barrier()  # the other ranks may go on to read what rank 0 wrote
