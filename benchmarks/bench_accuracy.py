@@ -106,7 +106,7 @@ def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
 def retrieval_errors(data: T.AprData) -> dict:
     """The nearest labelled training image (training and validation frames) by a 32x32
     thumbnail descriptor, its pose, against the labelled test frames."""
-    images = torch.cat([data.train_images, data.val_images], 0)
+    images = torch.cat([data.train_images.all(), data.val_images], 0)
     c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
     e = pm_retrieval.retrieval_errors(images, c2w, data.test_images, data.test_c2w,
                                       scale=data.scale)

@@ -44,7 +44,7 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
         c = replace(cfg, **{"apr.experiment": exp})
         apr = T.build_apr(c, "cpu", announce=False)
         opt = torch.optim.Adam(apr.parameters(), lr=c.apr.lr)
-        cache, pool = T._Views(data.train_c2w, data.train_hist), T._RvsPool()
+        cache, pool = T._Views(data.train_c2w, data.train_hist, cfg, data), T._RvsPool()
         # Fill the caches of every training frame and the RVS pool first (done once per run).
         t0 = time.perf_counter()
         cache.posemaps(nerf, c, data, list(range(data.train_c2w.shape[0])), "cpu")

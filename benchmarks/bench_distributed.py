@@ -10,6 +10,14 @@ checkpoints excluded: ``train_s`` of the NeRF checkpoint; the APR's ``train_s`` 
 validation at the end); bytes are what each rank's gradient all-reduces carried
 (``reduced_bytes`` of the summary) per step.
 
+**Memory per rank** (``memory``): N processes (gloo) each read every training frame of a
+larger generated scene (160x120, 600 frames, 34.6 MB of uint8 pixels), as NeRF training's
+random rays soon do, either through :func:`pmrs.store.image_rows` (decoded on first read,
+one shared file per machine) or decoded eagerly into each rank's own tensor (what every
+rank held before). Per rank: private memory (``Private_*`` of ``/proc/self/smaps_rollup``)
+and proportional set size (``Pss``: shared pages divided among the processes mapping them)
+added by the frames, and the time to have them all.
+
     python benchmarks/bench_distributed.py [--quick] [--procs 1,2] [--json FILE]
 """
 
@@ -23,6 +31,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import torch
 
 import pmrs
 from pmrs import config as cfgmod
@@ -111,6 +121,103 @@ def collect(run_dir: Path, cfg, state: dict, sn: dict, sa: dict) -> dict:
     }
 
 
+def _smaps() -> dict[str, float]:
+    """This process's ``Pss`` and private memory in MB (Linux ``/proc/self/smaps_rollup``),
+    after handing freed heap back to the system (``malloc_trim``: decoding's transient float
+    images would otherwise count)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    kb: dict[str, int] = {}
+    for line in Path("/proc/self/smaps_rollup").read_text().splitlines()[1:]:
+        name, value = line.split(":", 1)
+        kb[name] = int(value.split()[0])
+    return {"pss_mb": kb["Pss"] / 1024,
+            "private_mb": (kb["Private_Clean"] + kb["Private_Dirty"]) / 1024}
+
+
+def _memory_worker(rank: int, world: int, init: str, root: str, mode: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from pmrs.distributed import Context
+    from pmrs.store import image_rows
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        ctx = Context(rank=rank, world=world, local_rank=rank, backend="gloo")
+        scene = pmrs.data.load_scene("synthetic", root, world_dir=Path(out))
+        n = len(scene.train)
+        # Warm-up (code and kernels loaded, first allocations), not counted.
+        warm = scene.train.images(list(range(64)))
+        pmrs.nerf.luminance_histogram(warm, 10)
+        torch.cat([(warm * 255.0).round_().clamp_(0, 255).to(torch.uint8)] * 2)
+        del warm
+        dist.barrier()
+        before = _smaps()
+        t0 = time.perf_counter()
+        if mode == "eager":
+            held = torch.cat([(scene.train.images(list(range(i, min(n, i + 64)))) * 255.0)
+                              .round_().clamp_(0, 255).to(torch.uint8)
+                              for i in range(0, n, 64)])
+        else:
+            rows = image_rows(scene.train, range(n), 10, ctx=ctx, name="bench")
+            mine = list(range(n))[ctx.share(n)]  # the first reads spread over the ranks
+            rows["image"][mine]
+            dist.barrier()
+            held = rows["image"].all()
+            del held  # a read is a copy: what stays is the store
+        dist.barrier()
+        wall = time.perf_counter() - t0
+        after = _smaps()
+        torch.save({k: after[k] - before[k] for k in after} | {"s": wall},
+                   Path(out) / f"mem-{mode}-{world}-{rank}.pt")
+        dist.destroy_process_group()
+    except BaseException:
+        dist.destroy_process_group()
+        raise
+
+
+def memory(procs: list[int]) -> dict:
+    import torch.multiprocessing as mp
+
+    base = Path(tempfile.mkdtemp(prefix="pmrs-mem-"))
+    root = base / "dataset"
+    pmrs.synthetic.write_dataset(root, seed=0, width=160, height=120, train_sequences=4,
+                                 test_sequences=1, frames_per_sequence=150)
+    out: dict = {"frames": 600, "mb": 600 * 160 * 120 * 3 / 1e6, "runs": {}}
+    for mode in ("eager", "store"):
+        for n in procs:
+            init = f"file://{base / f'rdzv-{mode}-{n}'}"
+            mp.start_processes(_memory_worker, args=(n, init, str(root), mode, str(base)),
+                               nprocs=n, join=True, start_method="spawn")
+            ranks = [torch.load(base / f"mem-{mode}-{n}-{r}.pt") for r in range(n)]
+            out["runs"][f"{mode}-{n}"] = {
+                k: max(r[k] for r in ranks) for k in ("pss_mb", "private_mb", "s")}
+            r = out["runs"][f"{mode}-{n}"]
+            print(f"  memory, {mode}, {n} process(es): private {r['private_mb']:.1f} MB, "
+                  f"Pss {r['pss_mb']:.1f} MB per rank, {r['s']:.2f} s", flush=True)
+    return out
+
+
+def memory_markdown(mem: dict) -> str:
+    lines = [f"Memory per rank ({mem['frames']} generated frames at 160x120, "
+             f"{mem['mb']:.1f} MB of uint8 pixels, every frame read by every rank; the largest "
+             "rank's figure):", "",
+             "| frames held as | processes | private MB per rank | Pss MB per rank | s to "
+             "have them all |", "|---|---:|---:|---:|---:|"]
+    for key, r in mem["runs"].items():
+        mode, n = key.rsplit("-", 1)
+        what = "each rank's own tensor (eager)" if mode == "eager" else \
+            "`pmrs.store` (first read; shared file)"
+        lines.append(f"| {what} | {n} | {r['private_mb']:.1f} | {r['pss_mb']:.1f} | "
+                     f"{r['s']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(res: dict) -> str:
     runs = {int(k): v for k, v in res["runs"].items()}
     one = runs.get(1)
@@ -162,9 +269,13 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--procs", default="1,2")
     p.add_argument("--json", type=Path)
+    p.add_argument("--memory-only", action="store_true",
+                   help="only the memory per rank (no training runs)")
     args = p.parse_args()
-    res = run([int(x) for x in args.procs.split(",")], args.quick)
-    print(markdown(res))
+    procs = [int(x) for x in args.procs.split(",")]
+    res = {} if args.memory_only else run(procs, args.quick)
+    res["memory"] = memory(procs)
+    print((markdown(res) + "\n" if "runs" in res else "") + memory_markdown(res["memory"]))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
 

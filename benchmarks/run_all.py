@@ -136,7 +136,9 @@ def run_section(name: str, quick: bool, tmp: Path) -> tuple[str, str]:
     elif name == "distributed":
         import bench_distributed
 
-        body = bench_distributed.markdown(json.loads(js.read_text()))
+        res = json.loads(js.read_text())
+        body = bench_distributed.markdown(res) + (
+            "\n" + bench_distributed.memory_markdown(res["memory"]) if "memory" in res else "")
     else:
         import bench_accuracy
 

@@ -172,7 +172,7 @@ def main() -> int:
     # The peer a user would pick instead: the pose of the nearest labelled training image.
     from . import retrieval
 
-    ret = retrieval.retrieval_errors(torch.cat([data.train_images, data.val_images]),
+    ret = retrieval.retrieval_errors(torch.cat([data.train_images.all(), data.val_images]),
                                      torch.cat([data.train_c2w, data.val_c2w]),
                                      data.test_images, data.test_c2w, scale=data.scale)
     rows.append({"name": "retrieval (32x32 thumbnails)",

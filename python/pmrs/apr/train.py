@@ -86,6 +86,7 @@ from ..nerf.train import (build_model, ensure_builtin_scene, load_scene, resolve
                           settings_of)
 from .. import distributed
 from ..distributed import Context
+from ..store import Field, LazyRows, image_rows
 from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
@@ -100,9 +101,9 @@ APR_FORMAT: str = _core.apr_checkpoint_format()
 
 @dataclass
 class AprData:
-    train_images: torch.Tensor  # [N, H, W, 3] uint8
+    train_images: Field         # [N, H, W, 3] uint8, decoded when first read (pmrs.store)
     train_c2w: torch.Tensor     # [N, 4, 4] float32 NeRF world
-    train_hist: torch.Tensor    # [N, bins]
+    train_hist: Field           # [N, bins], made with the image
     val_images: torch.Tensor
     val_c2w: torch.Tensor
     test_images: torch.Tensor
@@ -140,31 +141,40 @@ def _evenly_fraction(idx: list[int], fraction: float) -> list[int]:
     return [idx[int(i * step)] for i in range(k)]
 
 
-def load_apr_data(cfg: TrainConfig) -> AprData:
-    """The splits of the APR run (see the module docs), world set-up of ``cfg.run_dir``."""
+def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
+    """The splits of the APR run (see the module docs), world set-up of ``cfg.run_dir``. The
+    training images are decoded when a step first reads them (:mod:`pmrs.store`; in a
+    distributed run kept once per machine); the other splits at once. A collective call
+    under ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
+    ctx = ctx or Context()
     d, a = cfg.data, cfg.apr
     run_dir = Path(cfg.run_dir)
     root = Path(d.root)
-    if d.kind == "synthetic":
-        ensure_builtin_scene(root, 0)
     world_dir = Path(d.world_dir) if d.world_dir else run_dir
-    scene = load_scene(cfg, world_dir)
+
+    def first():
+        if d.kind == "synthetic":
+            ensure_builtin_scene(root, 0)
+        return load_scene(cfg, world_dir)
+
+    scene = ctx.main_first(first)
     n = len(scene.train)
     val_idx = list(range(a.val_stride - 1, n, a.val_stride))
     rest = [i for i in range(n) if i not in set(val_idx)]
     train_idx = _evenly_fraction(rest, a.train_fraction)
     poses = scene.train.poses(world=True).to(torch.float32)
     unl, test = pm_data.split_unlabelled(scene.test, a.unlabelled_fraction, seed=cfg.seed)
-    train_images = _decode(scene.train, train_idx)
     bins = cfg.model.histogram_bins
-    hist = luminance_histogram(_f32(train_images), bins)
+    rows = image_rows(scene.train, train_idx, bins, hist_of_u8=True, name="apr-train",
+                      ctx=ctx, cache_dir=d.cache_dir, keep=d.cache_images)
+    k = scene.train.intrinsics(0)
     unl_images = torch.cat([_u8(unl[i]["image"][None]) for i in range(len(unl))], 0) \
-        if len(unl) else torch.zeros(0, *train_images.shape[1:], dtype=torch.uint8)
+        if len(unl) else torch.zeros(0, k.height, k.width, 3, dtype=torch.uint8)
     world = scene.world or {}
     near = cfg.render.near if cfg.render.near is not None else float(world["near"])
     far = cfg.render.far if cfg.render.far is not None else float(world["far"])
     return AprData(
-        train_images=train_images, train_c2w=poses[train_idx], train_hist=hist,
+        train_images=rows["image"], train_c2w=poses[train_idx], train_hist=rows["hist"],
         val_images=_decode(scene.train, val_idx), val_c2w=poses[val_idx],
         test_images=_decode(test, list(range(len(test)))),
         test_c2w=test.poses(world=True).to(torch.float32), test_names=list(test.names),
@@ -265,7 +275,7 @@ def _posemap(nerf, cfg, data, c2w, hist, *, grad: bool) -> torch.Tensor:
 
 
 @torch.no_grad()
-def predict(apr: AprNet, images_u8: torch.Tensor, batch: int = 16) -> torch.Tensor:
+def predict(apr: AprNet, images_u8: torch.Tensor | Field, batch: int = 16) -> torch.Tensor:
     """Predicted ``c2w`` ``[B, 3, 4]`` (rotation projected onto SO(3)) of uint8 images."""
     out = []
     for i in range(0, images_u8.shape[0], batch):
@@ -274,7 +284,7 @@ def predict(apr: AprNet, images_u8: torch.Tensor, batch: int = 16) -> torch.Tens
     return torch.cat(out, 0) if out else torch.zeros(0, 3, 4, dtype=torch.float64)
 
 
-def evaluate(apr: AprNet, images_u8: torch.Tensor, c2w: torch.Tensor, scale: float,
+def evaluate(apr: AprNet, images_u8: torch.Tensor | Field, c2w: torch.Tensor, scale: float,
              ctx: Context | None = None) -> dict[str, Any]:
     """Median / mean errors (``t_err_m`` in dataset units, ``r_err_deg``) and recalls
     (``ctx``: each rank predicts its share of the images)."""
@@ -315,38 +325,60 @@ def _score(e: dict[str, Any], ref: dict[str, Any]) -> float:
 class _Views:
     """NeRF renders (kept as uint8) and PoseMaps at fixed poses ``c2w`` with histograms
     ``hist``, each made when a step first reads it (the NeRF is frozen), in the order the
-    reads ask for them."""
+    reads ask for them. They are :class:`pmrs.store.LazyRows`: in a distributed run one
+    shared file per machine holds them, so a view rendered by one rank is read by the others
+    (constructing them is then a collective call)."""
 
-    def __init__(self, c2w: torch.Tensor, hist: torch.Tensor) -> None:
+    def __init__(self, c2w: torch.Tensor, hist, cfg: TrainConfig, data: AprData, *,
+                 ctx: Context | None = None, name: str = "views") -> None:
         self.c2w, self.hist = c2w, hist
-        self._images: dict[int, torch.Tensor] = {}
-        self._posemaps: dict[int, torch.Tensor] = {}
+        self._args: tuple = ()
+        k = data.intrinsics
+        s = posemap_stride_for(cfg.render.posemap_stride, k.height, k.width)
+        n = c2w.shape[0]
+        cache_dir = cfg.data.cache_dir
+        self._images = LazyRows(n, {"v": ((k.height, k.width, 3), torch.uint8)},
+                                lambda rows: {"v": self._make(rows, False)},
+                                name=f"{name}-renders", ctx=ctx, cache_dir=cache_dir)
+        self._posemaps = LazyRows(
+            n, {"v": ((k.height // s, k.width // s, cfg.model.pose_feature_dim),
+                      torch.float32)},
+            lambda rows: {"v": self._make(rows, True)}, name=f"{name}-posemaps", ctx=ctx,
+            cache_dir=cache_dir)
 
-    def _read(self, store: dict[int, torch.Tensor], idx: list[int], make) -> torch.Tensor:
-        todo = list(dict.fromkeys(i for i in idx if i not in store))
-        if todo:
-            with torch.no_grad():
-                store.update(zip(todo, make(self.c2w[todo], self.hist[todo])))
-        return torch.stack([store[i] for i in idx])
+    def _make(self, rows: list[int], posemap: bool) -> torch.Tensor:
+        nerf, cfg, data, device = self._args
+        c, h = self.c2w[rows].to(device), self.hist[rows].to(device)
+        with torch.no_grad():
+            if posemap:
+                return _posemap(nerf, cfg, data, c, h, grad=False).cpu()
+            return _u8(_render_small(nerf, cfg, data, c, h).cpu())
+
+    def repose(self, c2w: torch.Tensor, hist, generation: int) -> None:
+        """New poses (the RVS pool's next refresh, ``generation`` > the last): every view
+        counts as missing again."""
+        self.c2w, self.hist = c2w, hist
+        self._images.reset(generation)
+        self._posemaps.reset(generation)
 
     def renders(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
         """Renders ``[len(idx), H, W, 3]`` float32 in ``[0, 1]`` of views ``idx``."""
-        return _f32(self._read(self._images, idx, lambda c, h: _u8(_render_small(
-            nerf, cfg, data, c.to(device), h.to(device)).cpu()))).to(device)
+        self._args = (nerf, cfg, data, device)
+        return _f32(self._images["v"][list(idx)]).to(device)
 
     def posemaps(self, nerf, cfg, data, idx: list[int], device) -> torch.Tensor:
         """PoseMaps of views ``idx``."""
-        return self._read(self._posemaps, idx, lambda c, h: _posemap(
-            nerf, cfg, data, c.to(device), h.to(device), grad=False).cpu()).to(device)
+        self._args = (nerf, cfg, data, device)
+        return self._posemaps["v"][list(idx)].to(device)
 
 
 class _RvsPool:
     """``apr.rvs_pool`` RVS views (perturbed training poses, their :class:`_Views`), drawn
     afresh (seeded by the refresh index) every ``apr.rvs_refresh_every`` steps. One process
     renders the whole pool at each refresh (its PoseMaps in one batch); in a distributed run
-    each rank renders a view when one of its shares first reads it, so the pool is sharded,
-    not copied. (The two give the same views up to float rounding: a batched render's matrix
-    products may round differently.)"""
+    each rank renders a view when one of its shares first reads it, into the machine's shared
+    :class:`_Views`, so the pool is sharded, not copied. (The two give the same views up to
+    float rounding: a batched render's matrix products may round differently.)"""
 
     def __init__(self) -> None:
         self.index = -1
@@ -354,6 +386,7 @@ class _RvsPool:
         self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
 
     def get(self, nerf, cfg, data, step, device, ctx: Context | None = None) -> _Views:
+        """The pool's views at ``step`` (a collective call in a distributed run)."""
         a = cfg.apr
         index = step // a.rvs_refresh_every
         if self.views is None or index != self.index:
@@ -364,7 +397,12 @@ class _RvsPool:
             c2w = pm_rvs.perturb_poses(data.train_c2w[idx], trans * data.scale, rot,
                                        seed=_apr_seed(cfg, 12, index),
                                        clamp_positions=data.train_c2w)
-            self.views, self.index = _Views(c2w, data.train_hist[idx]), index
+            if self.views is None:
+                self.views = _Views(c2w, data.train_hist[idx], cfg, data, ctx=ctx, name="rvs")
+            else:
+                # Generations count from 1: a fresh store is generation 0 with nothing made.
+                self.views.repose(c2w, data.train_hist[idx], index + 1)
+            self.index = index
             if ctx is None or not ctx.active:
                 every = list(range(a.rvs_pool))
                 self.views.renders(nerf, cfg, data, every, device)
@@ -375,16 +413,18 @@ class _RvsPool:
 _SHARED_VIEWS: dict[str, _Views] = {}
 
 
-def _training_views(cfg: TrainConfig, data: AprData) -> _Views:
+def _training_views(cfg: TrainConfig, data: AprData, ctx: Context | None = None) -> _Views:
     """The :class:`_Views` at the true training poses. One per NeRF checkpoint and data
-    configuration is shared by the runs of a process (e.g. the demo's experiments)."""
+    configuration is shared by the runs of a process (e.g. the demo's experiments); in a
+    distributed run one per machine is shared by its ranks (a collective call)."""
     d = config_to_dict(cfg)
     key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
                       d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"],
-                      d["apr"]["render_downsample"]],
+                      d["apr"]["render_downsample"], ctx.world if ctx else 1],
                      sort_keys=True)
     if key not in _SHARED_VIEWS:
-        _SHARED_VIEWS[key] = _Views(data.train_c2w, data.train_hist)
+        _SHARED_VIEWS[key] = _Views(data.train_c2w, data.train_hist, cfg, data, ctx=ctx,
+                                    name="train-views")
     return _SHARED_VIEWS[key]
 
 
@@ -656,7 +696,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     device = torch.device(device_name)
     t0 = time.perf_counter()
     nerf = load_nerf(cfg, device_name)
-    data = ctx.main_first(lambda: load_apr_data(cfg))
+    data = load_apr_data(cfg, ctx)
     if is_ud and data.unlabelled_images.shape[0] == 0:
         raise ConfigError("apr.unlabelled_fraction: PMNet_ud needs unlabelled images, got none")
     apr = build_apr(cfg, device_name, announce=not is_ud)
@@ -691,7 +731,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     if ctx.main:
         save_config(cfg, run_dir / "config.toml")
     log = RunLog(run_dir, purge_step=done if resume else None) if ctx.main else NullLog()
-    cache, pool = _training_views(cfg, data), _RvsPool()
+    cache, pool = _training_views(cfg, data, ctx), _RvsPool()
     if is_ud:
         pool.teacher = teacher
     keep_last = is_ud and cfg.finetune.select == "last"

@@ -26,6 +26,7 @@ class DataConfig(Section):
         "downsample": ge(1),
         "eval_split": one_of(EVAL_SPLITS),
         "world_dir": NON_EMPTY,
+        "cache_dir": NON_EMPTY,
         "max_eval_images": ge(1),
     }
 
@@ -46,4 +47,10 @@ class DataConfig(Section):
     max_eval_images: int = 8
     """Number of held-out views (>= 1) rendered at each evaluation, for PSNR and pose error."""
     cache_images: bool = True
-    """Keep decoded images in memory (else decode them on every use)."""
+    """Keep the training images once decoded (each is decoded when a step first reads it);
+    false: decode them on every read (memory bounded, decoding repeated)."""
+    cache_dir: str | None = None
+    """Where the ranks of a distributed run on one machine keep the decoded training images
+    and cached renders, in one shared memory-mapped file per machine (:mod:`pmrs.store`;
+    None: the system's temporary folder). A local disk or ``/dev/shm``, not a network file
+    system. One process keeps them in its memory."""

@@ -39,6 +39,7 @@ from . import NerfModel, RenderSettings, luminance_histogram, nerfw_loss, psnr
 from . import checkpoint as ckpt
 from .. import distributed
 from ..distributed import Context
+from ..store import Field, image_rows
 from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
@@ -52,14 +53,15 @@ __all__ = ["SceneTensors", "load_scene_tensors", "build_model", "train", "evalua
 class SceneTensors:
     """A scene prepared for training: images as uint8, poses in the NeRF world."""
 
-    images: torch.Tensor
-    """Training images ``[N, H, W, 3]`` uint8."""
+    images: Field
+    """Training images ``[N, H, W, 3]`` uint8, decoded when first read
+    (:class:`pmrs.store.LazyRows`; in a distributed run kept once per machine)."""
     c2w: torch.Tensor
     """Training poses ``[N, 4, 4]`` float32, NeRF world, OpenGL axes."""
     focal: torch.Tensor
     """Per-image ``[N, 4]`` float32: ``fx, fy, cx, cy`` (pixels)."""
-    histograms: torch.Tensor
-    """Per-image luminance histograms ``[N, bins]`` float32."""
+    histograms: Field
+    """Per-image luminance histograms ``[N, bins]`` float32 (made with the image)."""
     intrinsics: Intrinsics
     """Intrinsics of the first training image (the PoseMap grid's)."""
     test_images: torch.Tensor
@@ -103,16 +105,25 @@ def load_scene(cfg: TrainConfig, world_dir: Path) -> "pm_data.Scene":
                               world_dir=world_dir, eval_split=d.eval_split)
 
 
-def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
+def load_scene_tensors(cfg: TrainConfig, run_dir: Path,
+                       ctx: Context | None = None) -> SceneTensors:
     """Load (and for ``kind = "synthetic"`` first generate) the scene of ``cfg.data``; the world
-    set-up is kept in ``data.world_dir`` or the run directory."""
+    set-up is kept in ``data.world_dir`` or the run directory. Training images are decoded
+    when a step first reads them (``data.cache_images``: kept; ``data.cache_dir``: where the
+    ranks of a distributed run keep them, see :mod:`pmrs.store`). A collective call under
+    ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
+    ctx = ctx or Context()
     d = cfg.data
     root = Path(d.root)
-    if d.kind == "synthetic":
-        ensure_builtin_scene(root, 0)
     world_dir = Path(d.world_dir) if d.world_dir else run_dir
-    world_dir.mkdir(parents=True, exist_ok=True)
-    scene = load_scene(cfg, world_dir)
+
+    def first() -> "pm_data.Scene":
+        if d.kind == "synthetic":
+            ensure_builtin_scene(root, 0)
+        world_dir.mkdir(parents=True, exist_ok=True)
+        return load_scene(cfg, world_dir)
+
+    scene = ctx.main_first(first)
     if len(scene.train) == 0 or len(scene.test) == 0:
         raise DatasetError(f"{root}: needs training and held-out images, got "
                            f"{len(scene.train)} and {len(scene.test)}")
@@ -122,12 +133,9 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
         raise DatasetError(f"{root}: training images of different sizes {sorted(sizes)}; "
                            "pmrs trains on one image size")
     n = len(scene.train)
-    images = _decode_all(scene.train, list(range(n)))
     bins = cfg.model.histogram_bins
-    hist = torch.cat([luminance_histogram(images[i:i + 256], bins)
-                      for i in range(0, n, 256)], 0)
-    images_u8 = (images * 255.0).round_().clamp_(0, 255).to(torch.uint8)
-    del images
+    rows = image_rows(scene.train, range(n), bins, name="nerf-train", ctx=ctx,
+                      cache_dir=d.cache_dir, keep=d.cache_images)
     ks = [scene.train.intrinsics(i) for i in range(n)]
     focal = torch.tensor([[k.fx, k.fy, k.cx, k.cy] for k in ks], dtype=torch.float32)
     c2w = scene.train.poses(world=True).to(torch.float32)
@@ -139,7 +147,8 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path) -> SceneTensors:
     if not far > near:
         raise ConfigError(f"render.far: expected > near ({near}), got {far}")
     return SceneTensors(
-        images=images_u8, c2w=c2w, focal=focal, histograms=hist, intrinsics=ks[0],
+        images=rows["image"], c2w=c2w, focal=focal, histograms=rows["hist"],
+        intrinsics=ks[0],
         test_images=test_images,
         test_c2w=scene.test.poses(world=True)[test_idx].to(torch.float32),
         test_histograms=luminance_histogram(test_images, bins),
@@ -343,7 +352,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
     device_name = ctx.device(dev)
     device = torch.device(device_name)
     t_start = time.perf_counter()
-    scene = ctx.main_first(lambda: load_scene_tensors(cfg, run_dir))
+    scene = load_scene_tensors(cfg, run_dir, ctx)
     model = build_model(cfg, device_name)
     opt1 = torch.optim.Adam(model.parameters("color"), lr=cfg.stage1.lr)
     opt2 = torch.optim.Adam(model.parameters("pose"), lr=cfg.stage2.lr)
