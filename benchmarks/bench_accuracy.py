@@ -35,7 +35,7 @@ from pmrs import metrics as pm_metrics
 from pmrs import retrieval as pm_retrieval
 from pmrs.apr import train as T
 from pmrs.apr.train import finetune_apr, train_apr
-from pmrs.nerf import checkpoint as ckpt
+from pmrs.nerf import checkpoint as ckpt, luminance_histogram
 from pmrs.config import load_config, posemap_stride_for, replace
 from pmrs.nerf.train import train
 
@@ -94,7 +94,7 @@ def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
     """NeRF-P's pose decoder on PoseMaps rendered at the true poses ``c2w`` (NeRF world; the
     appearance histogram of each frame's own image, as the APR's PoseMaps are rendered):
     median errors in dataset units / degrees."""
-    hist = T.luminance_histogram(T._f32(images_u8), cfg.model.histogram_bins)
+    hist = luminance_histogram(T._f32(images_u8), cfg.model.histogram_bins)
     pm = T._posemap(nerf, cfg, data, c2w, hist, grad=False)
     pred = nerf.decode_pose(pm).double()
     t_err, r_err = pm_metrics.pose_errors(pred, c2w.double())
@@ -106,9 +106,9 @@ def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
 def retrieval_errors(data: T.AprData) -> dict:
     """The nearest labelled training image (training and validation frames) by a 32x32
     thumbnail descriptor, its pose, against the labelled test frames."""
-    images = torch.cat([data.train_images.all(), data.val_images], 0)
+    images = torch.cat([data.train_images.all(), data.val_images.all()], 0)
     c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
-    e = pm_retrieval.retrieval_errors(images, c2w, data.test_images, data.test_c2w,
+    e = pm_retrieval.retrieval_errors(images, c2w, data.test_images.all(), data.test_c2w,
                                       scale=data.scale)
     return _errors(e)
 
@@ -181,8 +181,8 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     k = data.intrinsics
     res["posemap_stride"] = posemap_stride_for(cfg.render.posemap_stride, k.height, k.width)
     nerf = T.load_nerf(cfg, "cpu")
-    res["decoder_test"] = decoder_errors(cfg, nerf, data, data.test_images, data.test_c2w)
-    res["decoder_val"] = decoder_errors(cfg, nerf, data, data.val_images, data.val_c2w)
+    res["decoder_test"] = decoder_errors(cfg, nerf, data, data.test_images.all(), data.test_c2w)
+    res["decoder_val"] = decoder_errors(cfg, nerf, data, data.val_images.all(), data.val_c2w)
     t0 = time.perf_counter()
     res["retrieval"] = {**retrieval_errors(data), "s": time.perf_counter() - t0}
     res["mean_pose"] = _errors(T.mean_pose_baseline(data) | {"n": data.test_images.shape[0]})

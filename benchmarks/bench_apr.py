@@ -120,7 +120,8 @@ def run(quick: bool, batch: int, out: Path) -> dict:
         eager.load_state_dict({k: tensors[k] for k in own})
         data = load_apr_data(load_config(None, preset="quick", overrides=[
             f"data.root={root / 'dataset'}", "data.downsample=1", f"run_dir={root / 'run'}"]))
-        imgs = torch.cat([data.test_images, data.val_images, data.unlabelled_images])
+        imgs = torch.cat([data.test_images.all(), data.val_images.all(),
+                          data.unlabelled_images.all()])
         with torch.no_grad():
             eager(imgs[:batch])  # warm-up
             t0 = time.perf_counter()

@@ -6,8 +6,12 @@ Prints, for each (rays, samples, channels), the time per call and samples/s of
   * torch-full: the whole composite in plain PyTorch (alpha, cumprod, weights, einsum)
   * pmrs-torch: pmrs.composite(backend="torch") (tch ops)
   * pmrs-fused: pmrs.composite(backend="fused") (Rust kernel)
-forward and forward+backward, plus ratios against einsum and against torch-full, and the
-machine's copy bandwidth (the DRAM roof) measured in the same run.
+  * pmrs-auto : pmrs.composite() (the default backend="auto"; the forward rows run under
+                torch.no_grad(), as renders do, the fwd+bwd rows with gradients)
+forward and forward+backward (the variants of a row take turns, 5 each, and the median turn
+counts: the machine's speed drifts), plus ratios against einsum and against torch-full, auto against
+the faster of the two pmrs backends, and the machine's copy bandwidth (the DRAM roof) measured
+in the same run.
 
     python benchmarks/bench_composite.py [--quick] [--json out.json]
 """
@@ -23,7 +27,7 @@ import torch
 
 import pmrs
 
-from timing import timeit
+from timing import timeit, timeit_interleaved
 
 CASES = [(390, 128, 256), (1590, 128, 256), (4096, 64, 3), (65536, 64, 3)]
 
@@ -41,6 +45,11 @@ def full_torch(sigma, deltas, values):
     trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1]], 1), 1)
     w = trans * alpha
     return torch.einsum("rn,rnc->rc", w, values), w
+
+
+def _no_grad(fn, *args):
+    with torch.no_grad():
+        return fn(*args)
 
 
 def main() -> None:
@@ -68,8 +77,9 @@ def main() -> None:
             "torch-full": lambda: full_torch(sigma, deltas, values),
             "pmrs-torch": lambda: pmrs.composite(sigma, deltas, values, backend="torch"),
             "pmrs-fused": lambda: pmrs.composite(sigma, deltas, values, backend="fused"),
+            "pmrs-auto": lambda: _no_grad(pmrs.composite, sigma, deltas, values),
         }
-        t_fwd = {k: timeit(f, min_time) for k, f in fwd.items()}
+        t_fwd = timeit_interleaved(fwd, 2 * min_time)
 
         s_g, v_g = sigma.clone().requires_grad_(), values.clone().requires_grad_()
         gout = torch.randn(r, c)
@@ -85,7 +95,8 @@ def main() -> None:
                 out.backward(gout)
             return run
 
-        t_fb = {k: timeit(fb(k), min_time) for k in ("torch-full", "pmrs-torch", "pmrs-fused")}
+        t_fb = timeit_interleaved({k: fb(k) for k in ("torch-full", "pmrs-torch", "pmrs-fused",
+                                                      "pmrs-auto")}, 2 * min_time)
         # Backward alone of the fused kernel: forward+backward minus forward.
         t_bwd_fused = t_fb["pmrs-fused"] - t_fwd["pmrs-fused"]
         row = {
@@ -98,6 +109,9 @@ def main() -> None:
             "fused_vs_full_fwd": t_fwd["torch-full"] / t_fwd["pmrs-fused"],
             "fused_vs_full_fwd_bwd": t_fb["torch-full"] / t_fb["pmrs-fused"],
             "fused_bwd_over_fwd": t_bwd_fused / t_fwd["pmrs-fused"],
+            "auto_vs_best_fwd": min(t_fwd["pmrs-torch"], t_fwd["pmrs-fused"]) / t_fwd["pmrs-auto"],
+            "auto_vs_best_fwd_bwd": min(t_fb["pmrs-torch"], t_fb["pmrs-fused"])
+            / t_fb["pmrs-auto"],
         }
         rows.append(row)
         print(f"\n(R, N, C) = ({r}, {n}, {c}): {samples / 1e6:.2f} M samples, "
@@ -110,6 +124,8 @@ def main() -> None:
               f" x{row['fused_vs_full_fwd']:.2f} vs full PyTorch composite")
         print(f"  fused fwd+bwd: x{row['fused_vs_full_fwd_bwd']:.2f} vs PyTorch autograd (einsum form);"
               f" backward/forward = {row['fused_bwd_over_fwd']:.2f}")
+        print(f"  auto: x{row['auto_vs_best_fwd']:.2f} (forward) / x{row['auto_vs_best_fwd_bwd']:.2f}"
+              " (fwd+bwd) vs the faster pmrs backend")
 
     k = pmrs.camera.Intrinsics.from_fov_x(854, 480, 1.0)
     c2w = torch.eye(4)[:3].expand(8, 3, 4).contiguous()

@@ -156,7 +156,8 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     init_apr = T.predict(apr, images)
     # Retrieval's database: the labelled training frames, and the validation frames too when
     # the queries are test frames (a validation query must not find itself).
-    db_images = torch.cat([data.train_images.all()] + ([data.val_images] if split == "test" else []))
+    db_images = torch.cat([data.train_images.all()]
+                          + ([data.val_images.all()] if split == "test" else []))
     db_c2w = torch.cat([data.train_c2w] + ([data.val_c2w] if split == "test" else []))
     init_ret = pm_retrieval.RetrievalIndex(db_images, db_c2w).localize(images)[0]
     res["init"] = {"apr": medians(init_apr, gt, scale), "retrieval": medians(init_ret, gt, scale)}

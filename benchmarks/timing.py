@@ -16,3 +16,17 @@ def timeit(fn, min_time: float, min_runs: int = 3) -> float:
         el = time.perf_counter() - start
         if el >= min_time and n >= min_runs:
             return el / n
+
+
+def timeit_interleaved(fns: dict, min_time: float, rounds: int = 5) -> dict:
+    """Seconds per call of each of ``fns`` (name -> callable), measured in ``rounds`` turns in
+    which every callable runs for ``min_time / rounds`` seconds (at least one call), so that
+    all of them meet the same stretches of a machine whose speed drifts; the median of each
+    one's turns."""
+    for fn in fns.values():
+        fn()
+    per: dict = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            per[k].append(timeit(fn, min_time / rounds, min_runs=1))
+    return {k: sorted(v)[len(v) // 2] for k, v in per.items()}

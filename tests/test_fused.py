@@ -39,10 +39,18 @@ def test_auto_picks_fused_for_cpu_float32():
     assert type(out.values.grad_fn).__name__ == "_FusedCompositeBackward"
     out64 = pmrs.composite(*[x.double() for x in (sigma, deltas, values)])
     assert "Fused" not in type(out64.values.grad_fn).__name__
-    # Wide PoseMap features go to libtorch (faster there, BENCHMARKS.md).
+    # Features wider than measured go to libtorch when they need a gradient; without one,
+    # to the fused kernel (its forward is the faster one, BENCHMARKS.md).
     wide = torch.randn(7, 11, pmrs.compositing.FUSED_MAX_AUTO_CHANNELS + 1, requires_grad=True)
     out_wide = pmrs.composite(sigma, deltas, wide)
     assert "Fused" not in type(out_wide.values.grad_fn).__name__
+    frozen = [x.detach() for x in (sigma, deltas, wide)]
+    with torch.no_grad():
+        fwd = pmrs.composite(sigma, deltas, wide)
+    torch.testing.assert_close(fwd.values, pmrs.composite(*frozen, backend="torch").values,
+                               rtol=0, atol=1e-5)
+    assert torch.equal(fwd.values, pmrs.composite(*frozen, backend="fused").values)
+    assert torch.equal(pmrs.composite(*frozen).values, fwd.values)  # no input needs one
 
 
 def test_gradcheck_fused_float64():

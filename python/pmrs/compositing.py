@@ -58,10 +58,11 @@ def composite(
         backend: ``"torch"``: libtorch ops, any device, autograd through libtorch.
             ``"fused"``: the fused Rust CPU kernel (rayon across rays) for float32/float64, with
             a hand-written backward wired in as a ``torch.autograd.Function`` (first-order
-            gradients only). ``"auto"`` (default): ``"fused"`` for CPU float32 inputs with at
-            most :data:`FUSED_MAX_AUTO_CHANNELS` channels (colour: faster there, see
-            BENCHMARKS.md), ``"torch"`` otherwise (libtorch's batched matrix product is faster
-            for wide PoseMap features). Both agree to float rounding.
+            gradients only). ``"auto"`` (default): ``"fused"`` for CPU float32 inputs that need
+            no gradient (any width: its forward is the fastest measured), and for those with
+            at most :data:`FUSED_MAX_AUTO_CHANNELS` channels that need one (colour and the
+            PoseMap's 256 channels: faster there, see BENCHMARKS.md); ``"torch"`` otherwise
+            (wider features were not measured). Both agree to float rounding.
 
     All tensors share one floating dtype and one device. Differentiable with respect to every
     tensor input. The GIL is released while it runs.
@@ -77,7 +78,8 @@ def composite(
                 bg = bg.expand(values.shape[2]).contiguous()
             background = bg
     if backend == "auto":
-        backend = "fused" if _fused_eligible(sigma, values) else "torch"
+        backend = "fused" if _fused_eligible(sigma, values, (sigma, deltas, values, t,
+                                                              background)) else "torch"
     if backend == "fused":
         return Composited(*_FusedComposite.apply(sigma, deltas, values, t, background))
     return Composited(*_core.composite(sigma, deltas, values, t=t, background=background,
@@ -85,18 +87,19 @@ def composite(
 
 
 FUSED_MAX_AUTO_CHANNELS: int = _core.FUSED_MAX_AUTO_CHANNELS
-"""Widest ``values`` for which ``backend="auto"`` picks the fused kernel (measured crossover)."""
+"""Widest ``values`` for which ``backend="auto"`` picks the fused kernel when a gradient is
+needed (measured crossover of forward + backward; without gradients it picks it at any
+width)."""
 
 
-def _fused_eligible(sigma: object, values: object) -> bool:
-    return (
-        isinstance(sigma, torch.Tensor)
-        and isinstance(values, torch.Tensor)
-        and sigma.device.type == "cpu"
-        and sigma.dtype == torch.float32
-        and values.dim() == 3
-        and values.shape[2] <= FUSED_MAX_AUTO_CHANNELS
-    )
+def _fused_eligible(sigma: object, values: object, inputs: tuple) -> bool:
+    if not (isinstance(sigma, torch.Tensor) and isinstance(values, torch.Tensor)
+            and sigma.device.type == "cpu" and sigma.dtype == torch.float32
+            and values.dim() == 3):
+        return False
+    grad = torch.is_grad_enabled() and any(
+        isinstance(x, torch.Tensor) and x.requires_grad for x in inputs)
+    return not grad or values.shape[2] <= FUSED_MAX_AUTO_CHANNELS
 
 
 class _FusedComposite(torch.autograd.Function):

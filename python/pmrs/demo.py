@@ -138,7 +138,7 @@ def main() -> int:
                                          world["scale"], to_dataset=True)
     for name, (label, _) in runs.items():
         loc = Localizer.load(run / name / "best.safetensors", device=device)
-        poses = loc.localize_batch(data.test_images)
+        poses = loc.localize_batch(data.test_images.all())
         pred = torch.stack([p.c2w for p in poses])
         _, r_err = pmrs.metrics.pose_errors(pred, gt)
         plots.append(report.plot_trajectory(gt, pred, r_err, OUT / f"trajectory-{name}.png",
@@ -172,9 +172,9 @@ def main() -> int:
     # The peer a user would pick instead: the pose of the nearest labelled training image.
     from . import retrieval
 
-    ret = retrieval.retrieval_errors(torch.cat([data.train_images.all(), data.val_images]),
+    ret = retrieval.retrieval_errors(torch.cat([data.train_images.all(), data.val_images.all()]),
                                      torch.cat([data.train_c2w, data.val_c2w]),
-                                     data.test_images, data.test_c2w, scale=data.scale)
+                                     data.test_images.all(), data.test_c2w, scale=data.scale)
     rows.append({"name": "retrieval (32x32 thumbnails)",
                  **{k: ret[k] for k in ("median_t_err_m", "median_r_err_deg", "mean_t_err_m",
                                         "mean_r_err_deg")},

@@ -282,27 +282,34 @@ class Field:
 def image_rows(split: Any, indices: Sequence[int], bins: int, *, hist_of_u8: bool = False,
                name: str = "images", ctx: Any = None,
                cache_dir: str | os.PathLike[str] | None = None, keep: bool = True,
-               batch: int = 64) -> LazyRows:
-    """Frames ``indices`` of a dataset split (:class:`pmrs.data.PosedImages`, decoded in Rust)
-    as :class:`LazyRows` with fields ``"image"`` (``[H, W, 3]`` uint8) and ``"hist"``
-    (``[bins]`` float32: the frame's luminance histogram, from the decoded float image, or
-    from its uint8 rounding with ``hist_of_u8``), decoded ``batch`` frames at a time when
-    first read."""
+               batch: int = 64, size: tuple[int, int] | None = None) -> LazyRows:
+    """Frames ``indices`` of a dataset split as :class:`LazyRows` with fields ``"image"``
+    (``[H, W, 3]`` uint8) and ``"hist"`` (``[bins]`` float32: the frame's luminance
+    histogram, from the decoded float image, or from its uint8 rounding with ``hist_of_u8``),
+    decoded ``batch`` frames at a time when first read.
+
+    ``split``: a :class:`pmrs.data.PosedImages` (decoded in Rust by its ``images``), or any
+    split whose items are ``{"image": [H, W, 3] float}`` (e.g. ``UnlabelledImages``);
+    ``size``: ``(H, W)``, by default the split's first frame's."""
     from .nerf import luminance_histogram
 
     idx = [int(i) for i in indices]
-    k = split.intrinsics(idx[0] if idx else 0)
+    if size is None:
+        k = split.intrinsics(idx[0] if idx else 0)
+        size = (k.height, k.width)
+    decode = split.images if hasattr(split, "images") else \
+        (lambda ids: torch.stack([split[i]["image"] for i in ids]))
 
     def fill(rows: list[int]) -> dict[str, torch.Tensor]:
         images, hists = [], []
         for i in range(0, len(rows), batch):
-            f = split.images([idx[r] for r in rows[i:i + batch]])
+            f = decode([idx[r] for r in rows[i:i + batch]])
             u8 = (f * 255.0).round_().clamp_(0, 255).to(torch.uint8)
             hists.append(luminance_histogram(u8.to(torch.float32) / 255.0 if hist_of_u8 else f,
                                              bins))
             images.append(u8)
         return {"image": torch.cat(images), "hist": torch.cat(hists)}
 
-    return LazyRows(len(idx), {"image": ((k.height, k.width, 3), torch.uint8),
+    return LazyRows(len(idx), {"image": ((size[0], size[1], 3), torch.uint8),
                                "hist": ((bins,), torch.float32)},
                     fill, name=name, ctx=ctx, cache_dir=cache_dir, keep=keep)

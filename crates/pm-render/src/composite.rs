@@ -159,11 +159,11 @@ pub fn exclusive_cumsum(x: &Tensor) -> Result<Tensor> {
 /// Which implementation computes a compositing call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// [`Backend::Fused`] for CPU float32 inputs of at most [`FUSED_MAX_AUTO_CHANNELS`]
-    /// channels that need no gradient, else [`Backend::Torch`]. (The Python binding also picks
-    /// the fused kernel for such inputs when they need gradients: it wires the hand-written
-    /// backward in as a `torch.autograd.Function`.) Wider features go to libtorch, whose
-    /// batched matrix product is faster there (BENCHMARKS.md).
+    /// [`Backend::Fused`] for CPU float32 inputs that need no gradient (any width: its
+    /// forward is the fastest measured, BENCHMARKS.md), else [`Backend::Torch`] (the fused
+    /// outputs carry no autograd graph in Rust). The Python binding also picks the fused
+    /// kernel for inputs of at most [`FUSED_MAX_AUTO_CHANNELS`] channels that need gradients:
+    /// it wires the hand-written backward in as a `torch.autograd.Function`.
     #[default]
     Auto,
     /// tch ops: any device and dtype, differentiable through libtorch's autograd.
@@ -188,10 +188,11 @@ impl std::str::FromStr for Backend {
     }
 }
 
-/// Widest `values` (channels) for which [`Backend::Auto`] picks the fused kernel: it is faster
-/// than libtorch for colour (C = 3) and slower for 256-d PoseMap features on the machines
-/// measured in BENCHMARKS.md.
-pub const FUSED_MAX_AUTO_CHANNELS: i64 = 64;
+/// Widest `values` (channels) for which the Python binding's `backend="auto"` picks the fused
+/// kernel when gradients are needed: its forward + backward measured faster than libtorch's
+/// for colour (C = 3) and, since the channel-blocked forward, for the PoseMap's 256 channels
+/// (BENCHMARKS.md, *composite*); wider features were not measured and go to libtorch.
+pub const FUSED_MAX_AUTO_CHANNELS: i64 = 256;
 
 /// Resolve [`Backend::Auto`] for these inputs.
 pub fn resolve_backend(
@@ -215,11 +216,7 @@ pub fn resolve_backend(
             .into_iter()
             .flatten()
             .any(Tensor::requires_grad);
-            let narrow = values
-                .size()
-                .get(2)
-                .is_some_and(|&c| c <= FUSED_MAX_AUTO_CHANNELS);
-            if cpu_f32 && narrow && !grad {
+            if cpu_f32 && !grad {
                 Backend::Fused
             } else {
                 Backend::Torch
@@ -302,6 +299,31 @@ mod tests {
 
     fn opts() -> (Kind, Device) {
         (Kind::Double, Device::Cpu)
+    }
+
+    #[test]
+    fn auto_picks_fused_for_cpu_float32_without_gradients_at_any_width() {
+        let f32s = (Kind::Float, Device::Cpu);
+        let (sigma, deltas) = (Tensor::ones([2, 4], f32s), Tensor::ones([2, 4], f32s));
+        let o = CompositeOptions::default();
+        for c in [3, FUSED_MAX_AUTO_CHANNELS + 1, 256] {
+            let values = Tensor::ones([2, 4, c], f32s);
+            let got = resolve_backend(Backend::Auto, &sigma, &deltas, &values, &o);
+            assert_eq!(got, Backend::Fused, "C = {c}");
+            let grad = values.set_requires_grad(true);
+            let got = resolve_backend(Backend::Auto, &sigma, &deltas, &grad, &o);
+            assert_eq!(got, Backend::Torch, "C = {c} with a gradient");
+        }
+        let f64s = Tensor::ones([2, 4, 3], opts());
+        let (s64, d64) = (Tensor::ones([2, 4], opts()), Tensor::ones([2, 4], opts()));
+        assert_eq!(
+            resolve_backend(Backend::Auto, &s64, &d64, &f64s, &o),
+            Backend::Torch
+        );
+        assert_eq!(
+            resolve_backend(Backend::Torch, &sigma, &deltas, &f64s, &o),
+            Backend::Torch
+        );
     }
 
     #[test]

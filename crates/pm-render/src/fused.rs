@@ -255,7 +255,10 @@ fn forward_typed<T: Real>(
         let t = t.as_ref().map(|x| as_slice::<T>(x));
         let bg = bg.as_ref().map(|x| as_slice::<T>(x));
         let bg_per_ray = bg.is_some_and(|b| b.len() == r * c);
-        let avx2 = has_avx2();
+        let (avx2, avx512) = (has_avx2(), has_avx512());
+        // Channel blocks (see `accumulate`): 16 vector registers of sums (1 KB) with
+        // AVX-512, 8 (256 bytes) with AVX2, so that their loads have registers left.
+        let wide = std::mem::size_of::<T>() == 4;
         as_slice_mut::<T>(&out_v)
             .par_chunks_mut(c)
             .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
@@ -277,11 +280,27 @@ fn forward_typed<T: Real>(
                 let vr = &v[ray * n * c..(ray + 1) * n * c];
                 let tr = t.map(|t| &t[rn]);
                 #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY (inside the enclosing unsafe block): has_avx2() checked the CPU.
-                    return forward_ray_avx2(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od);
+                {
+                    // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
+                    // checked the CPU.
+                    // Colour keeps the AVX2 code (its sums are three scalars; measured
+                    // slower under AVX-512).
+                    if avx512 && c > 3 {
+                        return if wide {
+                            forward_ray_avx512::<T, 256>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                        } else {
+                            forward_ray_avx512::<T, 128>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                        };
+                    }
+                    if avx2 {
+                        return if wide {
+                            forward_ray_avx2::<T, 64>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                        } else {
+                            forward_ray_avx2::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                        };
+                    }
                 }
-                forward_ray(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                forward_ray::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
             })
             .min()
     };
@@ -337,13 +356,47 @@ fn dot<T: Real>(a: &[T], b: &[T]) -> T {
     total
 }
 
+/// `out = sum_i w_i v_i` over the samples `i` (rows of `v`, `out.len()` wide), skipping zero
+/// weights. Channels go in blocks of `BLOCK` whose sums stay in registers across all the
+/// samples (one pass over the ray's values per block; the ray's values, at most a few hundred
+/// KB, stay in L2 between the passes), so the inner loop only loads and multiplies-adds
+/// instead of loading and storing the sums at every sample. Each channel's sum is taken in
+/// sample order, as a plain loop would (the same bits).
+#[inline(always)]
+fn accumulate<T: Real, const BLOCK: usize>(out: &mut [T], w: &[T], v: &[T]) {
+    let c = out.len();
+    let mut cb = 0;
+    while cb + BLOCK <= c {
+        let mut acc = [T::ZERO; BLOCK];
+        for (i, &wi) in w.iter().enumerate() {
+            if wi != T::ZERO {
+                let x = &v[i * c + cb..i * c + cb + BLOCK];
+                for k in 0..BLOCK {
+                    acc[k] += wi * x[k];
+                }
+            }
+        }
+        out[cb..cb + BLOCK].copy_from_slice(&acc);
+        cb += BLOCK;
+    }
+    if cb < c {
+        let rest = &mut out[cb..];
+        rest.fill(T::ZERO);
+        for (i, &wi) in w.iter().enumerate() {
+            if wi != T::ZERO {
+                axpy(rest, wi, &v[i * c + cb..(i + 1) * c]);
+            }
+        }
+    }
+}
+
 /// One ray of the forward pass. Returns the first invalid input found, if any.
 ///
 /// Pass 1 (vectorised) computes `exp(-sigma delta)` into the weights buffer and flags bad
 /// input; pass 2 is the transmittance scan; pass 3 accumulates the values.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn forward_ray<T: Real>(
+fn forward_ray<T: Real, const BLOCK: usize>(
     s: &[T],
     d: &[T],
     v: &[T],
@@ -374,6 +427,8 @@ fn forward_ray<T: Real>(
     let mut opacity = T::ZERO;
     let mut depth = T::ZERO;
     let mut dist = T::ZERO;
+    let (mut a, mut b, mut cc) = (T::ZERO, T::ZERO, T::ZERO);
+    let rgb = c == 3;
     for i in 0..n {
         let e = out_w[i];
         let w = trans * (T::ONE - e);
@@ -387,29 +442,24 @@ fn forward_ray<T: Real>(
         depth += w * ti;
         dist += d[i];
         trans = trans * e;
+        if rgb {
+            let x = &v[3 * i..3 * i + 3];
+            a += w * x[0];
+            b += w * x[1];
+            cc += w * x[2];
+        }
     }
     if let Some(t) = t {
         if bad.is_none() && !t.iter().all(|x| x.is_finite()) {
             bad = Some(Bad::TNotFinite);
         }
     }
-    out_v.fill(T::ZERO);
-    if c == 3 {
-        let (mut a, mut b, mut cc) = (T::ZERO, T::ZERO, T::ZERO);
-        for (i, &w) in out_w.iter().enumerate() {
-            a += w * v[3 * i];
-            b += w * v[3 * i + 1];
-            cc += w * v[3 * i + 2];
-        }
+    if rgb {
         out_v[0] = a;
         out_v[1] = b;
         out_v[2] = cc;
     } else {
-        for (i, &w) in out_w.iter().enumerate() {
-            if w != T::ZERO {
-                axpy(out_v, w, &v[i * c..(i + 1) * c]);
-            }
-        }
+        accumulate::<T, BLOCK>(out_v, out_w, v);
     }
     if let Some(bg) = bg {
         let left = T::ONE - opacity;
@@ -435,7 +485,7 @@ fn forward_ray<T: Real>(
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn forward_ray_avx2<T: Real>(
+unsafe fn forward_ray_avx2<T: Real, const BLOCK: usize>(
     s: &[T],
     d: &[T],
     v: &[T],
@@ -447,7 +497,42 @@ unsafe fn forward_ray_avx2<T: Real>(
     out_op: &mut T,
     out_depth: &mut T,
 ) -> Option<Bad> {
-    forward_ray(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+    forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+}
+
+/// [`forward_ray`] compiled for AVX-512 (32 vector registers: a block of 1 KB of sums stays
+/// in 16 of them).
+///
+/// # Safety
+/// The CPU must support AVX-512F, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn forward_ray_avx512<T: Real, const BLOCK: usize>(
+    s: &[T],
+    d: &[T],
+    v: &[T],
+    t: Option<&[T]>,
+    bg: Option<&[T]>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut T,
+    out_depth: &mut T,
+) -> Option<Bad> {
+    forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+}
+
+/// Whether the AVX-512 version of the forward kernel can run here.
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has_avx2() && std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// Whether the AVX2 + FMA versions of the kernels can run here.

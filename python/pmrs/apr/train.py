@@ -79,7 +79,7 @@ from .. import metrics as pm_metrics
 from .. import rvs as pm_rvs
 from ..camera import Intrinsics, image_rays
 from ..errors import CheckpointError, ConfigError
-from ..nerf import NerfModel, luminance_histogram
+from ..nerf import NerfModel
 from ..nerf import checkpoint as ckpt
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 from ..nerf.train import (build_model, ensure_builtin_scene, load_scene, resolve_device,
@@ -104,13 +104,13 @@ class AprData:
     train_images: Field         # [N, H, W, 3] uint8, decoded when first read (pmrs.store)
     train_c2w: torch.Tensor     # [N, 4, 4] float32 NeRF world
     train_hist: Field           # [N, bins], made with the image
-    val_images: torch.Tensor
+    val_images: Field           # like train_images (their histograms are not used)
     val_c2w: torch.Tensor
-    test_images: torch.Tensor
+    test_images: Field
     test_c2w: torch.Tensor
     test_names: list[str]
-    unlabelled_images: torch.Tensor  # [U, H, W, 3] uint8
-    unlabelled_hist: torch.Tensor
+    unlabelled_images: Field    # [U, H, W, 3] uint8
+    unlabelled_hist: Field
     intrinsics: Intrinsics
     near: float
     far: float
@@ -126,13 +126,6 @@ def _f32(x: torch.Tensor) -> torch.Tensor:
     return x.to(torch.float32) / 255.0
 
 
-def _decode(split, idx: list[int]) -> torch.Tensor:
-    if not idx:
-        k = split.intrinsics(0)
-        return torch.zeros(0, k.height, k.width, 3, dtype=torch.uint8)
-    return torch.cat([_u8(split.images(idx[i:i + 64])) for i in range(0, len(idx), 64)], 0)
-
-
 def _evenly_fraction(idx: list[int], fraction: float) -> list[int]:
     if fraction >= 1.0:
         return idx
@@ -143,8 +136,8 @@ def _evenly_fraction(idx: list[int], fraction: float) -> list[int]:
 
 def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
     """The splits of the APR run (see the module docs), world set-up of ``cfg.run_dir``. The
-    training images are decoded when a step first reads them (:mod:`pmrs.store`; in a
-    distributed run kept once per machine); the other splits at once. A collective call
+    images of every split are decoded when first read (:mod:`pmrs.store`; a distributed run
+    keeps them once per machine, and each rank decodes only what it reads). A collective call
     under ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
     ctx = ctx or Context()
     d, a = cfg.data, cfg.apr
@@ -165,22 +158,24 @@ def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
     poses = scene.train.poses(world=True).to(torch.float32)
     unl, test = pm_data.split_unlabelled(scene.test, a.unlabelled_fraction, seed=cfg.seed)
     bins = cfg.model.histogram_bins
-    rows = image_rows(scene.train, train_idx, bins, hist_of_u8=True, name="apr-train",
-                      ctx=ctx, cache_dir=d.cache_dir, keep=d.cache_images)
     k = scene.train.intrinsics(0)
-    unl_images = torch.cat([_u8(unl[i]["image"][None]) for i in range(len(unl))], 0) \
-        if len(unl) else torch.zeros(0, k.height, k.width, 3, dtype=torch.uint8)
+
+    def rows(split, idx: list[int], name: str) -> LazyRows:
+        return image_rows(split, idx, bins, hist_of_u8=True, name=name, ctx=ctx,
+                          cache_dir=d.cache_dir, keep=d.cache_images, size=(k.height, k.width))
+
+    train_rows = rows(scene.train, train_idx, "apr-train")
+    unl_rows = rows(unl, list(range(len(unl))), "apr-unlabelled")
     world = scene.world or {}
     near = cfg.render.near if cfg.render.near is not None else float(world["near"])
     far = cfg.render.far if cfg.render.far is not None else float(world["far"])
     return AprData(
-        train_images=rows["image"], train_c2w=poses[train_idx], train_hist=rows["hist"],
-        val_images=_decode(scene.train, val_idx), val_c2w=poses[val_idx],
-        test_images=_decode(test, list(range(len(test)))),
+        train_images=train_rows["image"], train_c2w=poses[train_idx],
+        train_hist=train_rows["hist"],
+        val_images=rows(scene.train, val_idx, "apr-val")["image"], val_c2w=poses[val_idx],
+        test_images=rows(test, list(range(len(test))), "apr-test")["image"],
         test_c2w=test.poses(world=True).to(torch.float32), test_names=list(test.names),
-        unlabelled_images=unl_images,
-        unlabelled_hist=luminance_histogram(_f32(unl_images), bins) if len(unl) else
-        torch.zeros(0, bins),
+        unlabelled_images=unl_rows["image"], unlabelled_hist=unl_rows["hist"],
         intrinsics=scene.train.intrinsics(0), near=near, far=far,
         scale=float(world.get("scale", 1.0)),
         world={"average_c2w": world.get("average_c2w"), "scale": world.get("scale", 1.0)},
