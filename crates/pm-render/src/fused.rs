@@ -180,6 +180,9 @@ fn host(t: &Tensor) -> Result<Tensor> {
 /// `t` must be contiguous, on the CPU, of element type `T`, and outlive the slice.
 unsafe fn as_slice<T: Real>(t: &Tensor) -> &[T] {
     let n = t.numel();
+    if n == 0 {
+        return &[]; // an empty tensor's data pointer may be null, which no slice may hold
+    }
     // SAFETY: guaranteed by the caller; numel elements of T start at data_ptr.
     unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
 }
@@ -191,6 +194,9 @@ unsafe fn as_slice<T: Real>(t: &Tensor) -> &[T] {
 #[allow(clippy::mut_from_ref)]
 unsafe fn as_slice_mut<T: Real>(t: &Tensor) -> &mut [T] {
     let n = t.numel();
+    if n == 0 {
+        return &mut []; // see as_slice
+    }
     // SAFETY: guaranteed by the caller.
     unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
 }
@@ -259,50 +265,94 @@ fn forward_typed<T: Real>(
         // Channel blocks (see `accumulate`): 16 vector registers of sums (1 KB) with
         // AVX-512, 8 (256 bytes) with AVX2, so that their loads have registers left.
         let wide = std::mem::size_of::<T>() == 4;
-        as_slice_mut::<T>(&out_v)
-            .par_chunks_mut(c)
-            .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
-            .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(n))
-            .zip(as_slice_mut::<T>(&out_op).par_iter_mut())
-            .zip(as_slice_mut::<T>(&out_d).par_iter_mut())
-            .enumerate()
-            .with_min_len(MIN_RAYS_PER_TASK)
-            .filter_map(|(ray, ((((ov, ow), otr), oop), od))| {
-                let rn = ray * n..(ray + 1) * n;
-                let bgr = bg.map(|b| {
-                    if bg_per_ray {
-                        &b[ray * c..(ray + 1) * c]
-                    } else {
-                        b
-                    }
-                });
-                let (sr, dr) = (&s[rn.clone()], &d[rn.clone()]);
-                let vr = &v[ray * n * c..(ray + 1) * n * c];
-                let tr = t.map(|t| &t[rn]);
-                #[cfg(target_arch = "x86_64")]
-                {
-                    // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
-                    // checked the CPU.
-                    // Colour keeps the AVX2 code (its sums are three scalars; measured
-                    // slower under AVX-512).
-                    if avx512 && c > 3 {
-                        return if wide {
-                            forward_ray_avx512::<T, 256>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+        if c == 3 && n > 0 {
+            // Colour: rays in groups of RGB_GROUP whose transmittance scans run in lock-step.
+            let g = RGB_GROUP;
+            as_slice_mut::<T>(&out_v)
+                .par_chunks_mut(g * c)
+                .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(g * n))
+                .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(g * n))
+                .zip(as_slice_mut::<T>(&out_op).par_chunks_mut(g))
+                .zip(as_slice_mut::<T>(&out_d).par_chunks_mut(g))
+                .enumerate()
+                .with_min_len(MIN_RAYS_PER_TASK.div_ceil(g))
+                .filter_map(|(group, ((((ov, ow), otr), oop), od))| {
+                    let (r0, k) = (group * g, oop.len());
+                    let rn = r0 * n..(r0 + k) * n;
+                    let bgr = bg.map(|b| {
+                        if bg_per_ray {
+                            &b[r0 * c..(r0 + k) * c]
                         } else {
-                            forward_ray_avx512::<T, 128>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-                        };
+                            b
+                        }
+                    });
+                    let rays = RgbRays {
+                        s: &s[rn.clone()],
+                        d: &d[rn.clone()],
+                        v: &v[r0 * n * c..(r0 + k) * n * c],
+                        t: t.map(|t| &t[rn]),
+                        bg: bgr,
+                        bg_per_ray,
+                    };
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 && k == g {
+                        // SAFETY (inside the enclosing unsafe block): has_avx2() checked
+                        // the CPU.
+                        return forward_rgb_group_avx2(&rays, ov, ow, otr, oop, od);
                     }
-                    if avx2 {
-                        return if wide {
-                            forward_ray_avx2::<T, 64>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                    forward_rgb_group::<T, RGB_GROUP>(&rays, ov, ow, otr, oop, od)
+                })
+                .min()
+        } else {
+            as_slice_mut::<T>(&out_v)
+                .par_chunks_mut(c)
+                .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
+                .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(n))
+                .zip(as_slice_mut::<T>(&out_op).par_iter_mut())
+                .zip(as_slice_mut::<T>(&out_d).par_iter_mut())
+                .enumerate()
+                .with_min_len(MIN_RAYS_PER_TASK)
+                .filter_map(|(ray, ((((ov, ow), otr), oop), od))| {
+                    let rn = ray * n..(ray + 1) * n;
+                    let bgr = bg.map(|b| {
+                        if bg_per_ray {
+                            &b[ray * c..(ray + 1) * c]
                         } else {
-                            forward_ray_avx2::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-                        };
+                            b
+                        }
+                    });
+                    let (sr, dr) = (&s[rn.clone()], &d[rn.clone()]);
+                    let vr = &v[ray * n * c..(ray + 1) * n * c];
+                    let tr = t.map(|t| &t[rn]);
+                    #[cfg(target_arch = "x86_64")]
+                    {
+                        // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
+                        // checked the CPU.
+                        // Colour keeps the AVX2 code (its sums are three scalars; measured
+                        // slower under AVX-512).
+                        if avx512 && c > 3 {
+                            return if wide {
+                                forward_ray_avx512::<T, 256>(
+                                    sr, dr, vr, tr, bgr, ov, ow, otr, oop, od,
+                                )
+                            } else {
+                                forward_ray_avx512::<T, 128>(
+                                    sr, dr, vr, tr, bgr, ov, ow, otr, oop, od,
+                                )
+                            };
+                        }
+                        if avx2 {
+                            return if wide {
+                                forward_ray_avx2::<T, 64>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                            } else {
+                                forward_ray_avx2::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                            };
+                        }
                     }
-                }
-                forward_ray::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-            })
-            .min()
+                    forward_ray::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
+                })
+                .min()
+        }
     };
     // Checked in the kernel: no libtorch op runs here, so libtorch's OpenMP workers stay
     // asleep instead of spinning against the rayon workers on the same cores.
@@ -354,6 +404,163 @@ fn dot<T: Real>(a: &[T], b: &[T]) -> T {
         total += v;
     }
     total
+}
+
+/// Rays per group of the colour forward (their scans interleave: each scan is a chain of
+/// dependent products and sums, which a core can overlap across rays but not within one).
+const RGB_GROUP: usize = 4;
+
+/// Inputs of a group of consecutive colour rays (`C = 3`), each `n` samples.
+struct RgbRays<'a, T> {
+    s: &'a [T],
+    d: &'a [T],
+    v: &'a [T],
+    t: Option<&'a [T]>,
+    bg: Option<&'a [T]>,
+    bg_per_ray: bool,
+}
+
+/// The forward pass of up to `G` consecutive colour rays (`out_op.len()` of them), the
+/// transmittance scans of a full group in lock-step. Every ray's numbers are computed by the
+/// operations of [`forward_ray`], in the same order (the same bits). Returns the first invalid
+/// input found, if any (the least [`Bad`] over the group's rays, as the caller's reduction
+/// over groups).
+#[inline(always)]
+fn forward_rgb_group<T: Real, const G: usize>(
+    rays: &RgbRays<'_, T>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut [T],
+    out_depth: &mut [T],
+) -> Option<Bad> {
+    let k = out_op.len();
+    let n = out_w.len() / k;
+    if k != G {
+        // A partial last group: ray by ray.
+        let mut bad = None;
+        for j in 0..k {
+            let rn = j * n..(j + 1) * n;
+            let bg = rays.bg.map(|b| {
+                if rays.bg_per_ray {
+                    &b[3 * j..3 * j + 3]
+                } else {
+                    b
+                }
+            });
+            let (op, dp) = (&mut out_op[j..j + 1], &mut out_depth[j..j + 1]);
+            let b = forward_ray::<T, 32>(
+                &rays.s[rn.clone()],
+                &rays.d[rn.clone()],
+                &rays.v[3 * j * n..3 * (j + 1) * n],
+                rays.t.map(|t| &t[rn.clone()]),
+                bg,
+                &mut out_v[3 * j..3 * j + 3],
+                &mut out_w[rn.clone()],
+                &mut out_tr[rn],
+                &mut op[0],
+                &mut dp[0],
+            );
+            bad = match (bad, b) {
+                (Some(x), Some(y)) => Some(std::cmp::min(x, y)),
+                (x, y) => x.or(y),
+            };
+        }
+        return bad;
+    }
+    let (s, d, v) = (rays.s, rays.d, rays.v);
+    let mut bad: [Option<Bad>; G] = [None; G];
+    for j in 0..G {
+        let (sj, dj) = (&s[j * n..(j + 1) * n], &d[j * n..(j + 1) * n]);
+        let wj = &mut out_w[j * n..(j + 1) * n];
+        let mut ok = true;
+        for i in 0..n {
+            let (si, di) = (sj[i], dj[i]);
+            ok &= (si >= T::ZERO) & (di >= T::ZERO) & si.is_finite() & di.is_finite();
+            wj[i] = si * di;
+        }
+        if !ok {
+            bad[j] = sj
+                .iter()
+                .zip(dj)
+                .find_map(|(&si, &di)| check_sample(si, di));
+        }
+        T::exp_neg_in_place(wj);
+    }
+    let mut trans = [T::ONE; G];
+    let mut opacity = [T::ZERO; G];
+    let mut depth = [T::ZERO; G];
+    let mut dist = [T::ZERO; G];
+    let (mut a, mut b, mut cc) = ([T::ZERO; G], [T::ZERO; G], [T::ZERO; G]);
+    for i in 0..n {
+        for j in 0..G {
+            let at = j * n + i;
+            let e = out_w[at];
+            let w = trans[j] * (T::ONE - e);
+            out_tr[at] = trans[j];
+            out_w[at] = w;
+            opacity[j] += w;
+            let ti = match rays.t {
+                Some(t) => t[at],
+                None => dist[j],
+            };
+            depth[j] += w * ti;
+            dist[j] += d[at];
+            trans[j] = trans[j] * e;
+            let x = &v[3 * at..3 * at + 3];
+            a[j] += w * x[0];
+            b[j] += w * x[1];
+            cc[j] += w * x[2];
+        }
+    }
+    for j in 0..G {
+        if let Some(t) = rays.t {
+            if bad[j].is_none() && !t[j * n..(j + 1) * n].iter().all(|x| x.is_finite()) {
+                bad[j] = Some(Bad::TNotFinite);
+            }
+        }
+        let ov = &mut out_v[3 * j..3 * j + 3];
+        ov[0] = a[j];
+        ov[1] = b[j];
+        ov[2] = cc[j];
+        if let Some(bg) = rays.bg {
+            let bg = if rays.bg_per_ray {
+                &bg[3 * j..3 * j + 3]
+            } else {
+                bg
+            };
+            let left = T::ONE - opacity[j];
+            for (o, &x) in ov.iter_mut().zip(bg) {
+                if !x.is_finite() {
+                    bad[j] = bad[j].or(Some(Bad::BackgroundNotFinite));
+                }
+                *o += left * x;
+            }
+        }
+        if bad[j].is_none() && !ov.iter().all(|x| x.is_finite()) {
+            bad[j] = Some(Bad::ValuesNotFinite);
+        }
+        out_op[j] = opacity[j];
+        out_depth[j] = depth[j];
+    }
+    bad.into_iter().flatten().min()
+}
+
+/// [`forward_rgb_group`] of a full group compiled for AVX2 + FMA.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn forward_rgb_group_avx2<T: Real>(
+    rays: &RgbRays<'_, T>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut [T],
+    out_depth: &mut [T],
+) -> Option<Bad> {
+    forward_rgb_group::<T, RGB_GROUP>(rays, out_v, out_w, out_tr, out_op, out_depth)
 }
 
 /// `out = sum_i w_i v_i` over the samples `i` (rows of `v`, `out.len()` wide), skipping zero
@@ -478,50 +685,44 @@ fn forward_ray<T: Real, const BLOCK: usize>(
     bad
 }
 
-/// [`forward_ray`] compiled for AVX2 + FMA.
-///
-/// # Safety
-/// The CPU must support AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn forward_ray_avx2<T: Real, const BLOCK: usize>(
-    s: &[T],
-    d: &[T],
-    v: &[T],
-    t: Option<&[T]>,
-    bg: Option<&[T]>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut T,
-    out_depth: &mut T,
-) -> Option<Bad> {
-    forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+/// `$name`: [`forward_ray`] compiled with the target features `$features`.
+macro_rules! forward_ray_with {
+    ($name:ident, $features:literal, $doc:literal) => {
+        #[doc = $doc]
+        ///
+        /// # Safety
+        #[doc = concat!("The CPU must support ", $features, ".")]
+        #[cfg(target_arch = "x86_64")]
+        #[allow(clippy::too_many_arguments)]
+        #[target_feature(enable = $features)]
+        unsafe fn $name<T: Real, const BLOCK: usize>(
+            s: &[T],
+            d: &[T],
+            v: &[T],
+            t: Option<&[T]>,
+            bg: Option<&[T]>,
+            out_v: &mut [T],
+            out_w: &mut [T],
+            out_tr: &mut [T],
+            out_op: &mut T,
+            out_depth: &mut T,
+        ) -> Option<Bad> {
+            forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+        }
+    };
 }
 
-/// [`forward_ray`] compiled for AVX-512 (32 vector registers: a block of 1 KB of sums stays
-/// in 16 of them).
-///
-/// # Safety
-/// The CPU must support AVX-512F, AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn forward_ray_avx512<T: Real, const BLOCK: usize>(
-    s: &[T],
-    d: &[T],
-    v: &[T],
-    t: Option<&[T]>,
-    bg: Option<&[T]>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut T,
-    out_depth: &mut T,
-) -> Option<Bad> {
-    forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
-}
+forward_ray_with!(
+    forward_ray_avx2,
+    "avx2,fma",
+    "[`forward_ray`] compiled for AVX2 + FMA."
+);
+forward_ray_with!(
+    forward_ray_avx512,
+    "avx512f,avx2,fma",
+    "[`forward_ray`] compiled for AVX-512 (32 vector registers: a block of 1 KB of sums stays \
+     in 16 of them)."
+);
 
 /// Whether the AVX-512 version of the forward kernel can run here.
 fn has_avx512() -> bool {
@@ -954,6 +1155,64 @@ mod tests {
                 assert!(max_diff(&a.depth, &b.depth) < tol * 10.0);
             }
         }
+    }
+
+    /// Colour rays go through the grouped kernel: every output equals, bit for bit, the
+    /// kernel of one ray (full groups and a partial last one; with and without `t` and a
+    /// per-ray background), and a bad sample in a later ray of a group is still reported.
+    #[test]
+    fn colour_groups_equal_ray_by_ray_bit_for_bit() {
+        for kind in [Kind::Float, Kind::Double] {
+            for (with_t, per_ray_bg) in [(false, false), (true, true), (true, false)] {
+                let r = 4 * RGB_GROUP as i64 + 3;
+                let (sigma, deltas, values, t) = inputs(r, 19, 3, kind);
+                let o = (kind, Device::Cpu);
+                let bg = if per_ray_bg {
+                    Tensor::rand([r, 3], o)
+                } else {
+                    Tensor::rand([3], o)
+                };
+                let opts = CompositeOptions {
+                    t: with_t.then_some(&t),
+                    background: Some(&bg),
+                };
+                let all = composite(&sigma, &deltas, &values, &opts).expect("grouped");
+                for ray in 0..r {
+                    let one = |x: &Tensor| x.narrow(0, ray, 1);
+                    let bg1 = if per_ray_bg {
+                        one(&bg)
+                    } else {
+                        bg.shallow_clone()
+                    };
+                    let t1 = one(&t);
+                    let single = composite(
+                        &one(&sigma),
+                        &one(&deltas),
+                        &one(&values),
+                        &CompositeOptions {
+                            t: with_t.then_some(&t1),
+                            background: Some(&bg1),
+                        },
+                    )
+                    .expect("one ray");
+                    for (a, b) in [
+                        (one(&all.values), &single.values),
+                        (one(&all.weights), &single.weights),
+                        (one(&all.transmittance), &single.transmittance),
+                        (one(&all.opacity), &single.opacity),
+                        (one(&all.depth), &single.depth),
+                    ] {
+                        assert!(a.equal(b), "ray {ray} ({kind:?}, t {with_t})");
+                    }
+                }
+            }
+        }
+        let (sigma, deltas, values, _) = inputs(8, 5, 3, Kind::Float);
+        let bad = sigma.copy();
+        let _ = bad.get(6).get(2).fill_(-1.0);
+        let err = composite(&bad, &deltas, &values, &CompositeOptions::default())
+            .expect_err("negative density");
+        assert!(format!("{err}").contains("sigma"), "{err}");
     }
 
     /// Gradients of a random linear functional of all five outputs, against tch autograd.

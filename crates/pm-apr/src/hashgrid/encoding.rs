@@ -323,9 +323,9 @@ impl HashEncoding {
             // are fresh contiguous tensors aliased by nothing else.
             let (xs, is, ws) = unsafe {
                 (
-                    std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
-                    std::slice::from_raw_parts_mut(idx.data_ptr() as *mut i64, idx.numel()),
-                    std::slice::from_raw_parts_mut(w.data_ptr() as *mut f32, w.numel()),
+                    host_slice::<f32>(&x),
+                    host_slice_mut::<i64>(&idx),
+                    host_slice_mut::<f32>(&w),
                 )
             };
             let mask = (1u32 << self.cfg.log2_table_size).wrapping_sub(1);
@@ -374,9 +374,9 @@ impl HashEncoding {
             // written below before it is read).
             let (xs, ts, os) = unsafe {
                 (
-                    std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
-                    std::slice::from_raw_parts(table.data_ptr() as *const f32, table.numel()),
-                    std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, out.numel()),
+                    host_slice::<f32>(&x),
+                    host_slice::<f32>(&table),
+                    host_slice_mut::<f32>(&out),
                 )
             };
             let mask = (1u32 << self.cfg.log2_table_size).wrapping_sub(1);
@@ -424,10 +424,10 @@ impl HashEncoding {
             // is written below before it is read).
             let (xs, ts, os, js) = unsafe {
                 (
-                    std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
-                    std::slice::from_raw_parts(table.data_ptr() as *const f32, table.numel()),
-                    std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, out.numel()),
-                    std::slice::from_raw_parts_mut(jac.data_ptr() as *mut f32, jac.numel()),
+                    host_slice::<f32>(&x),
+                    host_slice::<f32>(&table),
+                    host_slice_mut::<f32>(&out),
+                    host_slice_mut::<f32>(&jac),
                 )
             };
             let mask = (1u32 << self.cfg.log2_table_size).wrapping_sub(1);
@@ -509,9 +509,9 @@ impl HashEncoding {
             // SAFETY: as in encode_fused; `grad` is fresh and split into disjoint level slices.
             let (xs, gs, all) = unsafe {
                 (
-                    std::slice::from_raw_parts(x.data_ptr() as *const f32, x.numel()),
-                    std::slice::from_raw_parts(g.data_ptr() as *const f32, g.numel()),
-                    std::slice::from_raw_parts_mut(grad.data_ptr() as *mut f32, grad.numel()),
+                    host_slice::<f32>(&x),
+                    host_slice::<f32>(&g),
+                    host_slice_mut::<f32>(&grad),
                 )
             };
             let mut slices = Vec::with_capacity(self.levels.len());
@@ -728,6 +728,34 @@ fn corners(p: [f32; 3], level: &Level, mask: u32) -> ([usize; 8], [f32; 8], [f32
         w[c] = wc;
     }
     (idx, w, frac)
+}
+
+/// A contiguous CPU tensor's elements as a slice (empty for an empty tensor, whose data
+/// pointer may be null, which no slice may hold).
+///
+/// # Safety
+/// `t` must be contiguous, on the CPU, of element type `T`, and outlive the slice.
+unsafe fn host_slice<T>(t: &Tensor) -> &[T] {
+    let n = t.numel();
+    if n == 0 {
+        return &[];
+    }
+    // SAFETY: guaranteed by the caller.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
+}
+
+/// [`host_slice`], mutable.
+///
+/// # Safety
+/// As [`host_slice`], and nothing else may alias `t`'s storage while the slice lives.
+#[allow(clippy::mut_from_ref)]
+unsafe fn host_slice_mut<T>(t: &Tensor) -> &mut [T] {
+    let n = t.numel();
+    if n == 0 {
+        return &mut [];
+    }
+    // SAFETY: guaranteed by the caller.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
 }
 
 #[cfg(test)]
