@@ -143,7 +143,7 @@ def _memory_worker(rank: int, world: int, init: str, root: str, mode: str, out: 
     import torch.distributed as dist
 
     from pmrs.distributed import Context
-    from pmrs.store import image_rows
+    from pmrs.store import image_rows, to_u8
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
@@ -154,14 +154,13 @@ def _memory_worker(rank: int, world: int, init: str, root: str, mode: str, out: 
         # Warm-up (code and kernels loaded, first allocations), not counted.
         warm = scene.train.images(list(range(64)))
         pmrs.nerf.luminance_histogram(warm, 10)
-        torch.cat([(warm * 255.0).round_().clamp_(0, 255).to(torch.uint8)] * 2)
+        torch.cat([to_u8(warm)] * 2)
         del warm
         dist.barrier()
         before = _smaps()
         t0 = time.perf_counter()
         if mode == "eager":
-            held = torch.cat([(scene.train.images(list(range(i, min(n, i + 64)))) * 255.0)
-                              .round_().clamp_(0, 255).to(torch.uint8)
+            held = torch.cat([to_u8(scene.train.images(list(range(i, min(n, i + 64)))))
                               for i in range(0, n, 64)])
         else:
             rows = image_rows(scene.train, range(n), 10, ctx=ctx, name="bench")

@@ -30,6 +30,7 @@ the rows; the others see the generation already current and keep what has been m
 from __future__ import annotations
 
 import fcntl
+import math
 import mmap
 import os
 import socket
@@ -41,7 +42,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
-__all__ = ["LazyRows", "Field"]
+__all__ = ["LazyRows", "Field", "image_rows", "to_u8"]
 
 _ALIGN = 64
 _HEADER = 64  # int64 generation, then padding
@@ -53,6 +54,11 @@ def _aligned(n: int) -> int:
 
 def _dtype_size(dtype: torch.dtype) -> int:
     return torch.empty((), dtype=dtype).element_size()
+
+
+def to_u8(x: torch.Tensor) -> torch.Tensor:
+    """Images in ``[0, 1]`` as uint8, rounded to the nearest of the 256 levels."""
+    return (x * 255.0).round_().clamp_(0, 255).to(torch.uint8)
 
 
 class LazyRows:
@@ -92,10 +98,7 @@ class LazyRows:
         offsets = {}
         for k, (shape, dtype) in self.fields.items():
             offsets[k] = off
-            count = self.n
-            for s in shape:
-                count *= s
-            off += _aligned(count * _dtype_size(dtype))
+            off += _aligned(self.n * math.prod(shape) * _dtype_size(dtype))
         return off, offsets
 
     def _map_shared(self, name: str, ctx: Any, cache_dir) -> None:
@@ -118,10 +121,7 @@ class LazyRows:
         self._ready = torch.frombuffer(mm, dtype=torch.uint8, count=self.n, offset=_HEADER)
         self._data = {}
         for k, (shape, dtype) in self.fields.items():
-            count = self.n
-            for s in shape:
-                count *= s
-            self._data[k] = torch.frombuffer(mm, dtype=dtype, count=count,
+            self._data[k] = torch.frombuffer(mm, dtype=dtype, count=self.n * math.prod(shape),
                                              offset=offsets[k]).view(self.n, *shape)
 
     @property
@@ -304,7 +304,7 @@ def image_rows(split: Any, indices: Sequence[int], bins: int, *, hist_of_u8: boo
         images, hists = [], []
         for i in range(0, len(rows), batch):
             f = decode([idx[r] for r in rows[i:i + batch]])
-            u8 = (f * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+            u8 = to_u8(f)
             hists.append(luminance_histogram(u8.to(torch.float32) / 255.0 if hist_of_u8 else f,
                                              bins))
             images.append(u8)

@@ -24,6 +24,7 @@
 use crate::check;
 use crate::composite::{validate_layout, CompositeOptions, Composited};
 use crate::error::{RenderError, Result};
+use crate::host::{host_slice, host_slice_mut};
 use rayon::prelude::*;
 use tch::{Device, Kind, Tensor};
 
@@ -174,33 +175,6 @@ fn host(t: &Tensor) -> Result<Tensor> {
     Ok(t.f_detach()?.f_contiguous()?)
 }
 
-/// View a contiguous CPU tensor of element type `T` as a slice.
-///
-/// # Safety
-/// `t` must be contiguous, on the CPU, of element type `T`, and outlive the slice.
-unsafe fn as_slice<T: Real>(t: &Tensor) -> &[T] {
-    let n = t.numel();
-    if n == 0 {
-        return &[]; // an empty tensor's data pointer may be null, which no slice may hold
-    }
-    // SAFETY: guaranteed by the caller; numel elements of T start at data_ptr.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
-}
-
-/// View a freshly allocated (unaliased) contiguous CPU tensor as a mutable slice.
-///
-/// # Safety
-/// As [`as_slice`], and no other slice or tensor may alias `t`'s storage while it lives.
-#[allow(clippy::mut_from_ref)]
-unsafe fn as_slice_mut<T: Real>(t: &Tensor) -> &mut [T] {
-    let n = t.numel();
-    if n == 0 {
-        return &mut []; // see as_slice
-    }
-    // SAFETY: guaranteed by the caller.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
-}
-
 fn fused_kind(sigma: &Tensor) -> Result<Kind> {
     if sigma.device() != Device::Cpu {
         return Err(RenderError::Device {
@@ -255,104 +229,70 @@ fn forward_typed<T: Real>(
     // validate_layout + fused_kind, made contiguous above) and live until the end of this
     // function; the outputs were just allocated and are not aliased.
     let bad = unsafe {
-        let s = as_slice::<T>(&sigma);
-        let d = as_slice::<T>(&deltas);
-        let v = as_slice::<T>(&values);
-        let t = t.as_ref().map(|x| as_slice::<T>(x));
-        let bg = bg.as_ref().map(|x| as_slice::<T>(x));
+        let s = host_slice::<T>(&sigma);
+        let d = host_slice::<T>(&deltas);
+        let v = host_slice::<T>(&values);
+        let t = t.as_ref().map(|x| host_slice::<T>(x));
+        let bg = bg.as_ref().map(|x| host_slice::<T>(x));
         let bg_per_ray = bg.is_some_and(|b| b.len() == r * c);
         let (avx2, avx512) = (has_avx2(), has_avx512());
         // Channel blocks (see `accumulate`): 16 vector registers of sums (1 KB) with
         // AVX-512, 8 (256 bytes) with AVX2, so that their loads have registers left.
         let wide = std::mem::size_of::<T>() == 4;
-        if c == 3 && n > 0 {
-            // Colour: rays in groups of RGB_GROUP whose transmittance scans run in lock-step.
-            let g = RGB_GROUP;
-            as_slice_mut::<T>(&out_v)
-                .par_chunks_mut(g * c)
-                .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(g * n))
-                .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(g * n))
-                .zip(as_slice_mut::<T>(&out_op).par_chunks_mut(g))
-                .zip(as_slice_mut::<T>(&out_d).par_chunks_mut(g))
-                .enumerate()
-                .with_min_len(MIN_RAYS_PER_TASK.div_ceil(g))
-                .filter_map(|(group, ((((ov, ow), otr), oop), od))| {
-                    let (r0, k) = (group * g, oop.len());
-                    let rn = r0 * n..(r0 + k) * n;
-                    let bgr = bg.map(|b| {
+        // Colour rays go in groups of RGB_GROUP whose transmittance scans run in lock-step;
+        // wider values one ray at a time. (validate_layout: R, N, C >= 1.)
+        let g = if c == 3 { RGB_GROUP } else { 1 };
+        host_slice_mut::<T>(&out_v)
+            .par_chunks_mut(g * c)
+            .zip(host_slice_mut::<T>(&out_w).par_chunks_mut(g * n))
+            .zip(host_slice_mut::<T>(&out_tr).par_chunks_mut(g * n))
+            .zip(host_slice_mut::<T>(&out_op).par_chunks_mut(g))
+            .zip(host_slice_mut::<T>(&out_d).par_chunks_mut(g))
+            .enumerate()
+            .with_min_len(MIN_RAYS_PER_TASK.div_ceil(g))
+            .filter_map(|(chunk, ((((ov, ow), otr), oop), od))| {
+                let (r0, k) = (chunk * g, oop.len());
+                let rn = r0 * n..(r0 + k) * n;
+                let rays = Rays {
+                    s: &s[rn.clone()],
+                    d: &d[rn.clone()],
+                    v: &v[r0 * n * c..(r0 + k) * n * c],
+                    t: t.map(|t| &t[rn]),
+                    bg: bg.map(|b| {
                         if bg_per_ray {
                             &b[r0 * c..(r0 + k) * c]
                         } else {
                             b
                         }
-                    });
-                    let rays = RgbRays {
-                        s: &s[rn.clone()],
-                        d: &d[rn.clone()],
-                        v: &v[r0 * n * c..(r0 + k) * n * c],
-                        t: t.map(|t| &t[rn]),
-                        bg: bgr,
-                        bg_per_ray,
-                    };
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 && k == g {
-                        // SAFETY (inside the enclosing unsafe block): has_avx2() checked
-                        // the CPU.
-                        return forward_rgb_group_avx2(&rays, ov, ow, otr, oop, od);
-                    }
-                    forward_rgb_group::<T, RGB_GROUP>(&rays, ov, ow, otr, oop, od)
-                })
-                .min()
-        } else {
-            as_slice_mut::<T>(&out_v)
-                .par_chunks_mut(c)
-                .zip(as_slice_mut::<T>(&out_w).par_chunks_mut(n))
-                .zip(as_slice_mut::<T>(&out_tr).par_chunks_mut(n))
-                .zip(as_slice_mut::<T>(&out_op).par_iter_mut())
-                .zip(as_slice_mut::<T>(&out_d).par_iter_mut())
-                .enumerate()
-                .with_min_len(MIN_RAYS_PER_TASK)
-                .filter_map(|(ray, ((((ov, ow), otr), oop), od))| {
-                    let rn = ray * n..(ray + 1) * n;
-                    let bgr = bg.map(|b| {
-                        if bg_per_ray {
-                            &b[ray * c..(ray + 1) * c]
+                    }),
+                    bg_per_ray,
+                };
+                if c == 3 {
+                    return forward_rgb(&rays, ov, ow, otr, oop, od, avx2);
+                }
+                let (oop, od) = (&mut oop[0], &mut od[0]);
+                #[cfg(target_arch = "x86_64")]
+                {
+                    // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
+                    // checked the CPU. Narrow values (C < 3) keep the AVX2 code.
+                    if avx512 && c > 3 {
+                        return if wide {
+                            forward_ray_avx512::<T, 256>(&rays, ov, ow, otr, oop, od)
                         } else {
-                            b
-                        }
-                    });
-                    let (sr, dr) = (&s[rn.clone()], &d[rn.clone()]);
-                    let vr = &v[ray * n * c..(ray + 1) * n * c];
-                    let tr = t.map(|t| &t[rn]);
-                    #[cfg(target_arch = "x86_64")]
-                    {
-                        // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
-                        // checked the CPU.
-                        // Colour keeps the AVX2 code (its sums are three scalars; measured
-                        // slower under AVX-512).
-                        if avx512 && c > 3 {
-                            return if wide {
-                                forward_ray_avx512::<T, 256>(
-                                    sr, dr, vr, tr, bgr, ov, ow, otr, oop, od,
-                                )
-                            } else {
-                                forward_ray_avx512::<T, 128>(
-                                    sr, dr, vr, tr, bgr, ov, ow, otr, oop, od,
-                                )
-                            };
-                        }
-                        if avx2 {
-                            return if wide {
-                                forward_ray_avx2::<T, 64>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-                            } else {
-                                forward_ray_avx2::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-                            };
-                        }
+                            forward_ray_avx512::<T, 128>(&rays, ov, ow, otr, oop, od)
+                        };
                     }
-                    forward_ray::<T, 32>(sr, dr, vr, tr, bgr, ov, ow, otr, oop, od)
-                })
-                .min()
-        }
+                    if avx2 {
+                        return if wide {
+                            forward_ray_avx2::<T, 64>(&rays, ov, ow, otr, oop, od)
+                        } else {
+                            forward_ray_avx2::<T, 32>(&rays, ov, ow, otr, oop, od)
+                        };
+                    }
+                }
+                forward_ray::<T, 32>(&rays, ov, ow, otr, oop, od)
+            })
+            .min()
     };
     // Checked in the kernel: no libtorch op runs here, so libtorch's OpenMP workers stay
     // asleep instead of spinning against the rayon workers on the same cores.
@@ -410,8 +350,9 @@ fn dot<T: Real>(a: &[T], b: &[T]) -> T {
 /// dependent products and sums, which a core can overlap across rays but not within one).
 const RGB_GROUP: usize = 4;
 
-/// Inputs of a group of consecutive colour rays (`C = 3`), each `n` samples.
-struct RgbRays<'a, T> {
+/// Inputs of consecutive rays, each `n` samples: `bg` is the background of all of them (one
+/// ray's, or theirs one after the other when `bg_per_ray`).
+struct Rays<'a, T> {
     s: &'a [T],
     d: &'a [T],
     v: &'a [T],
@@ -420,72 +361,160 @@ struct RgbRays<'a, T> {
     bg_per_ray: bool,
 }
 
-/// The forward pass of up to `G` consecutive colour rays (`out_op.len()` of them), the
-/// transmittance scans of a full group in lock-step. Every ray's numbers are computed by the
-/// operations of [`forward_ray`], in the same order (the same bits). Returns the first invalid
-/// input found, if any (the least [`Bad`] over the group's rays, as the caller's reduction
-/// over groups).
+impl<'a, T> Rays<'a, T> {
+    /// Ray `j` of these (`n` samples, `c` channels each) on its own.
+    fn ray(&self, j: usize, n: usize, c: usize) -> Rays<'a, T> {
+        let rn = j * n..(j + 1) * n;
+        Rays {
+            s: &self.s[rn.clone()],
+            d: &self.d[rn.clone()],
+            v: &self.v[j * n * c..(j + 1) * n * c],
+            t: self.t.map(|t| &t[rn]),
+            bg: self.bg.map(|b| {
+                if self.bg_per_ray {
+                    &b[j * c..(j + 1) * c]
+                } else {
+                    b
+                }
+            }),
+            bg_per_ray: false,
+        }
+    }
+}
+
+/// The least of the problems found (the caller's reduction over rays takes the least too).
+fn least(bad: impl IntoIterator<Item = Option<Bad>>) -> Option<Bad> {
+    bad.into_iter().flatten().min()
+}
+
+/// Pass 1 of a ray: `exp(-sigma delta)` into `out_w`; the first invalid sample, if any.
+#[inline(always)]
+fn ray_transmissions<T: Real>(s: &[T], d: &[T], out_w: &mut [T]) -> Option<Bad> {
+    let mut ok = true;
+    for i in 0..s.len() {
+        let (si, di) = (s[i], d[i]);
+        // Finite, non-negative sigma and deltas (NaN fails every comparison).
+        ok &= (si >= T::ZERO) & (di >= T::ZERO) & si.is_finite() & di.is_finite();
+        out_w[i] = si * di;
+    }
+    let bad = if ok {
+        None
+    } else {
+        s.iter().zip(d).find_map(|(&si, &di)| check_sample(si, di))
+    };
+    T::exp_neg_in_place(out_w);
+    bad
+}
+
+/// The end of a ray whose composited values are in `out_v`: checks `t`, blends the
+/// background in with the leftover transmittance, checks the values, writes opacity and
+/// depth. `bad`: what the earlier passes found (it wins).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn ray_finish<T: Real>(
+    mut bad: Option<Bad>,
+    t: Option<&[T]>,
+    bg: Option<&[T]>,
+    opacity: T,
+    depth: T,
+    out_v: &mut [T],
+    out_op: &mut T,
+    out_depth: &mut T,
+) -> Option<Bad> {
+    if let Some(t) = t {
+        if bad.is_none() && !t.iter().all(|x| x.is_finite()) {
+            bad = Some(Bad::TNotFinite);
+        }
+    }
+    if let Some(bg) = bg {
+        let left = T::ONE - opacity;
+        for (o, &b) in out_v.iter_mut().zip(bg) {
+            if !b.is_finite() {
+                bad = bad.or(Some(Bad::BackgroundNotFinite));
+            }
+            *o += left * b;
+        }
+    }
+    if bad.is_none() && !out_v.iter().all(|x| x.is_finite()) {
+        bad = Some(Bad::ValuesNotFinite);
+    }
+    *out_op = opacity;
+    *out_depth = depth;
+    bad
+}
+
+/// The colour forward (`C = 3`) of consecutive rays (`out_op.len()` of them, at most
+/// [`RGB_GROUP`]): a full group in lock-step, a partial last one ray by ray.
+#[allow(clippy::too_many_arguments)]
+fn forward_rgb<T: Real>(
+    rays: &Rays<'_, T>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut [T],
+    out_depth: &mut [T],
+    avx2: bool,
+) -> Option<Bad> {
+    let k = out_op.len();
+    if k == RGB_GROUP {
+        return run_rgb_group::<T, RGB_GROUP>(rays, out_v, out_w, out_tr, out_op, out_depth, avx2);
+    }
+    let n = out_w.len() / k;
+    least((0..k).map(|j| {
+        let rn = j * n..(j + 1) * n;
+        run_rgb_group::<T, 1>(
+            &rays.ray(j, n, 3),
+            &mut out_v[3 * j..3 * j + 3],
+            &mut out_w[rn.clone()],
+            &mut out_tr[rn],
+            &mut out_op[j..j + 1],
+            &mut out_depth[j..j + 1],
+            avx2,
+        )
+    }))
+}
+
+/// [`forward_rgb_group`], compiled for AVX2 + FMA when `avx2`.
+#[inline(always)]
+fn run_rgb_group<T: Real, const G: usize>(
+    rays: &Rays<'_, T>,
+    out_v: &mut [T],
+    out_w: &mut [T],
+    out_tr: &mut [T],
+    out_op: &mut [T],
+    out_depth: &mut [T],
+    avx2: bool,
+) -> Option<Bad> {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: the caller's has_avx2() checked the CPU.
+        return unsafe {
+            forward_rgb_group_avx2::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
+        };
+    }
+    let _ = avx2;
+    forward_rgb_group::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
+}
+
+/// The forward pass of `G` consecutive colour rays, their transmittance scans in lock-step.
+/// Every ray's numbers are computed by the same operations in the same order as for `G = 1`
+/// (the same bits). Returns the first invalid input found, if any (the least [`Bad`] over the
+/// group's rays).
 #[inline(always)]
 fn forward_rgb_group<T: Real, const G: usize>(
-    rays: &RgbRays<'_, T>,
+    rays: &Rays<'_, T>,
     out_v: &mut [T],
     out_w: &mut [T],
     out_tr: &mut [T],
     out_op: &mut [T],
     out_depth: &mut [T],
 ) -> Option<Bad> {
-    let k = out_op.len();
-    let n = out_w.len() / k;
-    if k != G {
-        // A partial last group: ray by ray.
-        let mut bad = None;
-        for j in 0..k {
-            let rn = j * n..(j + 1) * n;
-            let bg = rays.bg.map(|b| {
-                if rays.bg_per_ray {
-                    &b[3 * j..3 * j + 3]
-                } else {
-                    b
-                }
-            });
-            let (op, dp) = (&mut out_op[j..j + 1], &mut out_depth[j..j + 1]);
-            let b = forward_ray::<T, 32>(
-                &rays.s[rn.clone()],
-                &rays.d[rn.clone()],
-                &rays.v[3 * j * n..3 * (j + 1) * n],
-                rays.t.map(|t| &t[rn.clone()]),
-                bg,
-                &mut out_v[3 * j..3 * j + 3],
-                &mut out_w[rn.clone()],
-                &mut out_tr[rn],
-                &mut op[0],
-                &mut dp[0],
-            );
-            bad = match (bad, b) {
-                (Some(x), Some(y)) => Some(std::cmp::min(x, y)),
-                (x, y) => x.or(y),
-            };
-        }
-        return bad;
-    }
-    let (s, d, v) = (rays.s, rays.d, rays.v);
+    let n = out_w.len() / G;
+    let (d, v) = (rays.d, rays.v);
     let mut bad: [Option<Bad>; G] = [None; G];
-    for j in 0..G {
-        let (sj, dj) = (&s[j * n..(j + 1) * n], &d[j * n..(j + 1) * n]);
-        let wj = &mut out_w[j * n..(j + 1) * n];
-        let mut ok = true;
-        for i in 0..n {
-            let (si, di) = (sj[i], dj[i]);
-            ok &= (si >= T::ZERO) & (di >= T::ZERO) & si.is_finite() & di.is_finite();
-            wj[i] = si * di;
-        }
-        if !ok {
-            bad[j] = sj
-                .iter()
-                .zip(dj)
-                .find_map(|(&si, &di)| check_sample(si, di));
-        }
-        T::exp_neg_in_place(wj);
+    for (j, b) in bad.iter_mut().enumerate() {
+        let rn = j * n..(j + 1) * n;
+        *b = ray_transmissions(&rays.s[rn.clone()], &d[rn.clone()], &mut out_w[rn]);
     }
     let mut trans = [T::ONE; G];
     let mut opacity = [T::ZERO; G];
@@ -514,53 +543,38 @@ fn forward_rgb_group<T: Real, const G: usize>(
         }
     }
     for j in 0..G {
-        if let Some(t) = rays.t {
-            if bad[j].is_none() && !t[j * n..(j + 1) * n].iter().all(|x| x.is_finite()) {
-                bad[j] = Some(Bad::TNotFinite);
-            }
-        }
+        let one = rays.ray(j, n, 3);
         let ov = &mut out_v[3 * j..3 * j + 3];
-        ov[0] = a[j];
-        ov[1] = b[j];
-        ov[2] = cc[j];
-        if let Some(bg) = rays.bg {
-            let bg = if rays.bg_per_ray {
-                &bg[3 * j..3 * j + 3]
-            } else {
-                bg
-            };
-            let left = T::ONE - opacity[j];
-            for (o, &x) in ov.iter_mut().zip(bg) {
-                if !x.is_finite() {
-                    bad[j] = bad[j].or(Some(Bad::BackgroundNotFinite));
-                }
-                *o += left * x;
-            }
-        }
-        if bad[j].is_none() && !ov.iter().all(|x| x.is_finite()) {
-            bad[j] = Some(Bad::ValuesNotFinite);
-        }
-        out_op[j] = opacity[j];
-        out_depth[j] = depth[j];
+        ov.copy_from_slice(&[a[j], b[j], cc[j]]);
+        bad[j] = ray_finish(
+            bad[j],
+            one.t,
+            one.bg,
+            opacity[j],
+            depth[j],
+            ov,
+            &mut out_op[j],
+            &mut out_depth[j],
+        );
     }
-    bad.into_iter().flatten().min()
+    least(bad)
 }
 
-/// [`forward_rgb_group`] of a full group compiled for AVX2 + FMA.
+/// [`forward_rgb_group`] compiled for AVX2 + FMA.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn forward_rgb_group_avx2<T: Real>(
-    rays: &RgbRays<'_, T>,
+unsafe fn forward_rgb_group_avx2<T: Real, const G: usize>(
+    rays: &Rays<'_, T>,
     out_v: &mut [T],
     out_w: &mut [T],
     out_tr: &mut [T],
     out_op: &mut [T],
     out_depth: &mut [T],
 ) -> Option<Bad> {
-    forward_rgb_group::<T, RGB_GROUP>(rays, out_v, out_w, out_tr, out_op, out_depth)
+    forward_rgb_group::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
 }
 
 /// `out = sum_i w_i v_i` over the samples `i` (rows of `v`, `out.len()` wide), skipping zero
@@ -597,46 +611,28 @@ fn accumulate<T: Real, const BLOCK: usize>(out: &mut [T], w: &[T], v: &[T]) {
     }
 }
 
-/// One ray of the forward pass. Returns the first invalid input found, if any.
+/// One ray of the forward pass (values wider or narrower than colour, which goes through
+/// [`forward_rgb`]; `rays` holds this ray alone). Returns the first invalid input found, if
+/// any.
 ///
 /// Pass 1 (vectorised) computes `exp(-sigma delta)` into the weights buffer and flags bad
 /// input; pass 2 is the transmittance scan; pass 3 accumulates the values.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn forward_ray<T: Real, const BLOCK: usize>(
-    s: &[T],
-    d: &[T],
-    v: &[T],
-    t: Option<&[T]>,
-    bg: Option<&[T]>,
+    rays: &Rays<'_, T>,
     out_v: &mut [T],
     out_w: &mut [T],
     out_tr: &mut [T],
     out_op: &mut T,
     out_depth: &mut T,
 ) -> Option<Bad> {
-    let c = out_v.len();
-    let n = s.len();
-    let mut ok = true;
-    for i in 0..n {
-        let (si, di) = (s[i], d[i]);
-        let tau = si * di;
-        // Finite, non-negative sigma and deltas (NaN fails every comparison).
-        ok &= (si >= T::ZERO) & (di >= T::ZERO) & si.is_finite() & di.is_finite();
-        out_w[i] = tau;
-    }
-    let mut bad = None;
-    if !ok {
-        bad = s.iter().zip(d).find_map(|(&si, &di)| check_sample(si, di));
-    }
-    T::exp_neg_in_place(out_w);
+    let (d, t) = (rays.d, rays.t);
+    let bad = ray_transmissions(rays.s, d, out_w);
     let mut trans = T::ONE;
     let mut opacity = T::ZERO;
     let mut depth = T::ZERO;
     let mut dist = T::ZERO;
-    let (mut a, mut b, mut cc) = (T::ZERO, T::ZERO, T::ZERO);
-    let rgb = c == 3;
-    for i in 0..n {
+    for i in 0..out_w.len() {
         let e = out_w[i];
         let w = trans * (T::ONE - e);
         out_tr[i] = trans;
@@ -649,40 +645,9 @@ fn forward_ray<T: Real, const BLOCK: usize>(
         depth += w * ti;
         dist += d[i];
         trans = trans * e;
-        if rgb {
-            let x = &v[3 * i..3 * i + 3];
-            a += w * x[0];
-            b += w * x[1];
-            cc += w * x[2];
-        }
     }
-    if let Some(t) = t {
-        if bad.is_none() && !t.iter().all(|x| x.is_finite()) {
-            bad = Some(Bad::TNotFinite);
-        }
-    }
-    if rgb {
-        out_v[0] = a;
-        out_v[1] = b;
-        out_v[2] = cc;
-    } else {
-        accumulate::<T, BLOCK>(out_v, out_w, v);
-    }
-    if let Some(bg) = bg {
-        let left = T::ONE - opacity;
-        for (o, &b) in out_v.iter_mut().zip(bg) {
-            if !b.is_finite() {
-                bad = bad.or(Some(Bad::BackgroundNotFinite));
-            }
-            *o += left * b;
-        }
-    }
-    if bad.is_none() && !out_v.iter().all(|x| x.is_finite()) {
-        bad = Some(Bad::ValuesNotFinite);
-    }
-    *out_op = opacity;
-    *out_depth = depth;
-    bad
+    accumulate::<T, BLOCK>(out_v, out_w, rays.v);
+    ray_finish(bad, t, rays.bg, opacity, depth, out_v, out_op, out_depth)
 }
 
 /// `$name`: [`forward_ray`] compiled with the target features `$features`.
@@ -693,21 +658,16 @@ macro_rules! forward_ray_with {
         /// # Safety
         #[doc = concat!("The CPU must support ", $features, ".")]
         #[cfg(target_arch = "x86_64")]
-        #[allow(clippy::too_many_arguments)]
         #[target_feature(enable = $features)]
         unsafe fn $name<T: Real, const BLOCK: usize>(
-            s: &[T],
-            d: &[T],
-            v: &[T],
-            t: Option<&[T]>,
-            bg: Option<&[T]>,
+            rays: &Rays<'_, T>,
             out_v: &mut [T],
             out_w: &mut [T],
             out_tr: &mut [T],
             out_op: &mut T,
             out_depth: &mut T,
         ) -> Option<Bad> {
-            forward_ray::<T, BLOCK>(s, d, v, t, bg, out_v, out_w, out_tr, out_op, out_depth)
+            forward_ray::<T, BLOCK>(rays, out_v, out_w, out_tr, out_op, out_depth)
         }
     };
 }
@@ -890,29 +850,29 @@ fn backward_typed<T: Real>(
     // alive until the end of this function; outputs freshly allocated and unaliased. Empty
     // placeholder outputs give empty slices whose chunks are never indexed.
     unsafe {
-        let s = as_slice::<T>(&sigma);
-        let d = as_slice::<T>(&deltas);
-        let v = as_slice::<T>(&values);
-        let w = as_slice::<T>(&weights);
-        let tr = as_slice::<T>(&transmittance);
-        let t_s = t.as_ref().map(|x| as_slice::<T>(x));
-        let bg_s = bg.as_ref().map(|x| as_slice::<T>(x));
+        let s = host_slice::<T>(&sigma);
+        let d = host_slice::<T>(&deltas);
+        let v = host_slice::<T>(&values);
+        let w = host_slice::<T>(&weights);
+        let tr = host_slice::<T>(&transmittance);
+        let t_s = t.as_ref().map(|x| host_slice::<T>(x));
+        let bg_s = bg.as_ref().map(|x| host_slice::<T>(x));
         let bg_per_ray = bg_s.is_some_and(|b| b.len() == r * c);
         let avx2 = has_avx2();
-        let gv_s = gv.as_ref().map(|x| as_slice::<T>(x));
-        let gw_s = gw.as_ref().map(|x| as_slice::<T>(x));
-        let gtr_s = gtr.as_ref().map(|x| as_slice::<T>(x));
-        let gop_s = gop.as_ref().map(|x| as_slice::<T>(x));
-        let gd_s = gd.as_ref().map(|x| as_slice::<T>(x));
-        let ov = as_slice_mut::<T>(&out_v);
-        let ot = as_slice_mut::<T>(&out_t);
-        let obg = as_slice_mut::<T>(&out_bg);
+        let gv_s = gv.as_ref().map(|x| host_slice::<T>(x));
+        let gw_s = gw.as_ref().map(|x| host_slice::<T>(x));
+        let gtr_s = gtr.as_ref().map(|x| host_slice::<T>(x));
+        let gop_s = gop.as_ref().map(|x| host_slice::<T>(x));
+        let gd_s = gd.as_ref().map(|x| host_slice::<T>(x));
+        let ov = host_slice_mut::<T>(&out_v);
+        let ot = host_slice_mut::<T>(&out_t);
+        let obg = host_slice_mut::<T>(&out_bg);
         let ov_chunks = per_ray(ov, n * c, r);
         let ot_chunks = per_ray(ot, n, r);
         let obg_chunks = per_ray(obg, c, r);
-        as_slice_mut::<T>(&out_s)
+        host_slice_mut::<T>(&out_s)
             .par_chunks_mut(n)
-            .zip(as_slice_mut::<T>(&out_d).par_chunks_mut(n))
+            .zip(host_slice_mut::<T>(&out_d).par_chunks_mut(n))
             .zip(ov_chunks.into_par_iter())
             .zip(ot_chunks.into_par_iter())
             .zip(obg_chunks.into_par_iter())

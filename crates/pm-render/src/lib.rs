@@ -15,6 +15,7 @@ pub mod check;
 pub mod composite;
 pub mod error;
 pub mod fused;
+pub mod host;
 pub mod metrics;
 pub mod retrieval;
 pub mod rvs;

@@ -82,11 +82,10 @@ from ..errors import CheckpointError, ConfigError
 from ..nerf import NerfModel
 from ..nerf import checkpoint as ckpt
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
-from ..nerf.train import (build_model, ensure_builtin_scene, load_scene, resolve_device,
-                          settings_of)
+from ..nerf.train import build_model, load_run_scene, resolve_device, settings_of
 from .. import distributed
 from ..distributed import Context
-from ..store import Field, LazyRows, image_rows
+from ..store import Field, LazyRows, image_rows, to_u8
 from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
 from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
@@ -118,8 +117,7 @@ class AprData:
     world: dict[str, Any]
 
 
-def _u8(x: torch.Tensor) -> torch.Tensor:
-    return (x * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+_u8 = to_u8  # images in [0, 1] as uint8 (pmrs.store)
 
 
 def _f32(x: torch.Tensor) -> torch.Tensor:
@@ -139,18 +137,8 @@ def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
     images of every split are decoded when first read (:mod:`pmrs.store`; a distributed run
     keeps them once per machine, and each rank decodes only what it reads). A collective call
     under ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
-    ctx = ctx or Context()
     d, a = cfg.data, cfg.apr
-    run_dir = Path(cfg.run_dir)
-    root = Path(d.root)
-    world_dir = Path(d.world_dir) if d.world_dir else run_dir
-
-    def first():
-        if d.kind == "synthetic":
-            ensure_builtin_scene(root, 0)
-        return load_scene(cfg, world_dir)
-
-    scene = ctx.main_first(first)
+    scene = load_run_scene(cfg, Path(cfg.run_dir), ctx)
     n = len(scene.train)
     val_idx = list(range(a.val_stride - 1, n, a.val_stride))
     rest = [i for i in range(n) if i not in set(val_idx)]

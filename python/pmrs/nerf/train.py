@@ -105,6 +105,23 @@ def load_scene(cfg: TrainConfig, world_dir: Path) -> "pm_data.Scene":
                               world_dir=world_dir, eval_split=d.eval_split)
 
 
+def load_run_scene(cfg: TrainConfig, run_dir: Path, ctx: Context | None = None
+                   ) -> "pm_data.Scene":
+    """The scene of ``cfg.data`` for a run in ``run_dir`` (the built-in scene generated first
+    if missing; the world set-up kept in ``data.world_dir`` or ``run_dir``). A collective call
+    under ``ctx``: rank 0 generates and writes first, the other ranks then read."""
+    d = cfg.data
+    world_dir = Path(d.world_dir) if d.world_dir else run_dir
+
+    def first() -> "pm_data.Scene":
+        if d.kind == "synthetic":
+            ensure_builtin_scene(Path(d.root), 0)
+        world_dir.mkdir(parents=True, exist_ok=True)
+        return load_scene(cfg, world_dir)
+
+    return (ctx or Context()).main_first(first)
+
+
 def load_scene_tensors(cfg: TrainConfig, run_dir: Path,
                        ctx: Context | None = None) -> SceneTensors:
     """Load (and for ``kind = "synthetic"`` first generate) the scene of ``cfg.data``; the world
@@ -112,18 +129,9 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path,
     when a step first reads them (``data.cache_images``: kept; ``data.cache_dir``: where the
     ranks of a distributed run keep them, see :mod:`pmrs.store`). A collective call under
     ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
-    ctx = ctx or Context()
     d = cfg.data
     root = Path(d.root)
-    world_dir = Path(d.world_dir) if d.world_dir else run_dir
-
-    def first() -> "pm_data.Scene":
-        if d.kind == "synthetic":
-            ensure_builtin_scene(root, 0)
-        world_dir.mkdir(parents=True, exist_ok=True)
-        return load_scene(cfg, world_dir)
-
-    scene = ctx.main_first(first)
+    scene = load_run_scene(cfg, run_dir, ctx)
     if len(scene.train) == 0 or len(scene.test) == 0:
         raise DatasetError(f"{root}: needs training and held-out images, got "
                            f"{len(scene.train)} and {len(scene.test)}")

@@ -3,6 +3,7 @@
 
 use super::config_err;
 use crate::Result;
+use pm_render::host::{host_slice, host_slice_mut};
 use pm_render::RenderError;
 use rayon::prelude::*;
 use tch::{nn, Device, Kind, Tensor};
@@ -728,34 +729,6 @@ fn corners(p: [f32; 3], level: &Level, mask: u32) -> ([usize; 8], [f32; 8], [f32
         w[c] = wc;
     }
     (idx, w, frac)
-}
-
-/// A contiguous CPU tensor's elements as a slice (empty for an empty tensor, whose data
-/// pointer may be null, which no slice may hold).
-///
-/// # Safety
-/// `t` must be contiguous, on the CPU, of element type `T`, and outlive the slice.
-unsafe fn host_slice<T>(t: &Tensor) -> &[T] {
-    let n = t.numel();
-    if n == 0 {
-        return &[];
-    }
-    // SAFETY: guaranteed by the caller.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
-}
-
-/// [`host_slice`], mutable.
-///
-/// # Safety
-/// As [`host_slice`], and nothing else may alias `t`'s storage while the slice lives.
-#[allow(clippy::mut_from_ref)]
-unsafe fn host_slice_mut<T>(t: &Tensor) -> &mut [T] {
-    let n = t.numel();
-    if n == 0 {
-        return &mut [];
-    }
-    // SAFETY: guaranteed by the caller.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
 }
 
 #[cfg(test)]
