@@ -271,6 +271,9 @@ CASES = [
     ("refine_coarse_fraction_one",
      lambda t: _refine_with(coarse_fraction=1.0),
      PmError, ["coarse_fraction"]),
+    ("refine_jacobian_unknown",
+     lambda t: _refine_with(jacobian="secant"),
+     PmError, ["jacobian", "image", "differences"]),
 ]
 
 

@@ -56,13 +56,18 @@ def scene():
     return m, p, img
 
 
-def test_recovers_its_own_render(scene):
+# This random field is a fog with sharp structures, not the surfaces the image Jacobian's flow
+# assumes (on lego it beats the differences: BENCHMARKS.md, *refinement*): with it the test
+# asks for less, at full resolution only.
+@pytest.mark.parametrize("jacobian,levels,bound", [("differences", 2, 0.1), ("image", 1, 0.2)])
+def test_recovers_its_own_render(scene, jacobian, levels, bound):
     m, p, img = scene
     init = _perturbed(p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01])
     t0, r0 = _errors(init, p)
-    out = R.refine(m, img, K, init, S, iterations=30, levels=2, seed=3)  # every pixel
+    out = R.refine(m, img, K, init, S, iterations=30, levels=levels, seed=3,  # every pixel
+                   jacobian=jacobian)
     t1, r1 = _errors(out.c2w, p)
-    assert t1 < 0.1 * t0 and r1 < 0.1 * r0, (t0, r0, t1, r1)
+    assert t1 < bound * t0 and r1 < bound * r0, (t0, r0, t1, r1)
     assert out.c2w.shape == (1, 3, 4) and out.c2w.dtype == torch.float32
     assert out.losses.shape == (1, 30) and out.twist.shape == (1, 6)
     # The increment is a right one: c2w = c2w_0 @ exp(twist).
@@ -70,11 +75,15 @@ def test_recovers_its_own_render(scene):
     assert torch.allclose(again[:, :3], out.c2w.double(), atol=1e-5)
 
 
-@pytest.mark.parametrize("method", ["lm", "adam"])
-def test_deterministic_for_a_seed(scene, method):
+# (With the image Jacobian on this fog the coarse level's steps are all rejected, so that case
+# runs at full resolution only, where its steps move the pose.)
+@pytest.mark.parametrize("method,jacobian,levels,pixels", [
+    ("lm", "image", 1, 200), ("lm", "differences", 2, 64), ("adam", "image", 2, 64)])
+def test_deterministic_for_a_seed(scene, method, jacobian, levels, pixels):
     m, p, img = scene
     init = _perturbed(p, [0.01, 0.0, 0.01, 0.0, 0.01, 0.0])
-    kw = dict(iterations=6, levels=2, pixels=64, method=method, seed=5)
+    kw = dict(iterations=6, levels=levels, pixels=pixels, method=method, jacobian=jacobian,
+              seed=5)
     a = R.refine(m, img, K, init, S, **kw)
     b = R.refine(m, img, K, init, S, **kw)
     assert torch.equal(a.c2w, b.c2w)
@@ -223,7 +232,7 @@ def test_cuda_recovers_its_own_render_like_the_cpu(scene):
                     transient=False, pose_feature_dim=8, device="cuda")
     gpu.load_state_dict(m.state_dict())
     init = _perturbed(p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01])
-    kw = dict(iterations=30, levels=2, seed=3)
+    kw = dict(iterations=30, levels=2, seed=3, jacobian="differences")
     cpu = R.refine(m, img, K, init, S, **kw)
     out = R.refine(gpu, img.cuda(), K, init.cuda(), S, **kw)
     assert out.c2w.is_cuda

@@ -118,8 +118,8 @@ def rvs_perturb_poses(
 # --- refinement (pm_apr::refine) ---------------------------------------------------------------
 def refine_poses(model: NerfModel, images: Tensor, intrinsics: Intrinsics, c2w: Tensor,
                  settings: Any, *, histograms: Tensor | None = None, apr: AprNet | None = None,
-                 method: str, iterations: int, levels: int, coarse_fraction: float, lr: float,
-                 lr_final: float, pixels: int, blur_sigma: float, robust: str,
+                 method: str, jacobian: str, iterations: int, levels: int,
+                 coarse_fraction: float, lr: float, lr_final: float, pixels: int, blur_sigma: float, robust: str,
                  robust_scale: float, seed: int, resample: bool, tol_t: float,
                  tol_r_deg: float, patience: int, chunk: int,
                  feature_weight: float, supersample: bool) -> dict[str, Any]: ...

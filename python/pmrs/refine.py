@@ -8,10 +8,13 @@ Each pose is updated by a **right** increment in the frame of the initial camera
                                            both in the initial camera's (OpenGL) axes
 
 chosen to minimise a robust photometric loss (Huber by default) between the NeRF's render and
-the image. The default optimiser is Levenberg-Marquardt on the robustly weighted residuals,
-its 6-column Jacobian taken by forward differences of renders without gradients (cheap: the
-renderer's fused no-gradient path); ``method="adam"`` uses Adam with autograd gradients
-through the renderer instead. Coarse to fine: ``levels`` pyramid levels at 2^k times lower
+the image. The default optimiser is Levenberg-Marquardt on the robustly weighted residuals.
+Its 6-column Jacobian comes by default from the images (``jacobian="image"``, as direct image
+alignment takes it: each pixel's flow under the increment, from the render's depth, times the
+image gradient; one render per image and iteration) or from forward differences of renders
+without gradients (``jacobian="differences"``: the NeRF's own derivative, 8 renders per
+iteration); ``method="adam"`` uses Adam with autograd gradients through the renderer
+instead. Coarse to fine: ``levels`` pyramid levels at 2^k times lower
 resolution (whole level images, area-downsampled and Gaussian-blurred on both sides, for a
 basin as wide as an APR's errors; ``coarse_fraction`` of the iterations), then ``pixels``
 random pixels per image at full resolution (every pixel of a small image; one fixed set, or
@@ -61,8 +64,11 @@ class RefineOptions:
     """Settings of :func:`refine` (defaults: BENCHMARKS.md, *refinement*).
 
     Attributes:
-        method: ``"lm"`` (Levenberg-Marquardt, Jacobian by forward differences of renders
-            without gradients; the default) or ``"adam"`` (Adam, autograd gradients).
+        method: ``"lm"`` (Levenberg-Marquardt; the default) or ``"adam"`` (Adam, autograd
+            gradients).
+        jacobian: Levenberg-Marquardt's Jacobian: ``"image"`` (image gradient times each
+            pixel's flow at the render's depth; one render per iteration; the default) or
+            ``"differences"`` (forward differences of renders; 8 per iteration).
         iterations: iterations per image in all: ``coarse_fraction`` of them split evenly
             over the coarse levels, the rest at full resolution.
         levels: pyramid levels (1: full resolution only; at most 6).
@@ -88,6 +94,7 @@ class RefineOptions:
 
     # The defaults are pm_apr::RefineConfig's (the one owner), read from the extension.
     method: str = _DEFAULTS["method"]
+    jacobian: str = _DEFAULTS["jacobian"]
     iterations: int = _DEFAULTS["iterations"]
     levels: int = _DEFAULTS["levels"]
     coarse_fraction: float = _DEFAULTS["coarse_fraction"]

@@ -24,7 +24,7 @@ pub use nerf::{
     luminance_histogram, nerfw_loss, FieldOutput, NerfH, NerfHConfig, NerfP, NerfPOutput,
     PoseBranch, PoseDecoder, TransientOutput,
 };
-pub use refine::{loss_and_grad, refine, Method, RefineConfig, RefineOutput, Robust};
+pub use refine::{loss_and_grad, refine, Jacobian, Method, RefineConfig, RefineOutput, Robust};
 pub use render::{RenderSettings, RenderedRays, TransientRender};
 
 /// Errors of the network crate.

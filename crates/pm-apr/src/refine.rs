@@ -45,7 +45,7 @@ use crate::model::NerfModel;
 use crate::nerf::luminance_histogram;
 use crate::render::RenderSettings;
 use crate::{AprError, Result};
-use pm_render::camera::{camera_directions, check_c2w, image_rays, Intrinsics};
+use pm_render::camera::{camera_directions, check_c2w, image_rays, pixel_grid, Intrinsics};
 use pm_render::{check, se3, RenderError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -121,9 +121,8 @@ impl Robust {
 /// The optimiser of [`refine`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Method {
-    /// Levenberg-Marquardt on the IRLS-weighted residuals, with the 6 columns of the Jacobian
-    /// from forward differences of renders without gradients (8 renders per iteration: the
-    /// residual, 6 columns, the candidate step, which is kept only if it lowers the loss).
+    /// Levenberg-Marquardt on the IRLS-weighted residuals, the Jacobian by [`Jacobian`]; a
+    /// step is kept only if it lowers the loss.
     Lm,
     /// Adam on the increment, gradients by autograd through the renderer.
     Adam,
@@ -151,11 +150,54 @@ impl Method {
     }
 }
 
+/// How [`Method::Lm`] takes the Jacobian of the colour residuals in the 6 increment
+/// coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Jacobian {
+    /// From the images, as direct image alignment does: each pixel's residual moves with
+    /// the pixel's flow under the increment, `J = -grad(I) . d(pi(X')) / d(xi)`, where `X`
+    /// is the pixel's surface point at the render's expected depth (pixels the NeRF leaves
+    /// empty take the image's mean surface depth, in proportion to their transparency) and
+    /// `grad(I)` the image gradient (central differences in level pixels): the mean of the
+    /// render's and the query image's where the level is rendered whole (ESM), the query
+    /// image's at sampled pixels. No extra render: with the candidate step's render kept for
+    /// the next iteration, one render per image and iteration.
+    Image,
+    /// Forward differences of renders without gradients, one per column (8 renders per image
+    /// and iteration: the residual, 6 columns, the candidate step): the NeRF's own derivative,
+    /// view-dependent colour and occlusion included, at 8x the cost.
+    Differences,
+}
+
+impl Jacobian {
+    /// Parse `"image"` or `"differences"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "image" => Ok(Self::Image),
+            "differences" => Ok(Self::Differences),
+            other => Err(config(
+                "jacobian",
+                format!("expected \"image\" or \"differences\", got {other:?}"),
+            )),
+        }
+    }
+
+    /// The name [`Jacobian::from_name`] parses.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Image => "image",
+            Self::Differences => "differences",
+        }
+    }
+}
+
 /// Settings of [`refine`] (defaults measured on lego in BENCHMARKS.md, *refinement*).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RefineConfig {
     /// The optimiser.
     pub method: Method,
+    /// Levenberg-Marquardt's Jacobian (ignored by Adam).
+    pub jacobian: Jacobian,
     /// Iterations per image in all: `coarse_fraction` of them (rounded) split evenly over the
     /// coarse levels, the rest at the finest.
     pub iterations: i64,
@@ -199,6 +241,7 @@ impl Default for RefineConfig {
     fn default() -> Self {
         Self {
             method: Method::Lm,
+            jacobian: Jacobian::Image,
             iterations: 30,
             // Chosen on lego's training-split validation frames from the Exp. 4 model's
             // predictions (BENCHMARKS.md, *refinement*): 1-4 levels at 30 iterations gave
@@ -580,6 +623,123 @@ fn finish(
     })
 }
 
+/// One Levenberg-Marquardt evaluation of a group of `g` images at given poses: residuals
+/// and, for [`Jacobian::Image`], what the image Jacobian needs.
+struct Eval {
+    /// Colour residuals `[g, M]` (`M = 3 P`, pixel-major).
+    r: Tensor,
+    /// With [`Jacobian::Image`]: pixel centres `[g, P, 2]`, image gradients `gu`, `gv`
+    /// `[g, P, 3]` and surface distances `[g, P]`.
+    geo: Option<(Tensor, Tensor, Tensor, Tensor)>,
+}
+
+impl Eval {
+    /// Row `j` (one image) as a group of one.
+    fn row(&self, j: i64) -> Result<Eval> {
+        let cut = |t: &Tensor| t.f_narrow(0, j, 1);
+        Ok(Eval {
+            r: cut(&self.r)?,
+            geo: match &self.geo {
+                Some((uv, gu, gv, d)) => Some((cut(uv)?, cut(gu)?, cut(gv)?, cut(d)?)),
+                None => None,
+            },
+        })
+    }
+
+    /// Groups of one image joined (all with or all without `geo`).
+    fn join(rows: &[&Eval]) -> Result<Eval> {
+        let cat = |f: &dyn Fn(&Eval) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::f_cat(
+                &rows.iter().map(|e| f(e)).collect::<Vec<_>>(),
+                0,
+            )?)
+        };
+        let geo = if rows.iter().all(|e| e.geo.is_some()) {
+            let part = |k: usize| {
+                cat(&|e: &Eval| {
+                    let g = e.geo.as_ref().expect("checked");
+                    [&g.0, &g.1, &g.2, &g.3][k]
+                })
+            };
+            Some((part(0)?, part(1)?, part(2)?, part(3)?))
+        } else {
+            None
+        };
+        Ok(Eval {
+            r: cat(&|e: &Eval| &e.r)?,
+            geo,
+        })
+    }
+}
+
+/// A pyramid level as Levenberg-Marquardt evaluates it.
+struct LmLevel<'a> {
+    lk: Intrinsics,
+    target: Tensor,
+    rays: LevelRays<'a>,
+    sigma: f64,
+    /// The query images' gradients `[B, h, w, 3]` ([`Jacobian::Image`]).
+    tgrad: Option<(Tensor, Tensor)>,
+}
+
+/// Evaluate the images `sel` of a level at `poses` `[g, 3, 4]` (pixel streams `seeds`),
+/// with the image Jacobian's inputs when `geo`.
+#[allow(clippy::too_many_arguments)]
+fn lm_eval(
+    model: &NerfModel,
+    lv: &LmLevel<'_>,
+    poses: &Tensor,
+    sel: &Tensor,
+    seeds: &[u64],
+    hist: &Tensor,
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+    geo: bool,
+) -> Result<Eval> {
+    let g = poses.size()[0];
+    let lk = &lv.lk;
+    if lv.rays.full {
+        let LevelRender { blurred, dist, .. } =
+            render_full(model, poses, lk, lv.rays.up, hist, sel, settings, lv.sigma)?;
+        let tgt = lv.target.f_index_select(0, sel)?;
+        let r = blurred.f_sub(&tgt)?.f_flatten(1, -1)?;
+        let geo = match (&lv.tgrad, geo) {
+            (Some((tu, tv)), true) => {
+                // ESM: the mean of the render's and the query image's gradients.
+                let (ru, rv) = image_gradient(&blurred)?;
+                let mean = |a: &Tensor, t: &Tensor| -> Result<Tensor> {
+                    Ok(a.f_add(&t.f_index_select(0, sel)?)?
+                        .f_mul_scalar(0.5)?
+                        .f_reshape([g, -1, 3])?)
+                };
+                let uv = pixel_grid(lk, (poses.f_kind()?, poses.device()))?
+                    .f_reshape([1, -1, 2])?
+                    .f_expand([g, -1, 2], false)?;
+                Some((uv, mean(&ru, tu)?, mean(&rv, tv)?, dist.f_reshape([g, -1])?))
+            }
+            _ => None,
+        };
+        return Ok(Eval { r, geo });
+    }
+    let sr = sampled_render(
+        model, poses, lk, &lv.target, hist, sel, seeds, settings, cfg,
+    )?;
+    let geo = match (&lv.tgrad, geo) {
+        (Some((tu, tv)), true) => {
+            // The query image's gradient at the sampled pixels.
+            let at = |t: &Tensor| -> Result<Tensor> {
+                Ok(t.f_index_select(0, sel)?
+                    .f_reshape([-1, 3])?
+                    .f_index_select(0, &sr.lin)?
+                    .f_view([g, -1, 3])?)
+            };
+            Some((sr.uv, at(tu)?, at(tv)?, sr.dist))
+        }
+        _ => None,
+    };
+    Ok(Eval { r: sr.r, geo })
+}
+
 /// Levenberg-Marquardt (see [`Method::Lm`]): the refined poses `[B, 3, 4]` and the trace.
 fn refine_lm(
     model: &NerfModel,
@@ -606,6 +766,7 @@ fn refine_lm(
     let mut quiet = vec![0i64; bu];
     let schedule = cfg.schedule();
     let last_level = schedule.len() - 1;
+    let image_jac = cfg.jacobian == Jacobian::Image;
     // Forward-difference steps of the Jacobian's columns: NeRF-world units, radians.
     let h = 1e-3;
     let mut it_global = 0usize;
@@ -613,18 +774,36 @@ fn refine_lm(
         for (level, &(factor, n_iter)) in schedule.iter().enumerate() {
             let finest = factor == 1;
             let (lk, target) = level_target(images, intr, factor, cfg.blur_sigma)?;
-            let LevelRays {
-                full,
-                up,
-                per_image,
-            } = level_rays(cfg, intr, &lk, factor);
-            // 8 renders per image and iteration, all within `chunk` rays.
-            let group = (cfg.chunk / (8 * per_image).max(1)).max(1);
+            let tgrad = if image_jac {
+                Some(image_gradient(&target)?)
+            } else {
+                None
+            };
+            let rays = level_rays(cfg, intr, &lk, factor);
+            // Renders per image and iteration, all within `chunk` rays: 8 with differences,
+            // at most 2 with the image Jacobian (the current pose when not kept, the step).
+            let per_it = if image_jac { 2 } else { 8 };
+            let group = (cfg.chunk / (per_it * rays.per_image).max(1)).max(1);
+            let lv = LmLevel {
+                lk,
+                target,
+                rays,
+                sigma: if finest { 0.0 } else { cfg.blur_sigma },
+                tgrad,
+            };
+            // Image Jacobian: each image's evaluation at its current pose, kept from the
+            // step that moved it there (valid while the pixels stay: not with `resample` at
+            // sampled pixels).
+            let keep_evals = lv.rays.full || !cfg.resample;
+            let mut evals: Vec<Option<Eval>> = (0..bu).map(|_| None).collect();
             let mut lambda = vec![1e-3f64; bu];
             for it in 0..n_iter {
                 let idx: Vec<i64> = (0..b).filter(|&i| active[i as usize]).collect();
                 if idx.is_empty() {
                     break;
+                }
+                if !keep_evals {
+                    evals.iter_mut().for_each(|e| *e = None);
                 }
                 for chunk in idx.chunks(group as usize) {
                     let g = chunk.len() as i64;
@@ -634,55 +813,73 @@ fn refine_lm(
                         .map(|&i| stream(cfg.seed, level as u64, draw(cfg, it), i as u64))
                         .collect();
                     let p0 = pose.f_index_select(0, &sel)?; // [g, 3, 4]
-                                                            // The 8 poses of each image: current, 6 perturbed, (candidate later).
-                    let mut eps = vec![0.0f64; 7 * 6];
-                    for k in 0..6 {
-                        eps[(k + 1) * 6 + k] = h;
-                    }
-                    let e = Tensor::from_slice(&eps)
-                        .f_to_kind(kind)?
-                        .f_to_device(device)?
-                        .f_view([1, 7, 6])?
-                        .f_expand([g, 7, 6], false)?
-                        .f_reshape([-1, 6])?;
-                    let p7 = p0
-                        .f_unsqueeze(1)?
-                        .f_expand([g, 7, 3, 4], false)?
-                        .f_reshape([-1, 3, 4])?
-                        .f_matmul(&se3::se3_exp(&e)?)?;
-                    let sel7 = sel
-                        .f_unsqueeze(1)?
-                        .f_expand([g, 7], false)?
-                        .f_reshape([-1])?;
-                    let seeds7: Vec<u64> = seeds.iter().flat_map(|&s| [s; 7]).collect();
-                    let res = |poses: &Tensor, sel: &Tensor, seeds: &[u64]| -> Result<Tensor> {
-                        if full {
-                            let (rgb, _) = render_full(
+                    let (r0, jac) = if image_jac {
+                        // Evaluate the images without a kept evaluation (the level's first
+                        // iteration), together.
+                        let missing: Vec<usize> = (0..chunk.len())
+                            .filter(|&j| evals[chunk[j] as usize].is_none())
+                            .collect();
+                        if !missing.is_empty() {
+                            let ids: Vec<i64> = missing.iter().map(|&j| chunk[j]).collect();
+                            let msel = Tensor::from_slice(&ids).f_to_device(device)?;
+                            let mseeds: Vec<u64> = missing.iter().map(|&j| seeds[j]).collect();
+                            let e = lm_eval(
                                 model,
-                                poses,
-                                &lk,
-                                up,
+                                &lv,
+                                &pose.f_index_select(0, &msel)?,
+                                &msel,
+                                &mseeds,
                                 hist,
-                                sel,
                                 settings,
-                                if finest { 0.0 } else { cfg.blur_sigma },
+                                cfg,
+                                true,
                             )?;
-                            let tgt = target.f_index_select(0, sel)?;
-                            Ok(rgb.f_sub(&tgt)?.f_flatten(1, -1)?)
-                        } else {
-                            sampled_residual(
-                                model, poses, &lk, &target, hist, sel, seeds, settings, cfg,
-                            )
+                            for (k, &j) in missing.iter().enumerate() {
+                                evals[chunk[j] as usize] = Some(e.row(k as i64)?);
+                            }
                         }
+                        let rows: Vec<&Eval> = chunk
+                            .iter()
+                            .map(|&i| evals[i as usize].as_ref().expect("evaluated above"))
+                            .collect();
+                        let e0 = Eval::join(&rows)?;
+                        let (uv, gu, gv, dist) = e0.geo.expect("image Jacobian inputs");
+                        let jac = image_jacobian(&uv, &gu, &gv, &dist, &lv.lk)?
+                            .f_to_kind(Kind::Double)?;
+                        (e0.r.f_to_kind(Kind::Double)?, jac)
+                    } else {
+                        // The 7 poses of each image: current, 6 perturbed.
+                        let mut eps = vec![0.0f64; 7 * 6];
+                        for k in 0..6 {
+                            eps[(k + 1) * 6 + k] = h;
+                        }
+                        let e = Tensor::from_slice(&eps)
+                            .f_to_kind(kind)?
+                            .f_to_device(device)?
+                            .f_view([1, 7, 6])?
+                            .f_expand([g, 7, 6], false)?
+                            .f_reshape([-1, 6])?;
+                        let p7 = p0
+                            .f_unsqueeze(1)?
+                            .f_expand([g, 7, 3, 4], false)?
+                            .f_reshape([-1, 3, 4])?
+                            .f_matmul(&se3::se3_exp(&e)?)?;
+                        let sel7 = sel
+                            .f_unsqueeze(1)?
+                            .f_expand([g, 7], false)?
+                            .f_reshape([-1])?;
+                        let seeds7: Vec<u64> = seeds.iter().flat_map(|&s| [s; 7]).collect();
+                        let r7 =
+                            lm_eval(model, &lv, &p7, &sel7, &seeds7, hist, settings, cfg, false)?.r;
+                        let m = r7.size()[1];
+                        let r7 = r7.f_view([g, 7, m])?.f_to_kind(Kind::Double)?;
+                        let r0 = r7.f_select(1, 0)?; // [g, M]
+                        let jac = r7
+                            .f_narrow(1, 1, 6)?
+                            .f_sub(&r0.f_unsqueeze(1)?)?
+                            .f_div_scalar(h)?; // [g, 6, M]
+                        (r0, jac)
                     };
-                    let r7 = res(&p7, &sel7, &seeds7)?;
-                    let m = r7.size()[1];
-                    let r7 = r7.f_view([g, 7, m])?.f_to_kind(Kind::Double)?;
-                    let r0 = r7.f_select(1, 0)?; // [g, M]
-                    let jac = r7
-                        .f_narrow(1, 1, 6)?
-                        .f_sub(&r0.f_unsqueeze(1)?)?
-                        .f_div_scalar(h)?; // [g, 6, M]
                     let w = cfg.robust.weight(&r0)?; // [g, M]
                     let jw = jac.f_mul(&w.f_unsqueeze(1)?)?;
                     let a = jw.f_matmul(&jac.f_transpose(1, 2)?)?; // [g, 6, 6]
@@ -699,7 +896,10 @@ fn refine_lm(
                         Tensor::f_linalg_solve(&damped, &grad.f_neg()?, true)?.f_squeeze_dim(2)?; // [g, 6]
                     let delta = delta.f_nan_to_num(0.0, 0.0, 0.0)?;
                     let cand = p0.f_matmul(&se3::se3_exp(&delta.f_to_kind(kind)?)?)?;
-                    let rc = res(&cand, &sel, &seeds)?.f_to_kind(Kind::Double)?;
+                    let ec = lm_eval(
+                        model, &lv, &cand, &sel, &seeds, hist, settings, cfg, image_jac,
+                    )?;
+                    let rc = ec.r.f_to_kind(Kind::Double)?;
                     let loss_c = host(&cfg.robust.apply(&rc)?.f_mean_dim(1, false, None)?)?;
                     let d = host(&delta)?;
                     let mut accept = vec![0.0f64; chunk.len()];
@@ -720,6 +920,9 @@ fn refine_lm(
                         if ok {
                             accept[j] = 1.0;
                             lambda[iu] = (lambda[iu] / 3.0).max(1e-7);
+                            if image_jac {
+                                evals[iu] = Some(ec.row(j as i64)?);
+                            }
                         } else {
                             lambda[iu] = (lambda[iu] * 4.0).min(1e7);
                         }
@@ -828,7 +1031,11 @@ fn group_loss(
         return Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?);
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
-    let (rgb, plain) = render_full(
+    let LevelRender {
+        blurred: rgb,
+        plain,
+        ..
+    } = render_full(
         model, &pose, level.intr, level.up, hist, sel, settings, sigma,
     )?;
     let tgt = level.target.f_index_select(0, sel)?;
@@ -1080,7 +1287,7 @@ fn level_target(
     Ok((lk, x.f_permute([0, 2, 3, 1])?.f_contiguous()?))
 }
 
-/// Area-downsample images `[B, H, W, 3]` by `factor` to the level `lk` (`[B, 3, h, w]`; the
+/// Area-downsample images `[B, H, W, C]` by `factor` to the level `lk` (`[B, C, h, w]`; the
 /// rows and columns beyond `factor * h`, `factor * w` dropped, as [`Intrinsics::scaled`]
 /// does). The one downsampling of both the query image and a supersampled render.
 fn area_downsample(images: &Tensor, lk: &Intrinsics, factor: i64) -> Result<Tensor> {
@@ -1125,10 +1332,20 @@ fn blur(x: &Tensor, sigma: f64) -> Result<Tensor> {
     Ok(y.f_conv2d(&kv, None::<Tensor>, [1, 1], [0, 0], [1, 1], 3)?)
 }
 
-/// Render the whole level image of each pose of a group: the render blurred by `sigma`
-/// `[g, h, w, 3]` and the unblurred one (for the feature term). With `up = (full, factor)`
-/// the image is rendered at the full-resolution intrinsics and area-downsampled by `factor`,
-/// exactly as [`level_target`] downsamples the query image.
+/// The whole level image of each pose of a group, as [`render_full`] renders it.
+struct LevelRender {
+    /// Blurred by the level's `sigma` `[g, h, w, 3]` (what the loss compares).
+    blurred: Tensor,
+    /// Unblurred (for the feature term) `[g, h, w, 3]`.
+    plain: Tensor,
+    /// Distance of each level pixel's surface point along its unit ray `[g, h, w]` (see
+    /// [`surface_distance`]).
+    dist: Tensor,
+}
+
+/// Render the whole level image of each pose of a group. With `up = (full, factor)` the
+/// image is rendered at the full-resolution intrinsics and area-downsampled by `factor`,
+/// exactly as [`level_target`] downsamples the query image (depth and opacity too).
 #[allow(clippy::too_many_arguments)]
 fn render_full(
     model: &NerfModel,
@@ -1139,7 +1356,7 @@ fn render_full(
     sel: &Tensor,
     settings: &RenderSettings,
     sigma: f64,
-) -> Result<(Tensor, Tensor)> {
+) -> Result<LevelRender> {
     let g = pose.size()[0];
     let rk = up.map_or(lk, |(full, _)| full);
     let rays = image_rays(pose, rk)?;
@@ -1153,15 +1370,121 @@ fn render_full(
         .f_reshape([g * p, -1])?;
     let out = model.render_rays(&o, &d, &h, settings, false)?;
     let mut img = out.rgb.f_reshape([g, rk.height, rk.width, 3])?;
+    // Depth and opacity ride along as two more channels of the downsampling.
+    let mut geo =
+        Tensor::f_stack(&[&out.depth, &out.opacity], -1)?.f_reshape([g, rk.height, rk.width, 2])?;
     if let Some((_, factor)) = up {
         img = area_downsample(&img, lk, factor)?.f_permute([0, 2, 3, 1])?;
+        geo = area_downsample(&geo, lk, factor)?.f_permute([0, 2, 3, 1])?;
     }
     let blurred = if sigma > 0.0 {
         blur(&img.f_permute([0, 3, 1, 2])?, sigma)?.f_permute([0, 2, 3, 1])?
     } else {
         img.shallow_clone()
     };
-    Ok((blurred, img))
+    let dist = surface_distance(
+        &geo.f_select(-1, 0)?.f_flatten(1, -1)?,
+        &geo.f_select(-1, 1)?.f_flatten(1, -1)?,
+    )?
+    .f_view([g, lk.height, lk.width])?;
+    Ok(LevelRender {
+        blurred,
+        plain: img,
+        dist,
+    })
+}
+
+/// The distance of each pixel's surface point along its unit ray `[g, P]`, from the render's
+/// expected depth `sum_i w_i t_i` and opacity `sum_i w_i` `[g, P]`: `depth + (1 - opacity)
+/// d_mean`, where `d_mean = sum depth / sum opacity` is the image's mean surface distance (an
+/// empty pixel is put at it, a half-covered one half-way; `1` when the image is empty).
+fn surface_distance(depth: &Tensor, opacity: &Tensor) -> Result<Tensor> {
+    let num = depth.f_sum_dim_intlist(1, true, None::<Kind>)?;
+    let den = opacity.f_sum_dim_intlist(1, true, None::<Kind>)?;
+    let mean = num
+        .f_div(&den.f_clamp_min(1e-6)?)?
+        .f_where_self(&den.f_gt(1e-6)?, &den.f_ones_like()?)?;
+    let empty = opacity.f_clamp(0.0, 1.0)?.f_neg()?.f_add_scalar(1.0)?;
+    Ok(depth.f_add(&empty.f_mul(&mean)?)?)
+}
+
+/// Central differences `(d/du, d/dv)` of images `[g, h, w, 3]` in pixels (replicated borders:
+/// one-sided halves at the edges), each `[g, h, w, 3]`.
+fn image_gradient(img: &Tensor) -> Result<(Tensor, Tensor)> {
+    let x = img
+        .f_permute([0, 3, 1, 2])?
+        .f_replication_pad2d([1, 1, 1, 1])?; // [g, 3, h+2, w+2]
+    let (h, w) = (img.size()[1], img.size()[2]);
+    let part = |dy: i64, dx: i64| -> Result<Tensor> {
+        Ok(x.f_narrow(2, 1 + dy, h)?.f_narrow(3, 1 + dx, w)?)
+    };
+    let gu = part(0, 1)?.f_sub(&part(0, -1)?)?.f_mul_scalar(0.5)?;
+    let gv = part(1, 0)?.f_sub(&part(-1, 0)?)?.f_mul_scalar(0.5)?;
+    Ok((gu.f_permute([0, 2, 3, 1])?, gv.f_permute([0, 2, 3, 1])?))
+}
+
+/// The image Jacobian ([`Jacobian::Image`]) `[g, 6, 3 P]` of the colour residuals (laid out
+/// pixel-major, channel-minor, as the residuals are) at pixel centres `uv` `[g, P, 2]` of the
+/// level `lk`, with image gradients `gu`, `gv` `[g, P, 3]` and surface distances `dist`
+/// `[g, P]`: `J = -grad(I) . d pi(X') / d xi` for the right increment `xi = [rho, omega]`
+/// (`X' = exp(xi^)^-1 X ~ X - rho + [X]x omega` in the camera's OpenGL axes; `pi(X) = (c_x
+/// + f_x X / s, c_y - f_y Y / s)`, `s = -Z`).
+fn image_jacobian(
+    uv: &Tensor,
+    gu: &Tensor,
+    gv: &Tensor,
+    dist: &Tensor,
+    lk: &Intrinsics,
+) -> Result<Tensor> {
+    let dir = camera_directions(uv, lk)?; // [g, P, 3], z = -1
+    let unit = dir.f_div(
+        &dir.f_square()?
+            .f_sum_dim_intlist(-1, true, None)?
+            .f_sqrt()?,
+    )?;
+    let p3 = unit.f_mul(&dist.f_unsqueeze(-1)?)?;
+    let (x, y) = (p3.f_select(-1, 0)?, p3.f_select(-1, 1)?);
+    // A point closer than 1e-3 units to the camera plane would blow up the flow.
+    let s = p3.f_select(-1, 2)?.f_neg()?.f_clamp_min(1e-3)?;
+    let z = s.f_neg()?;
+    let (fx, fy) = (lk.fx, lk.fy);
+    // d pi / d X: row u = (a0, 0, a2), row v = (0, b1, b2).
+    let a0 = s.f_reciprocal()?.f_mul_scalar(fx)?;
+    let a2 = x.f_div(&s.f_square()?)?.f_mul_scalar(fx)?;
+    let b1 = s.f_reciprocal()?.f_mul_scalar(-fy)?;
+    let b2 = y.f_div(&s.f_square()?)?.f_mul_scalar(-fy)?;
+    let zero = s.f_zeros_like()?;
+    // times [-I | [X]x], [X]x = [[0, -Z, Y], [Z, 0, -X], [-Y, X, 0]].
+    let pu = Tensor::f_stack(
+        &[
+            a0.f_neg()?,
+            zero.shallow_clone(),
+            a2.f_neg()?,
+            a2.f_mul(&y)?.f_neg()?,
+            a2.f_mul(&x)?.f_sub(&a0.f_mul(&z)?)?,
+            a0.f_mul(&y)?,
+        ],
+        -1,
+    )?; // [g, P, 6]
+    let pv = Tensor::f_stack(
+        &[
+            zero.shallow_clone(),
+            b1.f_neg()?,
+            b2.f_neg()?,
+            b1.f_mul(&z)?.f_sub(&b2.f_mul(&y)?)?,
+            b2.f_mul(&x)?,
+            b1.f_mul(&x)?.f_neg()?,
+        ],
+        -1,
+    )?;
+    // J[p, c, k] = -(gu[p, c] pu[p, k] + gv[p, c] pv[p, k]).
+    let j = gu
+        .f_unsqueeze(-1)?
+        .f_mul(&pu.f_unsqueeze(2)?)?
+        .f_add(&gv.f_unsqueeze(-1)?.f_mul(&pv.f_unsqueeze(2)?)?)?
+        .f_neg()?; // [g, P, 3, 6]
+    let g = j.size()[0];
+    Ok(j.f_reshape([g, -1, 6])?.f_transpose(1, 2)?)
 }
 
 /// Per-image mean robust penalty `[g]` of renders against targets `[g, h, w, 3]`.
@@ -1187,6 +1510,34 @@ fn sampled_residual(
     settings: &RenderSettings,
     cfg: &RefineConfig,
 ) -> Result<Tensor> {
+    Ok(sampled_render(model, pose, lk, target, hist, sel, seeds, settings, cfg)?.r)
+}
+
+/// What [`sampled_render`] returns for a group of `g` images and `n` pixels each.
+struct SampledRender {
+    /// Colour residuals (render - image) `[g, 3 n]`.
+    r: Tensor,
+    /// Surface distances along the pixels' unit rays `[g, n]` ([`surface_distance`]).
+    dist: Tensor,
+    /// The pixels' centres `[g, n, 2]` (u, v).
+    uv: Tensor,
+    /// The pixels' flat indices into the group's level images `[g n]` (image-major).
+    lin: Tensor,
+}
+
+/// Render `cfg.pixels` random pixels per image of a group (pixel streams `seeds`).
+#[allow(clippy::too_many_arguments)]
+fn sampled_render(
+    model: &NerfModel,
+    pose: &Tensor,
+    lk: &Intrinsics,
+    target: &Tensor,
+    hist: &Tensor,
+    sel: &Tensor,
+    seeds: &[u64],
+    settings: &RenderSettings,
+    cfg: &RefineConfig,
+) -> Result<SampledRender> {
     let g = pose.size()[0];
     let n = cfg.pixels;
     let device = pose.device();
@@ -1236,7 +1587,13 @@ fn sampled_residual(
         .f_add(&rows.f_mul_scalar(lk.width)?)?
         .f_add(&cols)?;
     let tgt = flat.f_index_select(0, &lin)?; // [g n, 3]
-    Ok(out.rgb.f_sub(&tgt)?.f_view([g, n * 3])?)
+    let dist = surface_distance(&out.depth.f_view([g, n])?, &out.opacity.f_view([g, n])?)?;
+    Ok(SampledRender {
+        r: out.rgb.f_sub(&tgt)?.f_view([g, n * 3])?,
+        dist,
+        uv,
+        lin,
+    })
 }
 
 /// `1 - cos` between the APR features of the query images and of the level renders resized to
@@ -1467,7 +1824,9 @@ mod tests {
         let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
         let (t0, r0) = errors(&init, &p);
         // Random pixels drawn afresh each iteration (so that the seed matters), half of the
-        // budget at the coarse level; the Python twin covers the default schedule.
+        // budget at the coarse level; the Python twin covers the default schedule. The
+        // Jacobian by differences: this random field is a fog, not the surfaces the image
+        // Jacobian assumes (see the next test).
         let cfg = RefineConfig {
             iterations: 30,
             levels: 2,
@@ -1475,6 +1834,7 @@ mod tests {
             pixels: 300,
             resample: true,
             seed: 3,
+            jacobian: Jacobian::Differences,
             ..Default::default()
         };
         let run =
@@ -1659,5 +2019,115 @@ mod tests {
         // uint8 images are accepted (divided by 255).
         let u8 = (&img * 255.0).round().to_kind(Kind::Uint8);
         refine(&m, &u8, &intr(), &p, None, &settings(), &cfg, None).expect("uint8");
+    }
+
+    #[test]
+    fn the_image_jacobian_recovers_the_pose_of_its_own_render_and_is_deterministic() {
+        // The random field is a fog with sharp structures rather than surfaces, so the
+        // image Jacobian's flow (from the render's expected depth) is only approximate here:
+        // at full resolution it still brings the pose within a fifth of its start (on lego
+        // it beats the differences, BENCHMARKS.md, *refinement*).
+        let m = model(Kind::Float);
+        let p = pose(Kind::Float);
+        let img = target(&m, &p);
+        let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
+        let (t0, r0) = errors(&init, &p);
+        let cfg = RefineConfig {
+            iterations: 30,
+            levels: 1,
+            jacobian: Jacobian::Image,
+            ..Default::default()
+        };
+        let run =
+            || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None).expect("refine");
+        let a = run();
+        let (t1, r1) = errors(&a.c2w, &p);
+        assert!(
+            t1 < 0.2 * t0 && r1 < 0.2 * r0,
+            "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg"
+        );
+        let b = run();
+        assert!(a.c2w.equal(&b.c2w));
+        assert_eq!(a.iterations, b.iterations);
+    }
+
+    #[test]
+    fn the_image_jacobian_is_the_flow_of_projected_points() {
+        // Independent reference: project fixed 3D points into the camera moved by a small
+        // right increment along each axis (se3_exp, explicit inverse and pinhole
+        // projection) and difference the pixel positions. With a unit gradient in u (v) of
+        // channel 0, that channel's Jacobian row is minus the u (v) flow.
+        let k = Intrinsics::new(30.0, 25.0, 12.0, 9.0, 24, 18).expect("k");
+        let uv =
+            Tensor::from_slice(&[3.5f64, 2.5, 20.5, 15.5, 12.0, 9.0, 7.5, 13.5]).view([1, 4, 2]);
+        let dist = Tensor::from_slice(&[1.5f64, 0.7, 2.0, 3.1]).view([1, 4]);
+        let dir = camera_directions(&uv, &k).expect("dirs");
+        let unit = &dir / dir.square().sum_dim_intlist(-1, true, Kind::Double).sqrt();
+        let x = &unit * dist.unsqueeze(-1); // [1, 4, 3] camera frame
+        let project = |pts: &Tensor| -> Tensor {
+            let s = -pts.select(-1, 2);
+            let u = pts.select(-1, 0) / &s * k.fx + k.cx;
+            let v = -(pts.select(-1, 1) / &s) * k.fy + k.cy;
+            Tensor::stack(&[u, v], -1)
+        };
+        let base = project(&x);
+        let one = Tensor::zeros([1, 4, 3], (Kind::Double, Device::Cpu));
+        let _ = one.narrow(2, 0, 1).fill_(1.0);
+        let zero = Tensor::zeros([1, 4, 3], (Kind::Double, Device::Cpu));
+        let ju = image_jacobian(&uv, &one, &zero, &dist, &k).expect("ju"); // [1, 6, 12]
+        let jv = image_jacobian(&uv, &zero, &one, &dist, &k).expect("jv");
+        let h = 1e-6;
+        for axis in 0..6 {
+            let mut xi = [0.0f64; 6];
+            xi[axis] = h;
+            let e = se3::se3_exp(&Tensor::from_slice(&xi).view([1, 6])).expect("exp");
+            let inv = se3::se3_inverse(&e).expect("inv"); // [1, 3, 4]
+            let moved =
+                x.matmul(&inv.narrow(2, 0, 3).transpose(1, 2)) + inv.select(2, 3).unsqueeze(1);
+            let flow = (project(&moved) - &base) / h; // [1, 4, 2]
+            for p in 0..4 {
+                let want_u = -f64::try_from(flow.get(0).get(p).get(0)).expect("u");
+                let want_v = -f64::try_from(flow.get(0).get(p).get(1)).expect("v");
+                let got_u = f64::try_from(ju.get(0).get(axis as i64).get(3 * p)).expect("ju");
+                let got_v = f64::try_from(jv.get(0).get(axis as i64).get(3 * p)).expect("jv");
+                for (got, want) in [(got_u, want_u), (got_v, want_v)] {
+                    assert!(
+                        (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        "axis {axis} pixel {p}: {got} against {want}"
+                    );
+                }
+                // The other channels have no gradient, so no Jacobian.
+                let other = f64::try_from(ju.get(0).get(axis as i64).get(3 * p + 1)).expect("c1");
+                assert_eq!(other, 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn surface_distances_and_image_gradients() {
+        // Opaque pixels keep their depth, empty ones take the image's mean surface depth,
+        // half-covered ones half of it on top of theirs.
+        let depth = Tensor::from_slice(&[2.0f64, 4.0, 0.0, 1.5]).view([1, 4]);
+        let opacity = Tensor::from_slice(&[1.0f64, 1.0, 0.0, 0.5]).view([1, 4]);
+        let d = surface_distance(&depth, &opacity).expect("dist");
+        let mean = 7.5 / 2.5;
+        let want = [2.0, 4.0, mean, 1.5 + 0.5 * mean];
+        for (i, w) in want.iter().enumerate() {
+            let got = f64::try_from(d.get(0).get(i as i64)).expect("d");
+            assert!((got - w).abs() < 1e-12, "{i}: {got} against {w}");
+        }
+        // An empty image: every pixel at distance 1.
+        let z = Tensor::zeros([1, 3], (Kind::Double, Device::Cpu));
+        let d = surface_distance(&z, &z).expect("empty");
+        assert!(d.allclose(&z.ones_like(), 0.0, 0.0, false));
+        // A ramp 0.1 u + 0.2 v: those slopes inside, half of them at the edges.
+        let u = Tensor::arange(5, (Kind::Double, Device::Cpu)).view([1, 1, 5, 1]);
+        let v = Tensor::arange(4, (Kind::Double, Device::Cpu)).view([1, 4, 1, 1]);
+        let img = (u * 0.1 + v * 0.2).expand([1, 4, 5, 3], false).contiguous();
+        let (gu, gv) = image_gradient(&img).expect("grad");
+        let at =
+            |t: &Tensor, r: i64, c: i64| f64::try_from(t.get(0).get(r).get(c).get(1)).expect("g");
+        assert!((at(&gu, 1, 2) - 0.1).abs() < 1e-12 && (at(&gv, 1, 2) - 0.2).abs() < 1e-12);
+        assert!((at(&gu, 1, 0) - 0.05).abs() < 1e-12 && (at(&gv, 0, 2) - 0.1).abs() < 1e-12);
     }
 }

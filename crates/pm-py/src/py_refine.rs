@@ -6,7 +6,7 @@ use crate::errors::run_released;
 use crate::py_apr::PyAprNet;
 use crate::py_nerf::{settings_arg, PyNerfModel};
 use crate::py_render::PyIntrinsics;
-use pm_apr::{refine, Method, RefineConfig, Robust};
+use pm_apr::{refine, Jacobian, Method, RefineConfig, Robust};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -14,7 +14,7 @@ use pyo3::types::PyDict;
 /// `converged`). See `pmrs.refine.refine`.
 #[pyfunction]
 #[pyo3(signature = (model, images, intrinsics, c2w, settings, *, histograms = None, apr = None,
-    method, iterations, levels, coarse_fraction, lr, lr_final, pixels, blur_sigma, robust,
+    method, jacobian, iterations, levels, coarse_fraction, lr, lr_final, pixels, blur_sigma, robust,
     robust_scale, seed, resample, tol_t, tol_r_deg, patience, chunk, feature_weight, supersample))]
 #[allow(clippy::too_many_arguments)]
 fn refine_poses<'py>(
@@ -27,6 +27,7 @@ fn refine_poses<'py>(
     histograms: Option<&Bound<'py, PyAny>>,
     apr: Option<&PyAprNet>,
     method: &str,
+    jacobian: &str,
     iterations: i64,
     levels: i64,
     coarse_fraction: f64,
@@ -52,6 +53,7 @@ fn refine_poses<'py>(
     let out = run_released(py, move || {
         let cfg = RefineConfig {
             method: Method::from_name(method)?,
+            jacobian: Jacobian::from_name(jacobian)?,
             iterations,
             levels,
             coarse_fraction,
@@ -106,6 +108,7 @@ fn refine_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     };
     let d = PyDict::new(py);
     d.set_item("method", c.method.name())?;
+    d.set_item("jacobian", c.jacobian.name())?;
     d.set_item("iterations", c.iterations)?;
     d.set_item("levels", c.levels)?;
     d.set_item("coarse_fraction", c.coarse_fraction)?;
