@@ -165,6 +165,9 @@ def finetune_runs(cfg, res: dict, seeds: int) -> None:
     # Control: the L_pose anchor alone (no self-supervised term), to tell what fine-tuning's
     # extra supervised steps give from what the unlabelled images give.
     ud(cfg, res, 5, 0, name="anchor_s0", **{"finetune.w_image": 0.0})
+    # Our extension: Exp. 6 with refined pseudo-labels of the unlabelled images (the starting
+    # model's poses refined against the NeRF-P, 30 iterations; finetune.pseudo_iterations).
+    ud(cfg, res, 6, 0, name="exp6p_s0", **{"finetune.pseudo_iterations": 30})
 
 
 def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
@@ -258,6 +261,10 @@ def markdown(results: list[dict]) -> str:
         if a:
             lines.append(f"| control: Exp. 4 fine-tuned with the L_pose anchor alone | 1 | "
                          f"{a['t']:.3f} | {a['r']:.2f} | | {a['s']:.0f} |")
+        p6 = r["runs"].get("exp6p_s0")
+        if p6:
+            lines.append(f"| Exp. 6 + refined pseudo-labels (our extension) | 1 | "
+                         f"{p6['t']:.3f} | {p6['r']:.2f} | | {p6['s']:.0f} |")
         e1, e4, e6 = _mean_of(r, 1), _mean_of(r, 4), _mean_of(r, 6)
         if e1 and e4:
             lines += ["", f"Exp. 4 / Exp. 1: translation {e4['t'] / e1['t']:.2f}x, rotation "
@@ -296,7 +303,7 @@ def main() -> None:
         for res in results:
             t0 = time.perf_counter()
             res["runs"] = {k: v for k, v in res["runs"].items()
-                           if not k.startswith(("exp5_", "exp6_", "anchor_"))}
+                           if not k.startswith(("exp5_", "exp6_", "exp6p_", "anchor_"))}
             finetune_runs(scene_config(res["scene"], args.quick, out), res,
                           1 if args.quick else args.seeds)
             res["finetune_rerun_s"] = time.perf_counter() - t0

@@ -12,8 +12,8 @@ split's validation frames instead, to choose settings without looking at a test 
 - initial (Exp. 4, retrieval) and refined median errors (dataset units / degrees; the
   median of ``pmrs.metrics.summarize``, the mean of the two middle values) at ``--budgets``
   iterations (default method and settings of :class:`pmrs.refine.RefineOptions`; the second
-  budget also from retrieval, for Adam and for the basin; the last budget on half the
-  images, to keep the section's time in bounds),
+  budget also from retrieval, with the Jacobian by differences, for Adam and for the basin;
+  the last budget on half the images, to keep the section's time in bounds),
   the share of images under 0.05 units / 1 deg, converged flags, iterations, ms per image;
 - the other optimiser (Adam with autograd gradients) at one budget, on fewer images (first
   scene only);
@@ -126,7 +126,7 @@ def full_loss(nerf, images, k, c2w, settings) -> torch.Tensor:
     return out.losses[:, 0]
 
 
-PARTS = ("budgets", "retrieval", "floor", "adam", "basin")
+PARTS = ("budgets", "retrieval", "floor", "differences", "adam", "basin")
 
 
 def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: Path,
@@ -193,6 +193,12 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     if "floor" in parts and best is not None:
         sub = torch.arange(0, idx.numel(), 2) if "images" in best else torch.arange(idx.numel())
         _floor(res, nerf, images[sub], k, gt[sub], best, s, scene)
+    if "differences" in parts:
+        # The Jacobian by forward differences of renders (the default until 2026-12-17) at
+        # the second budget on the same frames: the image Jacobian's reference.
+        record(f"apr_lm_{mid}_differences",
+               run_refine(nerf, images, k, init_apr, s, gt, scale, iterations=mid,
+                          jacobian="differences"))
     few = max(2, idx.numel() // 3)
     if extras and "adam" in parts:
         r = run_refine(nerf, images[:few], k, init_apr[:few], s, gt[:few], scale,

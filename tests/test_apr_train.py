@@ -297,6 +297,27 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
                                                        "finetune.run_name": "ud_val"}),
                        progress=False)
     assert v["best_val"]["score"] <= s["best_val"]["score"] + 1e-9
+    # Refined pseudo-labels: the starting model's poses of the unlabelled images refined
+    # against the NeRF-P (deterministic), and L_pose against them as a logged term.
+    pc = cfgmod.replace(trained_nerf, **{"finetune.pseudo_iterations": 3,
+                                         "finetune.run_name": "ud_pseudo",
+                                         "finetune.log_every": 1})
+    w = T.finetune_apr(pc, progress=False)
+    assert w["pseudo_labels"]["iterations"] == 3 and w["best_val"]["step"] == 4
+    rows = [json.loads(x) for x in
+            (Path(pc.run_dir) / "ud_pseudo" / "metrics.jsonl").read_text().splitlines()]
+    logged = [r for r in rows if r.get("split") == "train"]
+    assert logged and all("L_pseudo" in r and "gnorm_pseudo" in r for r in logged), logged[-1]
+    teacher = T.build_apr(pc, "cpu", announce=False)
+    teacher.load_state_dict(start)
+    nerf = T.load_nerf(pc, "cpu")
+    labels = T._pseudo_labels(teacher, nerf, pc, data)
+    assert labels.shape == (data.unlabelled_images.shape[0], 3, 4)
+    assert torch.equal(labels, T._pseudo_labels(teacher, nerf, pc, data))
+    direct = pmrs.refine.refine(nerf, data.unlabelled_images.all(), data.intrinsics,
+                                T.predict(teacher, data.unlabelled_images).float(),
+                                T.settings_of(pc, data), iterations=3).c2w
+    torch.testing.assert_close(labels, direct[:, :3].float(), rtol=0, atol=0)
 
 
 def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path):

@@ -10,8 +10,10 @@
 //! ```
 //!
 //! Optimised per image, all images of a batch at once, by [`Method::Lm`] (the default:
-//! Levenberg-Marquardt on the IRLS-weighted residuals, the Jacobian's 6 columns by forward
-//! differences of renders without gradients, a step kept only if it lowers the loss) or
+//! Levenberg-Marquardt on the IRLS-weighted residuals, a step kept only if it lowers the loss;
+//! the Jacobian's 6 columns from the images, [`Jacobian::Image`]: each pixel's flow at the
+//! render's depth times the image gradient, one render per iteration; or by forward
+//! differences of renders without gradients, [`Jacobian::Differences`], 8 per iteration) or
 //! [`Method::Adam`] (autograd gradients through the renderer; learning rate decayed
 //! exponentially from `lr` to `lr_final` in each level, fresh state per level). Coarse to fine:
 //! `levels` pyramid levels, level `l` at `2^(levels - 1 - l)` times lower resolution. A coarse

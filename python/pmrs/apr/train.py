@@ -51,12 +51,15 @@ rendered *with* gradients with respect to the pose,
 (experiment 6; experiment 5 drops the PoseMap term), plus ``finetune.w_pose * L_pose`` on
 ``finetune.pose_batch`` labelled training images, against whose gradient the other two are
 bounded as in APR training (without that anchor, 40 Adam steps at lr 1e-4 took PMNet from 0.3
-to 2-2.6 units on lego); ``F0`` are the DFNet features of a
-frozen copy of the starting model (DFNet keeps its feature extractor fixed in this stage: with
-the APR's own features the loss could fall by making the two feature maps alike instead of by
-moving the pose). Batch norm stays in evaluation mode (batch 1). ``finetune.select`` keeps the
-last model (default; what fine-tuning produced) or the best training-split validation one.
-This is our reading of the paper's self-supervised objective.
+to 2-2.6 units on lego); ``F0`` are the DFNet features of a frozen copy of the starting model
+(DFNet keeps its feature extractor fixed in this stage: with the APR's own features the loss
+could fall by making the two feature maps alike instead of by moving the pose). Batch norm
+stays in evaluation mode (batch 1). ``finetune.select`` keeps the last model (default; what
+fine-tuning produced) or the best training-split validation one. This is our reading of the
+paper's self-supervised objective. With ``finetune.pseudo_iterations > 0`` (our extension, off
+by default), the starting model's poses of the unlabelled images are first refined against
+the NeRF-P (:mod:`pmrs.refine`) and each step adds ``finetune.w_pseudo * L_pose`` of the
+unlabelled batch against those refined poses.
 
 Predicted 3x4 poses are projected onto SO(3) (SVD) before rendering and before metrics;
 translation errors are reported in dataset units (metres).
@@ -367,6 +370,7 @@ class _RvsPool:
         self.index = -1
         self.views: _Views | None = None
         self.teacher: AprNet | None = None  # PMNet_ud: the frozen starting model's features
+        self.pseudo_c2w: torch.Tensor | None = None  # PMNet_ud: refined pseudo-labels [U, 3, 4]
 
     def get(self, nerf, cfg, data, step, device, ctx: Context | None = None) -> _Views:
         """The pool's views at ``step`` (a collective call in a distributed run)."""
@@ -492,7 +496,10 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsP
     if f.experiment == 6 and f.w_posemap > 0:
         frac["posemap"] = ctx.weight(len(batch))
     # An empty share (batch_size < world size) has the anchor's term alone.
-    terms = _ud_terms(apr, nerf, cfg, data, idx, device, pool.teacher) if idx else {}
+    if pool.pseudo_c2w is not None and f.w_pseudo > 0:
+        frac["pseudo"] = ctx.weight(len(batch))
+    terms = _ud_terms(apr, nerf, cfg, data, idx, device, pool.teacher,
+                      pool.pseudo_c2w) if idx else {}
     if f.w_pose > 0:
         # The L_pose anchor: labelled training images (batch norm in evaluation mode, as for
         # the unlabelled ones) keep the model where its labels are while the self-supervised
@@ -505,16 +512,35 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsP
             lab = apr(_f32(data.train_images[j]).to(device), train=False)
             terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
     return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
-                                  "pose": f.w_pose}, cfg.apr.grad_clip, cfg.apr.max_grad_ratio,
-                     ctx=ctx, frac=frac)
+                                  "pose": f.w_pose, "pseudo": f.w_pseudo}, cfg.apr.grad_clip,
+                     cfg.apr.max_grad_ratio, ctx=ctx, frac=frac)
 
 
-def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher) -> dict[str, torch.Tensor]:
-    """PMNet_ud's self-supervised terms on unlabelled images ``idx``."""
+def _pseudo_labels(teacher: AprNet, nerf, cfg: TrainConfig, data) -> torch.Tensor:
+    """``finetune.pseudo_iterations``: the starting model's poses of the unlabelled images
+    refined against the NeRF-P (:func:`pmrs.refine.refine`, its defaults otherwise, each
+    image's own luminance histogram) ``[U, 3, 4]`` float32. Deterministic, from the starting
+    model, so every rank and a resumed run compute the same labels."""
+    from ..refine import refine  # the refinement module imports the training helpers' peers
+
+    images = data.unlabelled_images.all()
+    init = predict(teacher, images).float()
+    out = refine(nerf, images, data.intrinsics, init.to(nerf.device), settings_of(cfg, data),
+                 iterations=cfg.finetune.pseudo_iterations)
+    return out.c2w[:, :3].float().cpu()
+
+
+def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher,
+              pseudo_c2w: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """PMNet_ud's self-supervised terms on unlabelled images ``idx`` (and, with
+    ``pseudo_c2w``, L_pose against their refined pseudo-labels)."""
     f = cfg.finetune
     images = _f32(data.unlabelled_images[idx]).to(device)
     hist = data.unlabelled_hist[idx].to(device)
     out = apr(images, train=False)
+    pseudo = {}
+    if pseudo_c2w is not None and f.w_pseudo > 0:
+        pseudo["pseudo"] = pose_loss(out.pose, pseudo_c2w[idx].to(device))
     c2w = pose12_to_c2w(out.pose)
     renders = torch.cat([_render_grad(nerf, cfg, data, c2w[i:i + 1], hist[i:i + 1])
                          for i in range(len(idx))], 0)
@@ -530,7 +556,7 @@ def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher) -> dict[str
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    return terms
+    return {**terms, **pseudo}
 
 
 def _sync_buffers(apr: AprNet, ctx) -> None:
@@ -692,6 +718,11 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         teacher = build_apr(cfg, device_name, announce=False)
         teacher.load_state_dict(ckpt.read_tensors(init))
         teacher.set_trainable(False)
+        pseudo_s = 0.0
+        if cfg.finetune.pseudo_iterations > 0:
+            t_ps = time.perf_counter()
+            pseudo = _pseudo_labels(teacher, nerf, cfg, data)
+            pseudo_s = time.perf_counter() - t_ps
     else:
         # The pose head starts at the mean training pose (its weights start near zero): the
         # regressor begins where the mean-pose baseline is and learns the deviations.
@@ -717,6 +748,8 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
     cache, pool = _training_views(cfg, data, ctx), _RvsPool()
     if is_ud:
         pool.teacher = teacher
+        if cfg.finetune.pseudo_iterations > 0:
+            pool.pseudo_c2w = pseudo
     keep_last = is_ud and cfg.finetune.select == "last"
     losses: list[float] = []
     steps = sect.steps
@@ -797,6 +830,9 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                           "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
+    if is_ud and cfg.finetune.pseudo_iterations > 0:
+        summary["pseudo_labels"] = {"iterations": cfg.finetune.pseudo_iterations,
+                                    "s": pseudo_s}
     summary.update(ctx.summary())
     if not interrupted and (best_tensors is not None or
                             (run_dir / "best.safetensors").is_file()):

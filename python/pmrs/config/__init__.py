@@ -150,6 +150,8 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     w_posemap = 1.0
     w_pose = 1.0                  # L_pose anchor on labelled training images
     pose_batch = 8
+    pseudo_iterations = 0         # > 0: refined pseudo-labels of the unlabelled images
+    w_pseudo = 1.0
     init = "apr"                  # the APR run to start from
     select = "last"               # last | val
     log_every = 25

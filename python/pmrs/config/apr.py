@@ -160,6 +160,8 @@ class FinetuneConfig(Section):
         "w_posemap": ge(0, "a number"),
         "w_pose": ge(0, "a number"),
         "pose_batch": ge(1),
+        "pseudo_iterations": ge(0),
+        "w_pseudo": ge(0, "a number"),
         "init": NON_EMPTY,
         "select": one_of(("last", "val")),
         "log_every": ge(1),
@@ -189,6 +191,16 @@ class FinetuneConfig(Section):
     at lr 1e-4 on the self-supervised terms alone took PMNet from 0.3 to 2-2.6 units."""
     pose_batch: int = 8
     """Labelled training images per step for the L_pose anchor (>= 1)."""
+    pseudo_iterations: int = 0
+    """Refined pseudo-labels (0: off, the paper's objective): before the first step, the
+    starting model's pose of every unlabelled image is refined against the NeRF-P by
+    :func:`pmrs.refine.refine` with this many iterations (its defaults otherwise), and
+    fine-tuning adds ``w_pseudo * L_pose`` of the unlabelled batch against those poses: the
+    photometric alignment the self-supervised terms take one gradient step at a time, run to
+    convergence per image and distilled into the APR. Our extension, not the paper's."""
+    w_pseudo: float = 1.0
+    """Weight of the pseudo-label term (with ``pseudo_iterations > 0``), >= 0; like L_rvs it is
+    not bounded against the anchor (it is L_pose on other images)."""
     init: str = "apr"
     """The APR run (sub-folder of ``run_dir``) to start from (its best validation model)."""
     select: str = "last"
