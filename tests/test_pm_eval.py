@@ -254,6 +254,12 @@ def test_refine_paths_agree(apr_run, binary, tmp_path):
     assert a.keys() == b.keys() and len(a) == n
     for name in a:
         assert torch.allclose(a[name], b[name], atol=2e-4), name
+    # --jacobian picks the other Jacobian: other poses from the same start.
+    out_fd = tmp_path / "cli_fd.txt"
+    assert cli_main(["refine", str(path), str(plain), str(out_fd), "--iterations", "2",
+                     "--jacobian", "differences"]) == 0
+    c = dict(read_pose_file(out_fd))
+    assert c.keys() == a.keys() and any(not torch.equal(c[k], b[k]) for k in c)
     # The Localizer refines its own predictions with the same code: as pmrs.refine.refine on
     # the run's NeRF-P, mapped to the dataset frame.
     from pmrs.refine import load_nerf_beside, refine

@@ -55,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--nerf", type=Path, help="the NeRF-P checkpoint [default: the run's]")
     r.add_argument("--iterations", type=int, default=None, help="refinement iterations")
     r.add_argument("--method", choices=["lm", "adam"], default=None)
+    r.add_argument("--jacobian", choices=["image", "differences"], default=None,
+                   help="Levenberg-Marquardt's Jacobian [default: image]")
     r.add_argument("--device", default="cpu")
     w = sub.add_parser("weights", help="pretrained weights")
     wsub = w.add_subparsers(dest="weights_command", required=True)
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             from .refine import RefineOptions, refine_pose_file
 
             changes = {k: v for k, v in (("iterations", args.iterations),
-                                         ("method", args.method)) if v is not None}
+                                         ("method", args.method),
+                                         ("jacobian", args.jacobian)) if v is not None}
             r = refine_pose_file(args.checkpoint, args.poses, args.out, nerf=args.nerf,
                                  options=RefineOptions(**changes), device=args.device)
             print(f"refined {r['frames']} poses ({r['converged']} converged) in {r['s']:.1f} s "
