@@ -77,11 +77,16 @@ def composite(
             if bg.dim() == 0 and values.dim() == 3:
                 bg = bg.expand(values.shape[2]).contiguous()
             background = bg
+    inputs = (sigma, deltas, values, t, background)
     if backend == "auto":
-        backend = "fused" if _fused_eligible(sigma, values, (sigma, deltas, values, t,
-                                                              background)) else "torch"
+        backend = "fused" if _fused_eligible(sigma, values, inputs) else "torch"
     if backend == "fused":
-        return Composited(*_FusedComposite.apply(sigma, deltas, values, t, background))
+        if _needs_grad(inputs):
+            return Composited(*_FusedComposite.apply(sigma, deltas, values, t, background))
+        # No graph to record (renders, inference): the kernel's outputs as they are, without
+        # the autograd function's bookkeeping.
+        return Composited(*_core.composite(sigma, deltas, values, t=t, background=background,
+                                           backend="fused"))
     return Composited(*_core.composite(sigma, deltas, values, t=t, background=background,
                                        backend=backend))
 
@@ -97,9 +102,12 @@ def _fused_eligible(sigma: object, values: object, inputs: tuple) -> bool:
             and sigma.device.type == "cpu" and sigma.dtype == torch.float32
             and values.dim() == 3):
         return False
-    grad = torch.is_grad_enabled() and any(
+    return not _needs_grad(inputs) or values.shape[2] <= FUSED_MAX_AUTO_CHANNELS
+
+
+def _needs_grad(inputs: tuple) -> bool:
+    return torch.is_grad_enabled() and any(
         isinstance(x, torch.Tensor) and x.requires_grad for x in inputs)
-    return not grad or values.shape[2] <= FUSED_MAX_AUTO_CHANNELS
 
 
 class _FusedComposite(torch.autograd.Function):
