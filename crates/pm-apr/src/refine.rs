@@ -1019,7 +1019,7 @@ fn group_loss(
     // [g, 3, 4] @ [g, 4, 4] -> [g, 3, 4]: the right increment.
     let pose = c2w0.f_index_select(0, sel)?.f_matmul(&se3::se3_exp(xi)?)?;
     if !level.full {
-        let r = sampled_residual(
+        let r = sampled_render(
             model,
             &pose,
             level.intr,
@@ -1029,7 +1029,8 @@ fn group_loss(
             &level.seeds,
             settings,
             cfg,
-        )?;
+        )?
+        .r;
         return Ok(cfg.robust.apply(&r)?.f_mean_dim(1, false, None)?);
     }
     let sigma = if level.finest { 0.0 } else { cfg.blur_sigma };
@@ -1498,23 +1499,6 @@ fn image_loss(rgb: &Tensor, target: &Tensor, robust: &Robust) -> Result<Tensor> 
         .f_mean_dim(1, false, None)?)
 }
 
-/// The colour residuals `[g, 3 n]` (render - image) of `cfg.pixels` random pixels per image
-/// of a group (pixel streams `seeds`).
-#[allow(clippy::too_many_arguments)]
-fn sampled_residual(
-    model: &NerfModel,
-    pose: &Tensor,
-    lk: &Intrinsics,
-    target: &Tensor,
-    hist: &Tensor,
-    sel: &Tensor,
-    seeds: &[u64],
-    settings: &RenderSettings,
-    cfg: &RefineConfig,
-) -> Result<Tensor> {
-    Ok(sampled_render(model, pose, lk, target, hist, sel, seeds, settings, cfg)?.r)
-}
-
 /// What [`sampled_render`] returns for a group of `g` images and `n` pixels each.
 struct SampledRender {
     /// Colour residuals (render - image) `[g, 3 n]`.
@@ -1818,13 +1802,36 @@ mod tests {
         }
     }
 
-    #[test]
-    fn recovers_the_pose_of_its_own_render_and_is_deterministic() {
+    /// The model, the true pose, its render as the query and a perturbed start with its
+    /// errors (translation, degrees): the recovery tests' set-up.
+    fn own_render_and_start() -> (NerfModel, Tensor, Tensor, Tensor, (f64, f64)) {
         let m = model(Kind::Float);
         let p = pose(Kind::Float);
         let img = target(&m, &p);
         let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
-        let (t0, r0) = errors(&init, &p);
+        let e = errors(&init, &p);
+        (m, p, img, init, e)
+    }
+
+    /// Refine the perturbed start of [`own_render_and_start`] twice with `cfg`: within
+    /// `bound` times the start's errors in translation and rotation, the poses bit-identical.
+    fn recover_twice(cfg: &RefineConfig, bound: f64) -> (RefineOutput, RefineOutput) {
+        let (m, p, img, init, (t0, r0)) = own_render_and_start();
+        let run =
+            || refine(&m, &img, &intr(), &init, None, &settings(), cfg, None).expect("refine");
+        let a = run();
+        let (t1, r1) = errors(&a.c2w, &p);
+        assert!(
+            t1 < bound * t0 && r1 < bound * r0,
+            "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg"
+        );
+        let b = run();
+        assert!(a.c2w.equal(&b.c2w));
+        (a, b)
+    }
+
+    #[test]
+    fn recovers_the_pose_of_its_own_render_and_is_deterministic() {
         // Random pixels drawn afresh each iteration (so that the seed matters), half of the
         // budget at the coarse level; the Python twin covers the default schedule. The
         // Jacobian by differences: this random field is a fog, not the surfaces the image
@@ -1839,23 +1846,15 @@ mod tests {
             jacobian: Jacobian::Differences,
             ..Default::default()
         };
-        let run =
-            || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None).expect("refine");
-        let a = run();
-        let (t1, r1) = errors(&a.c2w, &p);
-        assert!(
-            t1 < 0.1 * t0 && r1 < 0.1 * r0,
-            "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg"
-        );
+        let (a, b) = recover_twice(&cfg, 0.1);
+        let (m, _, img, init, _) = own_render_and_start();
         assert_eq!(a.c2w.size(), vec![1, 3, 4]);
         assert_eq!(a.losses.size(), vec![1, 30]);
         assert_eq!(
             a.iterations.iter().sum::<i64>(),
             a.losses.isfinite().sum(Kind::Int64).int64_value(&[])
         );
-        // Bit-identical for the same seed, different for another.
-        let b = run();
-        assert!(a.c2w.equal(&b.c2w));
+        // Bit-identical for the same seed (poses: recover_twice), different for another.
         assert!(a
             .losses
             .nan_to_num(-1.0, None, None)
@@ -2029,27 +2028,13 @@ mod tests {
         // image Jacobian's flow (from the render's expected depth) is only approximate here:
         // at full resolution it still brings the pose within a fifth of its start (on lego
         // it beats the differences, BENCHMARKS.md, *refinement*).
-        let m = model(Kind::Float);
-        let p = pose(Kind::Float);
-        let img = target(&m, &p);
-        let init = perturbed(&p, [0.02, -0.015, 0.015, 0.01, -0.015, 0.01]);
-        let (t0, r0) = errors(&init, &p);
         let cfg = RefineConfig {
             iterations: 30,
             levels: 1,
             jacobian: Jacobian::Image,
             ..Default::default()
         };
-        let run =
-            || refine(&m, &img, &intr(), &init, None, &settings(), &cfg, None).expect("refine");
-        let a = run();
-        let (t1, r1) = errors(&a.c2w, &p);
-        assert!(
-            t1 < 0.2 * t0 && r1 < 0.2 * r0,
-            "from {t0:.4} / {r0:.3} deg to {t1:.4} / {r1:.3} deg"
-        );
-        let b = run();
-        assert!(a.c2w.equal(&b.c2w));
+        let (a, b) = recover_twice(&cfg, 0.2);
         assert_eq!(a.iterations, b.iterations);
     }
 
