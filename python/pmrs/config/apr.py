@@ -197,7 +197,9 @@ class FinetuneConfig(Section):
     :func:`pmrs.refine.refine` with this many iterations (its defaults otherwise), and
     fine-tuning adds ``w_pseudo * L_pose`` of the unlabelled batch against those poses: the
     photometric alignment the self-supervised terms take one gradient step at a time, run to
-    convergence per image and distilled into the APR. Our extension, not the paper's."""
+    convergence per image and distilled into the APR. Our extension, not the paper's; on lego
+    (3 seeds, BENCHMARKS.md, *issue 14* follow-ups) it did not pay: 0.304 / 3.82 deg against
+    Exp. 6's 0.272 / 3.38."""
     w_pseudo: float = 1.0
     """Weight of the pseudo-label term (with ``pseudo_iterations > 0``), >= 0; like L_rvs it is
     not bounded against the anchor (it is L_pose on other images)."""
