@@ -245,6 +245,7 @@ def test_refine_paths_agree(apr_run, binary, tmp_path):
     ref = rep["refined"]
     n = rep["data"]["n_frames"]
     assert ref["iterations"] == 2 and len(ref["frames"]) == n and ref["summary"]["n"] == n
+    assert ref["jacobian"] == "image"
     assert 0.0 <= ref["converged_fraction"] <= 1.0
     # The CLI on pm-eval's (unrefined) pose file gives the same refined poses.
     out = tmp_path / "cli.txt"
@@ -260,6 +261,15 @@ def test_refine_paths_agree(apr_run, binary, tmp_path):
                      "--jacobian", "differences"]) == 0
     c = dict(read_pose_file(out_fd))
     assert c.keys() == a.keys() and any(not torch.equal(c[k], b[k]) for k in c)
+    # ... as pm-eval's --refine-jacobian does.
+    r = run(binary, "--checkpoint", path, "--refine", 2, "--refine-jacobian", "differences",
+            "--poses", tmp_path / "refined_fd.txt", "--quiet", timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = dict(read_pose_file(tmp_path / "refined_fd.txt"))
+    for name in c:
+        assert torch.allclose(c[name], d[name], atol=2e-4), name
+    r = run(binary, "--checkpoint", path, "--refine", 1, "--refine-jacobian", "secant")
+    assert r.returncode == 2 and "refine-jacobian" in r.stderr and "secant" in r.stderr, r.stderr
     # The Localizer refines its own predictions with the same code: as pmrs.refine.refine on
     # the run's NeRF-P, mapped to the dataset frame.
     from pmrs.refine import load_nerf_beside, refine

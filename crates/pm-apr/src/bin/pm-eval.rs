@@ -142,6 +142,11 @@ struct Cli {
     /// APR's, written as "refined" in --json, and --poses then holds the refined poses.
     #[arg(long, value_name = "N", default_value_t = 0)]
     refine: u32,
+    /// Levenberg-Marquardt's Jacobian for --refine: "image" (each pixel's flow at the render's
+    /// depth times the image gradient, one render per iteration) or "differences" (forward
+    /// differences of renders, 8 per iteration).
+    #[arg(long, value_name = "KIND", default_value = "image")]
+    refine_jacobian: String,
     /// The NeRF-P checkpoint for --refine [default: the one the APR checkpoint records, else
     /// the newest in <checkpoint folder>/../checkpoints].
     #[arg(long, value_name = "FILE")]
@@ -333,6 +338,8 @@ fn run(cli: &Cli) -> Result<()> {
         let settings = eval::refine_settings(&ck_keep, &nerf_ck)?;
         let config = pm_apr::RefineConfig {
             iterations: i64::from(cli.refine),
+            jacobian: pm_apr::Jacobian::from_name(&cli.refine_jacobian)
+                .context("--refine-jacobian")?,
             ..Default::default()
         };
         let eval::Refined {
@@ -358,6 +365,7 @@ fn run(cli: &Cli) -> Result<()> {
         refined = Some(eval::RefinedEntry {
             nerf_checkpoint: nerf_path.display().to_string(),
             iterations: cli.refine,
+            jacobian: config.jacobian.name().to_string(),
             summary: (&s).into(),
             converged_fraction: converged.iter().filter(|&&c| c).count() as f64
                 / converged.len().max(1) as f64,

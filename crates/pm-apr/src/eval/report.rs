@@ -213,6 +213,8 @@ pub struct RefinedEntry {
     pub nerf_checkpoint: String,
     /// The iteration budget.
     pub iterations: u32,
+    /// Levenberg-Marquardt's Jacobian (`"image"` or `"differences"`).
+    pub jacobian: String,
     /// Errors of the refined poses.
     pub summary: SummaryEntry,
     /// Share of frames that met the stopping rule.
