@@ -267,30 +267,36 @@ fn forward_typed<T: Real>(
                     }),
                     bg_per_ray,
                 };
+                let mut out = Outs {
+                    v: ov,
+                    w: ow,
+                    tr: otr,
+                    op: oop,
+                    depth: od,
+                };
                 if c == 3 {
-                    return forward_rgb(&rays, ov, ow, otr, oop, od, avx2);
+                    return forward_rgb(&rays, &mut out, avx2);
                 }
-                let (oop, od) = (&mut oop[0], &mut od[0]);
                 #[cfg(target_arch = "x86_64")]
                 {
                     // SAFETY (inside the enclosing unsafe block): has_avx512() / has_avx2()
                     // checked the CPU. Narrow values (C < 3) keep the AVX2 code.
                     if avx512 && c > 3 {
                         return if wide {
-                            forward_ray_avx512::<T, 256>(&rays, ov, ow, otr, oop, od)
+                            forward_ray_avx512::<T, 256>(&rays, &mut out)
                         } else {
-                            forward_ray_avx512::<T, 128>(&rays, ov, ow, otr, oop, od)
+                            forward_ray_avx512::<T, 128>(&rays, &mut out)
                         };
                     }
                     if avx2 {
                         return if wide {
-                            forward_ray_avx2::<T, 64>(&rays, ov, ow, otr, oop, od)
+                            forward_ray_avx2::<T, 64>(&rays, &mut out)
                         } else {
-                            forward_ray_avx2::<T, 32>(&rays, ov, ow, otr, oop, od)
+                            forward_ray_avx2::<T, 32>(&rays, &mut out)
                         };
                     }
                 }
-                forward_ray::<T, 32>(&rays, ov, ow, otr, oop, od)
+                forward_ray::<T, 32>(&rays, &mut out)
             })
             .min()
     };
@@ -382,6 +388,31 @@ impl<'a, T> Rays<'a, T> {
     }
 }
 
+/// Outputs of consecutive rays, each `n` samples and `c` channels: composited values `v`
+/// (`c` per ray), weights `w` and transmittance `tr` (`n` per ray), opacity `op` and depth
+/// (one per ray).
+struct Outs<'a, T> {
+    v: &'a mut [T],
+    w: &'a mut [T],
+    tr: &'a mut [T],
+    op: &'a mut [T],
+    depth: &'a mut [T],
+}
+
+impl<T> Outs<'_, T> {
+    /// Ray `j` of these (`n` samples, `c` channels each) on its own.
+    fn ray(&mut self, j: usize, n: usize, c: usize) -> Outs<'_, T> {
+        let rn = j * n..(j + 1) * n;
+        Outs {
+            v: &mut self.v[j * c..(j + 1) * c],
+            w: &mut self.w[rn.clone()],
+            tr: &mut self.tr[rn],
+            op: &mut self.op[j..j + 1],
+            depth: &mut self.depth[j..j + 1],
+        }
+    }
+}
+
 /// The least of the problems found (the caller's reduction over rays takes the least too).
 fn least(bad: impl IntoIterator<Item = Option<Bad>>) -> Option<Bad> {
     bad.into_iter().flatten().min()
@@ -406,10 +437,9 @@ fn ray_transmissions<T: Real>(s: &[T], d: &[T], out_w: &mut [T]) -> Option<Bad> 
     bad
 }
 
-/// The end of a ray whose composited values are in `out_v`: checks `t`, blends the
-/// background in with the leftover transmittance, checks the values, writes opacity and
+/// The end of one ray (`out`) whose composited values are in `out.v`: checks `t`, blends
+/// the background in with the leftover transmittance, checks the values, writes opacity and
 /// depth. `bad`: what the earlier passes found (it wins).
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn ray_finish<T: Real>(
     mut bad: Option<Bad>,
@@ -417,10 +447,9 @@ fn ray_finish<T: Real>(
     bg: Option<&[T]>,
     opacity: T,
     depth: T,
-    out_v: &mut [T],
-    out_op: &mut T,
-    out_depth: &mut T,
+    out: &mut Outs<'_, T>,
 ) -> Option<Bad> {
+    let out_v = &mut *out.v;
     if let Some(t) = t {
         if bad.is_none() && !t.iter().all(|x| x.is_finite()) {
             bad = Some(Bad::TNotFinite);
@@ -438,62 +467,36 @@ fn ray_finish<T: Real>(
     if bad.is_none() && !out_v.iter().all(|x| x.is_finite()) {
         bad = Some(Bad::ValuesNotFinite);
     }
-    *out_op = opacity;
-    *out_depth = depth;
+    out.op[0] = opacity;
+    out.depth[0] = depth;
     bad
 }
 
-/// The colour forward (`C = 3`) of consecutive rays (`out_op.len()` of them, at most
+/// The colour forward (`C = 3`) of consecutive rays (`out.op.len()` of them, at most
 /// [`RGB_GROUP`]): a full group in lock-step, a partial last one ray by ray.
-#[allow(clippy::too_many_arguments)]
-fn forward_rgb<T: Real>(
-    rays: &Rays<'_, T>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut [T],
-    out_depth: &mut [T],
-    avx2: bool,
-) -> Option<Bad> {
-    let k = out_op.len();
+fn forward_rgb<T: Real>(rays: &Rays<'_, T>, out: &mut Outs<'_, T>, avx2: bool) -> Option<Bad> {
+    let k = out.op.len();
     if k == RGB_GROUP {
-        return run_rgb_group::<T, RGB_GROUP>(rays, out_v, out_w, out_tr, out_op, out_depth, avx2);
+        return run_rgb_group::<T, RGB_GROUP>(rays, out, avx2);
     }
-    let n = out_w.len() / k;
-    least((0..k).map(|j| {
-        let rn = j * n..(j + 1) * n;
-        run_rgb_group::<T, 1>(
-            &rays.ray(j, n, 3),
-            &mut out_v[3 * j..3 * j + 3],
-            &mut out_w[rn.clone()],
-            &mut out_tr[rn],
-            &mut out_op[j..j + 1],
-            &mut out_depth[j..j + 1],
-            avx2,
-        )
-    }))
+    let n = out.w.len() / k;
+    least((0..k).map(|j| run_rgb_group::<T, 1>(&rays.ray(j, n, 3), &mut out.ray(j, n, 3), avx2)))
 }
 
 /// [`forward_rgb_group`], compiled for AVX2 + FMA when `avx2`.
 #[inline(always)]
 fn run_rgb_group<T: Real, const G: usize>(
     rays: &Rays<'_, T>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut [T],
-    out_depth: &mut [T],
+    out: &mut Outs<'_, T>,
     avx2: bool,
 ) -> Option<Bad> {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: the caller's has_avx2() checked the CPU.
-        return unsafe {
-            forward_rgb_group_avx2::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
-        };
+        return unsafe { forward_rgb_group_avx2::<T, G>(rays, out) };
     }
     let _ = avx2;
-    forward_rgb_group::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
+    forward_rgb_group::<T, G>(rays, out)
 }
 
 /// The forward pass of `G` consecutive colour rays, their transmittance scans in lock-step.
@@ -503,13 +506,10 @@ fn run_rgb_group<T: Real, const G: usize>(
 #[inline(always)]
 fn forward_rgb_group<T: Real, const G: usize>(
     rays: &Rays<'_, T>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut [T],
-    out_depth: &mut [T],
+    out: &mut Outs<'_, T>,
 ) -> Option<Bad> {
-    let n = out_w.len() / G;
+    let n = out.w.len() / G;
+    let (out_w, out_tr) = (&mut *out.w, &mut *out.tr);
     let (d, v) = (rays.d, rays.v);
     let mut bad: [Option<Bad>; G] = [None; G];
     for (j, b) in bad.iter_mut().enumerate() {
@@ -544,18 +544,9 @@ fn forward_rgb_group<T: Real, const G: usize>(
     }
     for j in 0..G {
         let one = rays.ray(j, n, 3);
-        let ov = &mut out_v[3 * j..3 * j + 3];
-        ov.copy_from_slice(&[a[j], b[j], cc[j]]);
-        bad[j] = ray_finish(
-            bad[j],
-            one.t,
-            one.bg,
-            opacity[j],
-            depth[j],
-            ov,
-            &mut out_op[j],
-            &mut out_depth[j],
-        );
+        let mut o = out.ray(j, n, 3);
+        o.v.copy_from_slice(&[a[j], b[j], cc[j]]);
+        bad[j] = ray_finish(bad[j], one.t, one.bg, opacity[j], depth[j], &mut o);
     }
     least(bad)
 }
@@ -568,13 +559,9 @@ fn forward_rgb_group<T: Real, const G: usize>(
 #[target_feature(enable = "avx2,fma")]
 unsafe fn forward_rgb_group_avx2<T: Real, const G: usize>(
     rays: &Rays<'_, T>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut [T],
-    out_depth: &mut [T],
+    out: &mut Outs<'_, T>,
 ) -> Option<Bad> {
-    forward_rgb_group::<T, G>(rays, out_v, out_w, out_tr, out_op, out_depth)
+    forward_rgb_group::<T, G>(rays, out)
 }
 
 /// `out = sum_i w_i v_i` over the samples `i` (rows of `v`, `out.len()` wide), skipping zero
@@ -620,13 +607,10 @@ fn accumulate<T: Real, const BLOCK: usize>(out: &mut [T], w: &[T], v: &[T]) {
 #[inline(always)]
 fn forward_ray<T: Real, const BLOCK: usize>(
     rays: &Rays<'_, T>,
-    out_v: &mut [T],
-    out_w: &mut [T],
-    out_tr: &mut [T],
-    out_op: &mut T,
-    out_depth: &mut T,
+    out: &mut Outs<'_, T>,
 ) -> Option<Bad> {
     let (d, t) = (rays.d, rays.t);
+    let (out_w, out_tr) = (&mut *out.w, &mut *out.tr);
     let bad = ray_transmissions(rays.s, d, out_w);
     let mut trans = T::ONE;
     let mut opacity = T::ZERO;
@@ -646,8 +630,8 @@ fn forward_ray<T: Real, const BLOCK: usize>(
         dist += d[i];
         trans = trans * e;
     }
-    accumulate::<T, BLOCK>(out_v, out_w, rays.v);
-    ray_finish(bad, t, rays.bg, opacity, depth, out_v, out_op, out_depth)
+    accumulate::<T, BLOCK>(out.v, out.w, rays.v);
+    ray_finish(bad, t, rays.bg, opacity, depth, out)
 }
 
 /// `$name`: [`forward_ray`] compiled with the target features `$features`.
@@ -661,13 +645,9 @@ macro_rules! forward_ray_with {
         #[target_feature(enable = $features)]
         unsafe fn $name<T: Real, const BLOCK: usize>(
             rays: &Rays<'_, T>,
-            out_v: &mut [T],
-            out_w: &mut [T],
-            out_tr: &mut [T],
-            out_op: &mut T,
-            out_depth: &mut T,
+            out: &mut Outs<'_, T>,
         ) -> Option<Bad> {
-            forward_ray::<T, BLOCK>(rays, out_v, out_w, out_tr, out_op, out_depth)
+            forward_ray::<T, BLOCK>(rays, out)
         }
     };
 }
