@@ -650,25 +650,22 @@ impl Eval {
 
     /// Groups of one image joined (all with or all without `geo`).
     fn join(rows: &[&Eval]) -> Result<Eval> {
-        let cat = |f: &dyn Fn(&Eval) -> &Tensor| -> Result<Tensor> {
-            Ok(Tensor::f_cat(
-                &rows.iter().map(|e| f(e)).collect::<Vec<_>>(),
-                0,
-            )?)
-        };
-        let geo = if rows.iter().all(|e| e.geo.is_some()) {
-            let part = |k: usize| {
-                cat(&|e: &Eval| {
-                    let g = e.geo.as_ref().expect("checked");
-                    [&g.0, &g.1, &g.2, &g.3][k]
-                })
-            };
-            Some((part(0)?, part(1)?, part(2)?, part(3)?))
-        } else {
-            None
+        let cat = |v: Vec<&Tensor>| -> Result<Tensor> { Ok(Tensor::f_cat(&v, 0)?) };
+        let geo = match rows
+            .iter()
+            .map(|e| e.geo.as_ref())
+            .collect::<Option<Vec<_>>>()
+        {
+            Some(g) => Some((
+                cat(g.iter().map(|x| &x.0).collect())?,
+                cat(g.iter().map(|x| &x.1).collect())?,
+                cat(g.iter().map(|x| &x.2).collect())?,
+                cat(g.iter().map(|x| &x.3).collect())?,
+            )),
+            None => None,
         };
         Ok(Eval {
-            r: cat(&|e: &Eval| &e.r)?,
+            r: cat(rows.iter().map(|e| &e.r).collect())?,
             geo,
         })
     }
@@ -682,6 +679,8 @@ struct LmLevel<'a> {
     sigma: f64,
     /// The query images' gradients `[B, h, w, 3]` ([`Jacobian::Image`]).
     tgrad: Option<(Tensor, Tensor)>,
+    /// The level's pixel centres `[1, h w, 2]` ([`Jacobian::Image`] on whole level images).
+    grid: Option<Tensor>,
 }
 
 /// Evaluate the images `sel` of a level at `poses` `[g, 3, 4]` (pixel streams `seeds`),
@@ -705,8 +704,8 @@ fn lm_eval(
             render_full(model, poses, lk, lv.rays.up, hist, sel, settings, lv.sigma)?;
         let tgt = lv.target.f_index_select(0, sel)?;
         let r = blurred.f_sub(&tgt)?.f_flatten(1, -1)?;
-        let geo = match (&lv.tgrad, geo) {
-            (Some((tu, tv)), true) => {
+        let geo = match (&lv.tgrad, &lv.grid, geo) {
+            (Some((tu, tv)), Some(grid), true) => {
                 // ESM: the mean of the render's and the query image's gradients.
                 let (ru, rv) = image_gradient(&blurred)?;
                 let mean = |a: &Tensor, t: &Tensor| -> Result<Tensor> {
@@ -714,9 +713,7 @@ fn lm_eval(
                         .f_mul_scalar(0.5)?
                         .f_reshape([g, -1, 3])?)
                 };
-                let uv = pixel_grid(lk, (poses.f_kind()?, poses.device()))?
-                    .f_reshape([1, -1, 2])?
-                    .f_expand([g, -1, 2], false)?;
+                let uv = grid.f_expand([g, -1, 2], false)?;
                 Some((uv, mean(&ru, tu)?, mean(&rv, tv)?, dist.f_reshape([g, -1])?))
             }
             _ => None,
@@ -782,6 +779,11 @@ fn refine_lm(
                 None
             };
             let rays = level_rays(cfg, intr, &lk, factor);
+            let grid = if image_jac && rays.full {
+                Some(pixel_grid(&lk, (kind, device))?.f_reshape([1, -1, 2])?)
+            } else {
+                None
+            };
             // Renders per image and iteration, all within `chunk` rays: 8 with differences,
             // at most 2 with the image Jacobian (the current pose when not kept, the step).
             let per_it = if image_jac { 2 } else { 8 };
@@ -792,6 +794,7 @@ fn refine_lm(
                 rays,
                 sigma: if finest { 0.0 } else { cfg.blur_sigma },
                 tgrad,
+                grid,
             };
             // Image Jacobian: each image's evaluation at its current pose, kept from the
             // step that moved it there (valid while the pixels stay: not with `resample` at

@@ -86,6 +86,7 @@ from ..nerf import NerfModel
 from ..nerf import checkpoint as ckpt
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
 from ..nerf.train import build_model, load_run_scene, resolve_device, settings_of
+from ..refine import refine
 from .. import distributed
 from ..distributed import Context
 from ..store import Field, LazyRows, image_rows, to_u8
@@ -521,8 +522,6 @@ def _pseudo_labels(teacher: AprNet, nerf, cfg: TrainConfig, data) -> torch.Tenso
     refined against the NeRF-P (:func:`pmrs.refine.refine`, its defaults otherwise, each
     image's own luminance histogram) ``[U, 3, 4]`` float32. Deterministic, from the starting
     model, so every rank and a resumed run compute the same labels."""
-    from ..refine import refine  # the refinement module imports the training helpers' peers
-
     images = data.unlabelled_images.all()
     init = predict(teacher, images).float()
     out = refine(nerf, images, data.intrinsics, init.to(nerf.device), settings_of(cfg, data),
@@ -538,9 +537,6 @@ def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher,
     images = _f32(data.unlabelled_images[idx]).to(device)
     hist = data.unlabelled_hist[idx].to(device)
     out = apr(images, train=False)
-    pseudo = {}
-    if pseudo_c2w is not None and f.w_pseudo > 0:
-        pseudo["pseudo"] = pose_loss(out.pose, pseudo_c2w[idx].to(device))
     c2w = pose12_to_c2w(out.pose)
     renders = torch.cat([_render_grad(nerf, cfg, data, c2w[i:i + 1], hist[i:i + 1])
                          for i in range(len(idx))], 0)
@@ -556,7 +552,9 @@ def _ud_terms(apr, nerf, cfg, data, idx: list[int], device, teacher,
         pm_a = _posemap(nerf, cfg, data, c2w, hist, grad=True)
         pm_b = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose), hist, grad=True)
         terms["posemap"] = posemap_loss(pm_a, pm_b)
-    return {**terms, **pseudo}
+    if pseudo_c2w is not None and f.w_pseudo > 0:
+        terms["pseudo"] = pose_loss(out.pose, pseudo_c2w[idx].to(device))
+    return terms
 
 
 def _sync_buffers(apr: AprNet, ctx) -> None:
@@ -718,11 +716,6 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         teacher = build_apr(cfg, device_name, announce=False)
         teacher.load_state_dict(ckpt.read_tensors(init))
         teacher.set_trainable(False)
-        pseudo_s = 0.0
-        if cfg.finetune.pseudo_iterations > 0:
-            t_ps = time.perf_counter()
-            pseudo = _pseudo_labels(teacher, nerf, cfg, data)
-            pseudo_s = time.perf_counter() - t_ps
     else:
         # The pose head starts at the mean training pose (its weights start near zero): the
         # regressor begins where the mean-pose baseline is and learns the deviations.
@@ -746,10 +739,13 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         save_config(cfg, run_dir / "config.toml")
     log = RunLog(run_dir, purge_step=done if resume else None) if ctx.main else NullLog()
     cache, pool = _training_views(cfg, data, ctx), _RvsPool()
+    pseudo_s = 0.0
     if is_ud:
         pool.teacher = teacher
         if cfg.finetune.pseudo_iterations > 0:
-            pool.pseudo_c2w = pseudo
+            t_ps = time.perf_counter()
+            pool.pseudo_c2w = _pseudo_labels(teacher, nerf, cfg, data)
+            pseudo_s = time.perf_counter() - t_ps
     keep_last = is_ud and cfg.finetune.select == "last"
     losses: list[float] = []
     steps = sect.steps
@@ -830,7 +826,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
                                           "last": mean_or_nan(losses[-5:]),
                                           "steps": len(losses)},
                                "best_val": best, "mean_pose_baseline": mean_pose_baseline(data)}
-    if is_ud and cfg.finetune.pseudo_iterations > 0:
+    if pool.pseudo_c2w is not None:
         summary["pseudo_labels"] = {"iterations": cfg.finetune.pseudo_iterations,
                                     "s": pseudo_s}
     summary.update(ctx.summary())
