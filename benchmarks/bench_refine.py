@@ -99,6 +99,22 @@ def ensure_runs(scene: str, quick: bool, out: Path, overrides: dict | None = Non
     return cfg
 
 
+def heldout_nerf(cfg):
+    """The config of a colour-only NeRF (stage 1 of ``cfg``, no stage 2) trained without the
+    APR's validation frames (``data.hold_out_val``) in ``<run_dir>_heldout``, trained if
+    missing: the validation frames are then novel views to it, as the test frames are to the
+    NeRF-P, and refinement settings chosen on them meet the bias a test frame meets."""
+    hcfg = replace(cfg, **{"run_dir": f"{cfg.run_dir}_heldout", "data.hold_out_val": True,
+                           "stage2.steps": 0})
+    try:
+        T.load_nerf(hcfg, "cpu")
+    except CheckpointError:
+        print(f"  training a colour-only NeRF without the validation frames in "
+              f"{hcfg.run_dir}", flush=True)
+        train(hcfg, progress=False)
+    return hcfg
+
+
 def medians(c2w: torch.Tensor, gt: torch.Tensor, scale: float) -> dict:
     t, r = pm_metrics.pose_errors(c2w.double(), gt.double())
     t = t / scale
@@ -134,17 +150,18 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
               parts: tuple[str, ...] = PARTS, split: str = "test") -> dict:
     """One scene; ``extras``: also the Adam comparison and the basin; ``parts``: which of
     :data:`PARTS` to run (the floor needs the second budget's run); ``split``: ``"test"``
-    (the labelled test frames, what is reported) or ``"val"`` (the training split's
+    (the labelled test frames, what is reported), ``"val"`` (the training split's
     validation frames, for choosing settings: the Exp. 4 model was selected on them and the
     NeRF-P saw them in training, so their figures are optimistic, but no test frame is
-    looked at)."""
+    looked at) or ``"heldout"`` (the validation frames against a colour-only NeRF trained
+    without them, :func:`heldout_nerf`: novel views, as the test frames are)."""
     cfg = ensure_runs(scene, quick, runs, overrides)
     data = T.load_apr_data(cfg)
-    nerf = T.load_nerf(cfg, "cpu")
+    nerf = T.load_nerf(heldout_nerf(cfg) if split == "heldout" else cfg, "cpu")
     apr = T.build_apr(cfg, "cpu", announce=False)
     apr.load_state_dict(ckpt.read_tensors(Path(cfg.run_dir) / "exp4_s0" / "best.safetensors"))
     frames, frames_c2w = (data.test_images, data.test_c2w) if split == "test" else \
-        (data.val_images, data.val_c2w)
+        (data.val_images, data.val_c2w)  # "val", "heldout"
     n_all = frames.shape[0]
     idx = torch.linspace(0, n_all - 1, min(n_images, n_all)).round().long().unique()
     images, gt = frames[idx], frames_c2w[idx].double()
@@ -275,8 +292,10 @@ def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
             and k.count("_") == 2)
         sc = res["scene"]
         a, rt = res["init"]["apr"], res["init"]["retrieval"]
-        frames = "training-split validation frames" if res.get("split") == "val" else \
-            "labelled test frames"
+        frames = {"val": "training-split validation frames",
+                  "heldout": "training-split validation frames, against a colour-only NeRF "
+                             "trained without them"}.get(res.get("split", "test"),
+                                                         "labelled test frames")
         lines += [f"**{sc}** ({res['images']} {frames}, "
                   f"{res['resolution'][0]}x{res['resolution'][1]}; medians in dataset units / "
                   "deg; 'under' = share under 0.05 units and 1 deg)", "",
@@ -345,9 +364,11 @@ def main() -> None:
     p.add_argument("--merge", type=Path, action="append", default=[], metavar="JSON",
                    help="results of an earlier run (its --json) to merge this run's into, "
                         "scene by scene; this run's parts win")
-    p.add_argument("--split", choices=("test", "val"), default="test",
-                   help="frames to refine: the labelled test frames (reported) or the "
-                        "training split's validation frames (for choosing settings)")
+    p.add_argument("--split", choices=("test", "val", "heldout"), default="test",
+                   help="frames to refine: the labelled test frames (reported), the "
+                        "training split's validation frames (for choosing settings), or "
+                        "those frames against a colour-only NeRF trained without them "
+                        "(novel views; trained in <run_dir>_heldout if missing)")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     parts = tuple(x for x in args.parts.split(",") if x)

@@ -17,6 +17,7 @@ import pmrs
 from pmrs import nerf
 from pmrs.nerf import checkpoint as ckpt
 from pmrs import config as cfgmod
+from pmrs.apr import train as T
 from pmrs.nerf.train import evaluate_psnr, load_scene_tensors, train
 
 SMALL = dict(width=16, depth=3, skip=1, pos_freqs=3, dir_freqs=2, appearance_dim=4,
@@ -250,6 +251,42 @@ def test_short_training_lowers_loss_and_raises_psnr(tiny_dataset, tmp_path):
     assert list((run / "tb").glob("events.out.tfevents.*"))
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["global_step"] for x in lines] == [50, 100, 104, 108]
+
+
+def test_hold_out_val_trains_the_nerf_without_the_apr_validation_frames(tiny_dataset,
+                                                                        tmp_path):
+    from pmrs.nerf.train import validation_frames
+
+    full = load_scene_tensors(tiny_config(tiny_dataset, tmp_path / "a"), tmp_path / "a")
+    cfg = tiny_config(tiny_dataset, tmp_path / "b", **{"data.hold_out_val": "true",
+                                                        "apr.val_stride": 5})
+    held = load_scene_tensors(cfg, tmp_path / "b")
+    n = full.c2w.shape[0]
+    val = validation_frames(n, 5)
+    assert val == [4, 9, 14, 19] and n == 24
+    keep = [i for i in range(n) if i not in val]
+    assert held.c2w.shape[0] == len(keep)
+    assert torch.equal(held.c2w, full.c2w[keep])
+    assert torch.equal(held.focal, full.focal[keep])
+    for j, i in enumerate(keep):
+        assert torch.equal(held.images[j], full.images[i])
+        assert torch.equal(held.histograms[j], full.histograms[i])
+    # The APR's validation split is the frames the NeRF did not see.
+    data = T.load_apr_data(cfg)
+    assert torch.equal(data.val_c2w, full.c2w[val])
+
+
+def test_a_colour_only_nerf_is_finished_after_stage_one(tiny_dataset, tmp_path):
+    cfg = tiny_config(tiny_dataset, tmp_path / "run", **{"stage1.steps": 4, "stage2.steps": 0,
+                                                          "stage1.checkpoint_every": 2})
+    with pytest.raises(pmrs.CheckpointError, match="no NeRF checkpoint"):
+        T.load_nerf(cfg, "cpu")
+    train(cfg, progress=False)
+    model = T.load_nerf(cfg, "cpu")
+    assert not any(p.requires_grad for p in model.parameters())
+    # The same checkpoints do not make a finished run of a configuration with a stage 2.
+    with pytest.raises(pmrs.CheckpointError, match="not finished"):
+        T.load_nerf(cfgmod.replace(cfg, **{"stage2.steps": 3}), "cpu")
 
 
 def test_stage_two_leaves_colour_bit_identical_and_resume_equals_uninterrupted(tiny_dataset,

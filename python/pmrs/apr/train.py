@@ -85,7 +85,8 @@ from ..errors import CheckpointError, ConfigError
 from ..nerf import NerfModel
 from ..nerf import checkpoint as ckpt
 from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
-from ..nerf.train import build_model, load_run_scene, resolve_device, settings_of
+from ..nerf.train import (build_model, load_run_scene, resolve_device, settings_of,
+                          validation_frames)
 from ..refine import refine
 from .. import distributed
 from ..distributed import Context
@@ -144,7 +145,7 @@ def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
     d, a = cfg.data, cfg.apr
     scene = load_run_scene(cfg, Path(cfg.run_dir), ctx)
     n = len(scene.train)
-    val_idx = list(range(a.val_stride - 1, n, a.val_stride))
+    val_idx = validation_frames(n, a.val_stride)
     rest = [i for i in range(n) if i not in set(val_idx)]
     train_idx = _evenly_fraction(rest, a.train_fraction)
     poses = scene.train.poses(world=True).to(torch.float32)
@@ -181,7 +182,10 @@ def load_nerf(cfg: TrainConfig, device: str) -> NerfModel:
         raise CheckpointError(f"{Path(cfg.run_dir) / 'checkpoints'}: no NeRF checkpoint; run "
                               "`pmrs nerf train` with this configuration first")
     state = ckpt.read_state(path)
-    if state.get("stage") != 2 or state.get("step") != cfg.stage2.steps:
+    # Finished: stage 2's last step, or stage 1's when stage 2 has no steps (a colour-only
+    # NeRF-H, e.g. for refinement without the feature term).
+    last = (2, cfg.stage2.steps) if cfg.stage2.steps > 0 else (1, cfg.stage1.steps)
+    if (state.get("stage"), state.get("step")) != last:
         raise CheckpointError(f"{path}: the NeRF run is not finished (stage {state.get('stage')}"
                               f", step {state.get('step')}); finish `pmrs nerf train` first")
     model = build_model(cfg, device)

@@ -46,6 +46,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     eval_split = "test_or_val"    # transforms datasets: test_or_val | val | test
     # world_dir = "out/world"     # where the world set-up is stored (default: root)
     max_eval_images = 8           # held-out views rendered for PSNR / pose error
+    hold_out_val = false          # the NeRF does not train on the APR's validation frames
     cache_images = true           # keep training images once decoded (on first read)
     # cache_dir = "/dev/shm"      # distributed: the machine's shared image file (default: tmp)
 

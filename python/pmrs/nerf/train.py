@@ -96,6 +96,12 @@ def _evenly(n: int, k: int) -> list[int]:
     return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
 
 
+def validation_frames(n: int, stride: int) -> list[int]:
+    """The APR's validation frames among ``n`` training frames: every ``stride``-th
+    (``apr.val_stride``), the first at ``stride - 1``."""
+    return list(range(stride - 1, n, stride))
+
+
 def load_scene(cfg: TrainConfig, world_dir: Path) -> "pm_data.Scene":
     """The scene of ``cfg.data`` with its world set-up in ``world_dir`` (the kinds' rules, e.g.
     that the built-in scene uses every frame, are those of :func:`pmrs.data.load_scene`)."""
@@ -141,12 +147,14 @@ def load_scene_tensors(cfg: TrainConfig, run_dir: Path,
         raise DatasetError(f"{root}: training images of different sizes {sorted(sizes)}; "
                            "pmrs trains on one image size")
     n = len(scene.train)
+    held = set(validation_frames(n, cfg.apr.val_stride)) if d.hold_out_val else set()
+    idx = [i for i in range(n) if i not in held]  # never empty: apr.val_stride >= 2
     bins = cfg.model.histogram_bins
-    rows = image_rows(scene.train, range(n), bins, name="nerf-train", ctx=ctx,
+    rows = image_rows(scene.train, idx, bins, name="nerf-train", ctx=ctx,
                       cache_dir=d.cache_dir, keep=d.cache_images)
-    ks = [scene.train.intrinsics(i) for i in range(n)]
+    ks = [scene.train.intrinsics(i) for i in idx]
     focal = torch.tensor([[k.fx, k.fy, k.cx, k.cy] for k in ks], dtype=torch.float32)
-    c2w = scene.train.poses(world=True).to(torch.float32)
+    c2w = scene.train.poses(world=True).to(torch.float32)[idx]
     test_idx = _evenly(len(scene.test), d.max_eval_images)
     test_images = _decode_all(scene.test, test_idx)
     world = scene.world or {}
