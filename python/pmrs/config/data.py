@@ -49,9 +49,9 @@ class DataConfig(Section):
     hold_out_val: bool = False
     """Train the NeRF without the APR's validation frames (every ``apr.val_stride``-th training
     frame), so that they are novel views to the NeRF-P as the test frames are: validation then
-    measures what refinement and the PoseMap terms do on unseen views (choosing refinement
-    settings on frames the NeRF-P trained on favours schedules that fit its training views),
-    at the cost of those frames' supervision."""
+    measures refinement and the PoseMap terms on views the NeRF has not seen (it renders its
+    training views better than novel ones, which flatters both), at the cost of those
+    frames' supervision."""
     cache_images: bool = True
     """Keep the training images once decoded (each is decoded when a step first reads it);
     false: decode them on every read (memory bounded, decoding repeated)."""
