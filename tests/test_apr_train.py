@@ -308,6 +308,20 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
             (Path(pc.run_dir) / "ud_pseudo" / "metrics.jsonl").read_text().splitlines()]
     logged = [r for r in rows if r.get("split") == "train"]
     assert logged and all("L_pseudo" in r and "gnorm_pseudo" in r for r in logged), logged[-1]
+    # finetune.bound_pseudo: the term's share of the anchor's gradient stays within
+    # apr.max_grad_ratio (with a weight that takes it far beyond unbounded).
+    bound = pc.apr.max_grad_ratio
+    share = {}
+    for bounded in (False, True):
+        name = f"ud_pseudo_{bounded}"
+        T.finetune_apr(cfgmod.replace(pc, **{"finetune.w_pseudo": 1e4,
+                                             "finetune.bound_pseudo": bounded,
+                                             "finetune.run_name": name}), progress=False)
+        share[bounded] = [json.loads(x).get("share_pseudo") for x in
+                          (Path(pc.run_dir) / name / "metrics.jsonl").read_text().splitlines()
+                          if json.loads(x).get("split") == "train"]
+    assert share[True] and all(x is not None and x <= bound * (1 + 1e-9) for x in share[True])
+    assert max(share[False]) > bound, share[False]
     teacher = T.build_apr(pc, "cpu", announce=False)
     teacher.load_state_dict(start)
     nerf = T.load_nerf(pc, "cpu")

@@ -518,7 +518,8 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsP
             terms["pose"] = pose_loss(lab.pose, data.train_c2w[j].to(device))
     return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
                                   "pose": f.w_pose, "pseudo": f.w_pseudo}, cfg.apr.grad_clip,
-                     cfg.apr.max_grad_ratio, ctx=ctx, frac=frac)
+                     cfg.apr.max_grad_ratio, ctx=ctx, frac=frac,
+                     balanced=BALANCED_TERMS + (("pseudo",) if f.bound_pseudo else ()))
 
 
 def _pseudo_labels(teacher: AprNet, nerf, cfg: TrainConfig, data) -> torch.Tensor:
@@ -588,11 +589,13 @@ TRIPLET_STATS = ("triplet_active", "triplet_d_pos", "triplet_d_neg")
 
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
               clip: float, max_ratio: float, *, ctx: Context | None = None,
-              frac: dict[str, float] | None = None) -> dict[str, float]:
+              frac: dict[str, float] | None = None,
+              balanced: tuple[str, ...] = BALANCED_TERMS) -> dict[str, float]:
     """One optimiser step on the weighted terms, with loss balancing.
 
     Each term's gradient ``g_k = d(w_k L_k) / d(params)`` is taken on its own. With
-    ``max_ratio > 0`` and an L_pose term, every term of :data:`BALANCED_TERMS` is scaled by
+    ``max_ratio > 0`` and an L_pose term, every term of ``balanced`` (by default
+    :data:`BALANCED_TERMS`) is scaled by
     ``s_k = min(1, max_ratio * |g_pose| / |g_k|)``, so that its gradient norm is at most
     ``max_ratio`` times L_pose's (its *share*, ``s_k |g_k| / |g_pose|``, stays within
     ``max_ratio``); the step uses ``g_pose + sum_k s_k g_k``, then the global norm is clipped to
@@ -629,7 +632,7 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     scale = {k: 1.0 for k in active}
     if max_ratio > 0 and ref is not None:
         for k in active:
-            if k in BALANCED_TERMS and float(norms[k]) > 0:
+            if k in balanced and float(norms[k]) > 0:
                 scale[k] = min(1.0, max_ratio * float(ref) / float(norms[k]))
     for j, p in enumerate(params):
         acc = None

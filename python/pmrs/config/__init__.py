@@ -153,6 +153,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     pose_batch = 8
     pseudo_iterations = 0         # > 0: refined pseudo-labels of the unlabelled images
     w_pseudo = 1.0
+    bound_pseudo = false          # bound it against the anchor like the self-supervised terms
     init = "apr"                  # the APR run to start from
     select = "last"               # last | val
     log_every = 25

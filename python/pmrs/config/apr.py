@@ -202,7 +202,11 @@ class FinetuneConfig(Section):
     Exp. 6's 0.272 / 3.38."""
     w_pseudo: float = 1.0
     """Weight of the pseudo-label term (with ``pseudo_iterations > 0``), >= 0; like L_rvs it is
-    not bounded against the anchor (it is L_pose on other images)."""
+    not bounded against the anchor (it is L_pose on other images) unless ``bound_pseudo``."""
+    bound_pseudo: bool = False
+    """Bound the pseudo-label term's gradient against the anchor's by ``apr.max_grad_ratio``,
+    like the self-supervised terms (else it is added as is). Measured on lego (3 seeds,
+    validation frames): less harmful than unbounded, still no better than Exp. 6."""
     init: str = "apr"
     """The APR run (sub-folder of ``run_dir``) to start from (its best validation model)."""
     select: str = "last"
