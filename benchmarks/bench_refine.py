@@ -157,6 +157,10 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
     without them, :func:`heldout_nerf`: novel views, as the test frames are)."""
     cfg = ensure_runs(scene, quick, runs, overrides)
     data = T.load_apr_data(cfg)
+    # With apr.downsample > 1 the APR reads smaller images than the NeRF-P's: the starts come
+    # from those, refinement works on the same frames at the NeRF-P's resolution.
+    rdata = T.load_apr_data(replace(cfg, **{"apr.downsample": 1})) \
+        if cfg.apr.downsample > 1 else data
     nerf = T.load_nerf(heldout_nerf(cfg) if split == "heldout" else cfg, "cpu")
     apr = T.build_apr(cfg, "cpu", announce=False)
     apr.load_state_dict(ckpt.read_tensors(Path(cfg.run_dir) / "exp4_s0" / "best.safetensors"))
@@ -164,19 +168,21 @@ def run_scene(scene: str, quick: bool, n_images: int, budgets: list[int], runs: 
         (data.val_images, data.val_c2w)  # "val", "heldout"
     n_all = frames.shape[0]
     idx = torch.linspace(0, n_all - 1, min(n_images, n_all)).round().long().unique()
-    images, gt = frames[idx], frames_c2w[idx].double()
-    k, s, scale = data.intrinsics, settings_of(cfg, data), data.scale
+    apr_images, gt = frames[idx], frames_c2w[idx].double()
+    images = (rdata.test_images if split == "test" else rdata.val_images)[idx]
+    k, s, scale = rdata.intrinsics, settings_of(cfg, data), data.scale
     res: dict = {"scene": scene, "split": split, "images": int(idx.numel()),
                  "resolution": [k.width, k.height],
+                 "apr_resolution": [data.intrinsics.width, data.intrinsics.height],
                  "budgets": budgets,
                  "defaults": RefineOptions().asdict(), "runs": {}}
-    init_apr = T.predict(apr, images)
+    init_apr = T.predict(apr, apr_images)
     # Retrieval's database: the labelled training frames, and the validation frames too when
     # the queries are test frames (a validation query must not find itself).
     db_images = torch.cat([data.train_images.all()]
                           + ([data.val_images.all()] if split == "test" else []))
     db_c2w = torch.cat([data.train_c2w] + ([data.val_c2w] if split == "test" else []))
-    init_ret = pm_retrieval.RetrievalIndex(db_images, db_c2w).localize(images)[0]
+    init_ret = pm_retrieval.RetrievalIndex(db_images, db_c2w).localize(apr_images)[0]
     res["init"] = {"apr": medians(init_apr, gt, scale), "retrieval": medians(init_ret, gt, scale)}
     print(f"  {scene}: {idx.numel()} images; Exp. 4 {res['init']['apr']['t']:.3f} / "
           f"{res['init']['apr']['r']:.2f} deg, retrieval {res['init']['retrieval']['t']:.3f} / "
@@ -296,8 +302,10 @@ def markdown(results: list[dict], budgets: list[int] | None = None) -> str:
                   "heldout": "training-split validation frames, against a colour-only NeRF "
                              "trained without them"}.get(res.get("split", "test"),
                                                          "labelled test frames")
-        lines += [f"**{sc}** ({res['images']} {frames}, "
-                  f"{res['resolution'][0]}x{res['resolution'][1]}; medians in dataset units / "
+        apr_res = res.get("apr_resolution", res["resolution"])
+        size = f"{res['resolution'][0]}x{res['resolution'][1]}" + (
+            f", the APR at {apr_res[0]}x{apr_res[1]}" if apr_res != res["resolution"] else "")
+        lines += [f"**{sc}** ({res['images']} {frames}, {size}; medians in dataset units / "
                   "deg; 'under' = share under 0.05 units and 1 deg)", "",
                   "| start | refinement | median t | median r (deg) | under | iterations | "
                   "converged | ms / image |", "|---|---|---|---|---|---|---|---|",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import pmrs
 from pmrs import data as pm_data
@@ -35,17 +36,13 @@ def run(binary: Path, *args, timeout: float = 120) -> subprocess.CompletedProces
                           timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def apr_run(tmp_path_factory):
-    """A tiny NeRF (2 + 2 steps) and an APR trained on the pose loss alone (3 steps) on a small
-    built-in scene (64x48): the checkpoint is what matters, not its accuracy."""
-    from pmrs.nerf.train import train
-
-    base = tmp_path_factory.mktemp("pm_eval")
+def _tiny_config(base: Path, width: int = 64, height: int = 48):
+    """A small built-in scene written into ``base`` and the configuration of a tiny NeRF (2 + 2
+    steps) and APR (pose loss alone, 3 steps) on it."""
     root = base / "dataset"
-    pmrs.synthetic.write_dataset(root, seed=0, width=64, height=48, train_sequences=2,
+    pmrs.synthetic.write_dataset(root, seed=0, width=width, height=height, train_sequences=2,
                                  test_sequences=1, frames_per_sequence=12)
-    cfg = cfgmod.load_config(preset="quick", overrides=[
+    return cfgmod.load_config(preset="quick", overrides=[
         f"data.root={root}", f"run_dir={base / 'run'}", "data.downsample=1",
         "data.max_eval_images=1", "model.width=16", "model.depth=2", "model.skip=1",
         "model.pos_freqs=3", "model.pose_feature_dim=8", "render.n_coarse=8",
@@ -55,6 +52,16 @@ def apr_run(tmp_path_factory):
         "apr.feature_dim=8", "apr.feature_stride=4", "apr.eval_every=3",
         "apr.checkpoint_every=3", "apr.val_stride=6", "apr.unlabelled_fraction=0",
         "device=cpu"])
+
+
+@pytest.fixture(scope="module")
+def apr_run(tmp_path_factory):
+    """A tiny NeRF (2 + 2 steps) and an APR trained on the pose loss alone (3 steps) on a small
+    built-in scene (64x48): the checkpoint is what matters, not its accuracy."""
+    from pmrs.nerf.train import train
+
+    base = tmp_path_factory.mktemp("pm_eval")
+    cfg = _tiny_config(base)
     train(cfg, progress=False)
     summary = T.train_apr(cfg, progress=False)
     path = Path(cfg.run_dir) / cfg.apr.run_name / "best.safetensors"
@@ -318,3 +325,61 @@ def test_unlabelled_test_frames_are_left_out_unless_asked(apr_run, binary, tmp_p
     assert r.returncode == 0, r.stderr
     everything = json.loads((tmp_path / "all.json").read_text())
     assert len(everything["frames"]) == len(scene.test)
+
+
+def test_apr_downsample_reads_smaller_images_and_refines_at_the_nerfs_size(binary, tmp_path):
+    """`apr.downsample = 2`: the APR trains on, and pm-eval predicts from, the dataset's images
+    halved (2x2 area means), while the NeRF-P keeps the dataset's size; the checkpoint records
+    both cameras, and `pm-eval --refine`, `pmrs refine` and the Localizer all refine at the
+    NeRF-P's size, with the same poses."""
+    from pmrs.cli import main as cli_main
+    from pmrs.refine import load_nerf_beside, read_pose_file, refine
+
+    from pmrs.nerf.train import train
+
+    # 64x64 for the NeRF-P, 32x32 for the APR (the backbone needs at least 32 pixels).
+    cfg = _tiny_config(tmp_path, 64, 64)
+    train(cfg, progress=False)
+    c2 = cfgmod.replace(cfg, **{"apr.downsample": 2, "apr.run_name": "apr_ds2"})
+    T.train_apr(c2, progress=False)
+    path = Path(c2.run_dir) / "apr_ds2" / "best.safetensors"
+    state = ckpt.read_state(path)
+    assert state["apr"]["downsample"] == 2
+    assert state["image_size"] == [32, 32] and state["nerf"]["image_size"] == [64, 64]
+    assert state["intrinsics"][0] == pytest.approx(state["nerf"]["intrinsics"][0] / 2)
+    half, full = T.load_apr_data(c2), T.load_apr_data(cfg)
+    assert half.train_images.shape[1:3] == (32, 32) and half.intrinsics.width == 32
+    assert half.nerf_intrinsics.width == 64 and full.nerf_intrinsics is None
+    a = half.train_images[:3].float()
+    pooled = F.avg_pool2d(full.train_images[:3].float().permute(0, 3, 1, 2), 2)
+    # The same frames, one area filter of the full images (8-bit rounding on both sides).
+    assert (a - pooled.permute(0, 2, 3, 1)).abs().max() <= 1.0
+    assert torch.equal(half.train_c2w, full.train_c2w)
+    plain = tmp_path / "plain.txt"
+    r = run(binary, "--checkpoint", path, "--poses", plain, "--json", tmp_path / "p.json",
+            "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "p.json").read_text())["timing"]["width"] == 32
+    r = run(binary, "--checkpoint", path, "--refine", 2, "--poses", tmp_path / "refined.txt",
+            "--quiet", timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "cli.txt"
+    assert cli_main(["refine", str(path), str(plain), str(out), "--iterations", "2"]) == 0
+    a_, b_ = dict(read_pose_file(tmp_path / "refined.txt")), dict(read_pose_file(out))
+    assert a_.keys() == b_.keys() and a_
+    for name in a_:
+        assert torch.allclose(a_[name], b_[name], atol=2e-4), name
+    # The Localizer: APR on the photos resized to 32x32, refinement on them at 64x64.
+    loc = pmrs.Localizer.load(path)
+    assert loc.image_size == (32, 32) and loc.refine_size == (64, 64)
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
+                               world_dir=cfg.run_dir, train_every=1, test_every=1)
+    images = T._u8(scene.test.images([0, 1]))
+    poses = loc.localize_batch(images, refine=2)
+    model, settings = load_nerf_beside(path)
+    init = scene.to_nerf(torch.stack([p.c2w for p in loc.localize_batch(images)])).float()
+    want = scene.to_dataset(refine(model, images, scene.test.intrinsics(0), init[:, :3],
+                                   settings, iterations=2).c2w.double())
+    for p, w in zip(poses, want):
+        assert torch.allclose(p.c2w, w, atol=1e-3)

@@ -35,6 +35,7 @@ communication volume per step in BENCHMARKS.md, *distributed*).
 
 from __future__ import annotations
 
+import atexit
 import os
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -231,6 +232,13 @@ class Context:
         return device
 
 
+def _destroy_group() -> None:
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def context(device: str = "cpu") -> Context:
     """Join the process group torchrun set up (once per process; ``nccl`` for a CUDA device,
     else ``gloo``) and return this rank's :class:`Context`; rank 0 of 1 without torchrun."""
@@ -245,5 +253,10 @@ def context(device: str = "cpu") -> Context:
         if cuda:
             torch.cuda.set_device(local)
         dist.init_process_group("nccl" if cuda else "gloo")
+        # Left to interpreter shutdown, the backend's threads can be torn down while running
+        # ("terminate called without an active exception", SIGABRT, seen at `--stop-after` on a
+        # loaded machine): destroy the group first. Local, no collective: a rank that failed
+        # does not leave the others waiting.
+        atexit.register(_destroy_group)
     return Context(rank=dist.get_rank(), world=dist.get_world_size(), local_rank=local,
                    backend=str(dist.get_backend()))

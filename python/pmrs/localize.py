@@ -19,7 +19,9 @@ Cambridge), with pmrs's **OpenGL** camera axes (x right, y up, looking along -z)
 :func:`pmrs.camera.opengl_to_opencv` for OpenCV axes. The APR's 3x4 output is projected onto
 SO(3) (SVD) and mapped out of the NeRF world with the set-up stored in the checkpoint.
 Images of another size than the checkpoint's are resized (bilinear, antialiased) first, which
-is only right if the field of view matches.
+is only right if the field of view matches. Refinement resizes them to the NeRF-P's size
+instead (``refine_size``: larger than ``image_size`` when the APR was trained with
+``apr.downsample > 1``).
 """
 
 from __future__ import annotations
@@ -136,6 +138,12 @@ class Localizer:
         w, h = state["image_size"]
         self.image_size = (int(w), int(h))
         """``(width, height)`` the APR was trained at."""
+        nerf_state = state.get("nerf") or {}
+        rw, rh = nerf_state.get("image_size") or (w, h)
+        self.refine_size = (int(rw), int(rh))
+        """``(width, height)`` of refinement: the NeRF-P's camera (the dataset's resolution;
+        checkpoints written before ``apr.downsample`` existed: ``image_size``)."""
+        self._refine_k = nerf_state.get("intrinsics") or state["intrinsics"]
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike, *, device: str = "cpu",
@@ -169,8 +177,8 @@ class Localizer:
             raise CheckpointError(f"{checkpoint}: {e}") from e
         return cls(apr, state, device, checkpoint, nerf)
 
-    def _prepare(self, images: torch.Tensor) -> torch.Tensor:
-        w, h = self.image_size
+    def _prepare(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
+        w, h = size or self.image_size
         if images.shape[1:3] != (h, w):
             x = images.permute(0, 3, 1, 2)
             x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False,
@@ -210,13 +218,15 @@ class Localizer:
             if images.shape[0] == 0:
                 raise ShapeError("images: expected at least one image, got shape "
                                  f"{list(images.shape)}")
+            raw = [batch]
             batch = self._prepare(batch)
         else:
             images = list(images)
             if not images:
                 raise ShapeError("images: expected at least one image, got an empty sequence")
             white = bool((self.state.get("data") or {}).get("white_background", True))
-            batch = torch.cat([self._prepare(_read_image(x, white)[None]) for x in images], 0)
+            raw = [_read_image(x, white)[None] for x in images]
+            batch = torch.cat([self._prepare(x) for x in raw], 0)
         with torch.no_grad():
             pose12 = self.apr(batch).pose.double().cpu()
         c2w = self._pose12_to_c2w(pose12)
@@ -227,11 +237,13 @@ class Localizer:
             from .refine import refine as _refine
 
             model, settings = self._refiner()
-            fx, fy, cx, cy = self.state["intrinsics"]
-            w, h = self.image_size
+            fx, fy, cx, cy = self._refine_k
+            w, h = self.refine_size
+            photos = batch if self.refine_size == self.image_size else \
+                torch.cat([self._prepare(x, self.refine_size) for x in raw], 0)
             opts = refine_options if refine_options is not None else RefineOptions()
             kw: dict[str, Any] = {} if iters is None else {"iterations": iters}
-            out = _refine(model, batch, Intrinsics(fx, fy, cx, cy, w, h), c2w.float(),
+            out = _refine(model, photos, Intrinsics(fx, fy, cx, cy, w, h), c2w.float(),
                           settings, options=opts, **kw)
             c2w, converged = out.c2w.double().cpu(), list[bool | None](out.converged)
         world = self.state["world"]

@@ -171,6 +171,11 @@ pub struct AprSection {
         serialize_with = "backbone_to_name"
     )]
     pub backbone: Backbone,
+    /// The APR reads the dataset's images (`data.downsample`) downsampled by this further
+    /// factor (`apr.downsample`; absent in checkpoints written before it existed: 1); the
+    /// NeRF-P and test-time refinement keep the dataset's resolution.
+    #[serde(default = "one")]
+    pub downsample: usize,
 }
 
 fn backbone_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Backbone, D::Error> {
@@ -317,6 +322,9 @@ impl AprState {
         if s.data.as_ref().is_some_and(|d| d.downsample == 0) {
             bail!("{p}: data.downsample is 0");
         }
+        if s.apr.downsample == 0 {
+            bail!("{p}: apr.downsample is 0");
+        }
         if s.apr.feature_dim < 1 || s.apr.feature_stride < 1 {
             bail!(
                 "{p}: invalid apr.feature_dim {} / apr.feature_stride {} (expected >= 1)",
@@ -400,6 +408,7 @@ mod tests {
         let s = AprState::from_state(&state(), "checkpoint a").expect("valid");
         assert_eq!(s.apr.backbone, Backbone::Compact);
         assert_eq!(s.data.as_ref().map(|d| d.downsample), Some(1));
+        assert_eq!(s.apr.downsample, 1, "absent: the dataset's resolution");
         // A state's data section that gives only kind and root reads as `with_defaults`.
         assert_eq!(
             s.data,
@@ -460,6 +469,10 @@ mod tests {
             (
                 Box::new(|v| v["data"]["downsample"] = json!(0)),
                 "data.downsample is 0",
+            ),
+            (
+                Box::new(|v| v["apr"]["downsample"] = json!(0)),
+                "apr.downsample is 0",
             ),
         ];
         for (change, expected) in cases {

@@ -84,7 +84,7 @@ from ..camera import Intrinsics, image_rays
 from ..errors import CheckpointError, ConfigError
 from ..nerf import NerfModel
 from ..nerf import checkpoint as ckpt
-from ..config import TrainConfig, config_to_dict, posemap_stride_for, save_config
+from ..config import TrainConfig, config_to_dict, posemap_stride_for, replace, save_config
 from ..nerf.train import (build_model, load_run_scene, resolve_device, settings_of,
                           validation_frames)
 from ..refine import refine
@@ -120,6 +120,9 @@ class AprData:
     far: float
     scale: float
     world: dict[str, Any]
+    nerf_intrinsics: Intrinsics | None = None
+    """The NeRF-P's camera (the dataset's resolution) where the APR's images are smaller
+    (``apr.downsample``); None: ``intrinsics``."""
 
 
 _u8 = to_u8  # images in [0, 1] as uint8 (pmrs.store)
@@ -144,6 +147,12 @@ def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
     under ``ctx`` (rank 0 generates the scene and writes the world set-up first)."""
     d, a = cfg.data, cfg.apr
     scene = load_run_scene(cfg, Path(cfg.run_dir), ctx)
+    nerf_k = scene.train.intrinsics(0)
+    if a.downsample > 1:
+        # The same frames and world (its key does not depend on the resolution), decoded
+        # apr.downsample times smaller than the NeRF-P's.
+        scene = load_run_scene(replace(cfg, **{"data.downsample": d.downsample * a.downsample}),
+                               Path(cfg.run_dir), ctx)
     n = len(scene.train)
     val_idx = validation_frames(n, a.val_stride)
     rest = [i for i in range(n) if i not in set(val_idx)]
@@ -172,6 +181,7 @@ def load_apr_data(cfg: TrainConfig, ctx: Context | None = None) -> AprData:
         intrinsics=scene.train.intrinsics(0), near=near, far=far,
         scale=float(world.get("scale", 1.0)),
         world={"average_c2w": world.get("average_c2w"), "scale": world.get("scale", 1.0)},
+        nerf_intrinsics=nerf_k if a.downsample > 1 else None,
     )
 
 
@@ -412,7 +422,8 @@ def _training_views(cfg: TrainConfig, data: AprData, ctx: Context | None = None)
     d = config_to_dict(cfg)
     key = json.dumps([str(ckpt.latest_checkpoint(cfg.run_dir)), d["data"], d["render"],
                       d["model"], d["apr"]["train_fraction"], d["apr"]["val_stride"],
-                      d["apr"]["render_downsample"], ctx.world if ctx else 1],
+                      d["apr"]["render_downsample"], d["apr"]["downsample"],
+                      ctx.world if ctx else 1],
                      sort_keys=True)
     if key not in _SHARED_VIEWS:
         _SHARED_VIEWS[key] = _Views(data.train_c2w, data.train_hist, cfg, data, ctx=ctx,
@@ -669,9 +680,10 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
     """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``), checked against the
     schema its readers use (``pm_apr::checkpoint``) before anything is written."""
     k = data.intrinsics
+    kn = data.nerf_intrinsics or k
     state = {"format": APR_FORMAT, "kind": kind,
              "apr": {"feature_dim": cfg.apr.feature_dim, "feature_stride": cfg.apr.feature_stride,
-                     "backbone": cfg.apr.backbone},
+                     "backbone": cfg.apr.backbone, "downsample": cfg.apr.downsample},
              "world": data.world, "image_size": [k.width, k.height],
              "intrinsics": [k.fx, k.fy, k.cx, k.cy],
              "data": config_to_dict(cfg)["data"],
@@ -682,7 +694,10 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
              "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
              # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
              # folder of this one, and the render settings the APR was trained with.
+             # The NeRF-P's camera (refinement's resolution; apr.downsample times the APR's).
              "nerf": {"checkpoint": _relative_nerf(cfg),
+                      "image_size": [kn.width, kn.height],
+                      "intrinsics": [kn.fx, kn.fy, kn.cx, kn.cy],
                       "render": {"near": data.near, "far": data.far,
                                  "n_coarse": cfg.render.n_coarse, "n_fine": cfg.render.n_fine,
                                  "background": cfg.render.background,

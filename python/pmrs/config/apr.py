@@ -39,6 +39,7 @@ class AprConfig(Section):
         "backbone": one_of(("compact", "vgg16_bn", "vgg16")),
         "max_grad_ratio": ge(0, "a number"),
         "render_downsample": ge(1),
+        "downsample": ge(1),
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
         "posemap_start": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
         "grad_clip": ge(0, "a number"),
@@ -103,6 +104,12 @@ class AprConfig(Section):
     of L_pose's gradient in the same step (L_rvs's pose term, an L2 of the same kind as L_pose,
     is not bounded); 0: no balancing (the plain weighted sum). The PoseMap terms then refine
     L_pose's direction, never drown it."""
+    downsample: int = 1
+    """The APR reads the dataset's images (``data.downsample``) downsampled by this further
+    integer factor (area filter; its PoseMap, RVS and L_image renders follow), while the NeRF-P
+    trains, and test-time refinement (:mod:`pmrs.refine`, ``Localizer(refine=)``,
+    ``pm-eval --refine``) works, at the dataset's finer resolution (>= 1). On lego a NeRF and
+    photos at 100x100 refine further than at the APR's 50x50 (BENCHMARKS.md, *refinement*)."""
     render_downsample: int = 1
     """NeRF renders for L_image and RVS are made at the APR resolution divided by this (>= 1)
     and upsampled; 1 renders at full resolution (DFNet)."""

@@ -104,7 +104,9 @@ struct Cli {
     /// Which split to evaluate.
     #[arg(long, value_enum, default_value_t = Split::Test)]
     split: Split,
-    /// Integer image downsampling factor [default: the checkpoint's data.downsample].
+    /// Integer downsampling factor of the images the APR reads [default: the checkpoint's
+    /// data.downsample times its apr.downsample]; --refine works at this divided by
+    /// apr.downsample (the NeRF-P's resolution).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
     downsample: Option<u32>,
     /// Device of the inference: cpu, cuda (= cuda:0) or cuda:N.
@@ -236,7 +238,7 @@ fn run(cli: &Cli) -> Result<()> {
         downsample: cli
             .downsample
             .map(|d| d as usize)
-            .unwrap_or(data.downsample),
+            .unwrap_or(data.downsample * state.apr.downsample),
         white_background: data.white_background,
         eval_split: data.eval_split.clone(),
     };
@@ -332,6 +334,19 @@ fn run(cli: &Cli) -> Result<()> {
     let mut results = eval::frame_results(frames, &pred, &world)?;
     let mut refined = None;
     if cli.refine > 0 {
+        // The NeRF-P's resolution: the APR's images are apr.downsample times smaller.
+        let apr_ds = state.apr.downsample;
+        if spec.downsample % apr_ds != 0 {
+            bail!(
+                "--refine: --downsample {} is not a multiple of the checkpoint's apr.downsample \
+                 {apr_ds} (refinement works at --downsample / apr.downsample)",
+                spec.downsample
+            );
+        }
+        let refine_options = pm_data::image::ImageOptions {
+            downsample: spec.downsample / apr_ds,
+            ..spec.image_options()
+        };
         let nerf_path = eval::nerf_checkpoint_path(&ck_keep, cli.nerf.as_deref())?;
         let nerf_ck = Checkpoint::read(&nerf_path).context("--refine: the NeRF-P checkpoint")?;
         let model = eval::build_nerf(&nerf_ck, device)?;
@@ -351,7 +366,7 @@ fn run(cli: &Cli) -> Result<()> {
             &model,
             frames,
             &pred,
-            &spec.image_options(),
+            &refine_options,
             &settings,
             &config,
             8,
