@@ -2,9 +2,11 @@
 from retrieval to refined poses, the accuracy bought against time, the basin of convergence
 and the NeRF's own photometric floor.
 
-Uses the NeRF-P and the Exp. 4 model (seed 0) of the *accuracy* section
-(``benchmarks/bench_accuracy.py``, ``out/bench_accuracy/<scene>``), trained here first with
-the same settings when missing. Scenes: lego (50x50) and fox (45x80), shared data.
+Uses a NeRF-P and Exp. 4 model (seed 0) of the *accuracy* section's settings
+(``benchmarks/bench_accuracy.py``, ``out/bench_accuracy/<scene>``), trained here first when
+missing; for lego the NeRF-P is trained, and refinement runs, at 100x100 with the APR at the
+section's 50x50 (``apr.downsample = 2``, :data:`FINER`, in ``out/bench_accuracy/lego_ds8``).
+Scenes: lego and fox (45x80), shared data.
 
 Measured, on ``--images`` evenly spaced labelled test frames (``--split val``: the training
 split's validation frames instead, to choose settings without looking at a test frame),
@@ -54,10 +56,20 @@ SUCCESS = (0.05, 1.0)  # units, degrees
 BASIN = [(0.02, 0.5), (0.05, 1.0), (0.1, 2.0), (0.2, 4.0), (0.4, 8.0), (0.8, 16.0)]
 
 
+# lego: the NeRF-P trained, and refinement run, at 100x100 (data.downsample 8) with the APR at
+# the accuracy section's 50x50 (apr.downsample 2), in <run_dir>_ds8: chosen on validation
+# frames held out of the NeRF (BENCHMARKS.md, refinement's seventh round: rotation 0.64 against
+# 0.87 deg after 30 iterations). Not with --quick.
+FINER = {"lego": ({"data.downsample": 8, "apr.downsample": 2}, "_ds8")}
+
+
 def ensure_nerf(scene: str, quick: bool, out: Path, overrides: dict | None = None):
-    """The accuracy section's config (with ``overrides``, dotted keys) and its NeRF-P
-    (trained if missing)."""
+    """The accuracy section's config (at :data:`FINER`'s resolution where it names the scene,
+    with ``overrides``, dotted keys) and its NeRF-P (trained if missing)."""
     cfg = B.scene_config(scene, quick, out)
+    if scene in FINER and not quick:
+        changes, suffix = FINER[scene]
+        cfg = replace(cfg, **{**changes, "run_dir": f"{cfg.run_dir}{suffix}"})
     if overrides:
         cfg = replace(cfg, **overrides)
     try:
