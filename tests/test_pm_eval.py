@@ -230,6 +230,26 @@ def test_retrieval_baseline(apr_run, binary, tmp_path):
     assert s["median_r_err_deg"] == pytest.approx(want["median_r_err_deg"], abs=1e-6)
 
 
+def _localizer_refines_as_refine(cfg, path: Path, loc):
+    """``loc.localize_batch(..., refine=2)`` on two test frames at the dataset's resolution
+    equals :func:`pmrs.refine.refine` on the run's NeRF-P from the Localizer's own predictions,
+    mapped to the dataset frame. Returns the refined poses and the images."""
+    from pmrs.refine import load_nerf_beside, refine
+
+    d = cfg.data
+    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
+                               world_dir=cfg.run_dir, train_every=1, test_every=1)
+    images = T._u8(scene.test.images([0, 1]))
+    poses = loc.localize_batch(images, refine=2)
+    model, settings = load_nerf_beside(path)
+    init = scene.to_nerf(torch.stack([p.c2w for p in loc.localize_batch(images)])).float()
+    want = scene.to_dataset(refine(model, images, scene.test.intrinsics(0), init[:, :3],
+                                   settings, iterations=2).c2w.double())
+    for p, w in zip(poses, want):
+        assert torch.allclose(p.c2w, w, atol=1e-3)
+    return poses, images
+
+
 def test_refine_paths_agree(apr_run, binary, tmp_path):
     """Test-time refinement where users meet it: `pm-eval --refine N` (table, JSON, refined
     pose file), `pmrs refine` on a pose file and `Localizer(..., refine=N)` run the same Rust
@@ -279,21 +299,9 @@ def test_refine_paths_agree(apr_run, binary, tmp_path):
     assert r.returncode == 2 and "refine-jacobian" in r.stderr and "secant" in r.stderr, r.stderr
     # The Localizer refines its own predictions with the same code: as pmrs.refine.refine on
     # the run's NeRF-P, mapped to the dataset frame.
-    from pmrs.refine import load_nerf_beside, refine
-
     loc = pmrs.Localizer.load(path)
-    d = cfg.data
-    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
-                               world_dir=cfg.run_dir, train_every=1, test_every=1)
-    images = T._u8(scene.test.images([0, 1]))
-    poses = loc.localize_batch(images, refine=2)
+    poses, images = _localizer_refines_as_refine(cfg, path, loc)
     assert all(p.converged is not None for p in poses)
-    model, settings = load_nerf_beside(path)
-    init = scene.to_nerf(torch.stack([p.c2w for p in loc.localize_batch(images)])).float()
-    want = scene.to_dataset(refine(model, images, scene.test.intrinsics(0), init[:, :3],
-                                   settings, iterations=2).c2w.double())
-    for p, w in zip(poses, want):
-        assert torch.allclose(p.c2w, w, atol=1e-3)
     assert loc.localize_batch(images)[0].converged is None
     with pytest.raises(pmrs.ConfigError, match="refine"):
         loc.localize_batch(images, refine=-1)
@@ -333,9 +341,8 @@ def test_apr_downsample_reads_smaller_images_and_refines_at_the_nerfs_size(binar
     both cameras, and `pm-eval --refine`, `pmrs refine` and the Localizer all refine at the
     NeRF-P's size, with the same poses."""
     from pmrs.cli import main as cli_main
-    from pmrs.refine import load_nerf_beside, read_pose_file, refine
-
     from pmrs.nerf.train import train
+    from pmrs.refine import read_pose_file
 
     # 64x64 for the NeRF-P, 32x32 for the APR (the backbone needs at least 32 pixels).
     cfg = _tiny_config(tmp_path, 64, 64)
@@ -372,14 +379,4 @@ def test_apr_downsample_reads_smaller_images_and_refines_at_the_nerfs_size(binar
     # The Localizer: APR on the photos resized to 32x32, refinement on them at 64x64.
     loc = pmrs.Localizer.load(path)
     assert loc.image_size == (32, 32) and loc.refine_size == (64, 64)
-    d = cfg.data
-    scene = pm_data.load_scene("7scenes", d.root, downsample=d.downsample, world=True,
-                               world_dir=cfg.run_dir, train_every=1, test_every=1)
-    images = T._u8(scene.test.images([0, 1]))
-    poses = loc.localize_batch(images, refine=2)
-    model, settings = load_nerf_beside(path)
-    init = scene.to_nerf(torch.stack([p.c2w for p in loc.localize_batch(images)])).float()
-    want = scene.to_dataset(refine(model, images, scene.test.intrinsics(0), init[:, :3],
-                                   settings, iterations=2).c2w.double())
-    for p, w in zip(poses, want):
-        assert torch.allclose(p.c2w, w, atol=1e-3)
+    _localizer_refines_as_refine(cfg, path, loc)
