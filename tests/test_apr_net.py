@@ -438,6 +438,9 @@ def test_localizer_builds_the_checkpoints_backbone(tmp_path):
         assert torch.equal(t, net.variables()[k]), k
     images = torch.rand(2, 32, 40, 3)
     torch.testing.assert_close(loc.apr(images).pose, net.forward(images)[0], rtol=0, atol=0)
+    # Refinement needs the camera, which this hand-made state leaves out.
+    with pytest.raises(pmrs.CheckpointError, match="no intrinsics"):
+        loc.localize_batch(images, refine=1)
 
     # No backbone (older checkpoints): vgg16, which these tensors do not fit.
     del state["apr"]["backbone"]

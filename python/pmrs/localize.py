@@ -143,7 +143,7 @@ class Localizer:
         self.refine_size = (int(rw), int(rh))
         """``(width, height)`` of refinement: the NeRF-P's camera (the dataset's resolution;
         checkpoints written before ``apr.downsample`` existed: ``image_size``)."""
-        self._refine_k = nerf_state.get("intrinsics") or state["intrinsics"]
+        self._refine_k = nerf_state.get("intrinsics") or state.get("intrinsics")
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike, *, device: str = "cpu",
@@ -236,6 +236,9 @@ class Localizer:
             from .refine import RefineOptions
             from .refine import refine as _refine
 
+            if self._refine_k is None:
+                raise CheckpointError(f"{self.checkpoint}: refine: the checkpoint's state has "
+                                      "no intrinsics (the camera to render)")
             model, settings = self._refiner()
             fx, fy, cx, cy = self._refine_k
             w, h = self.refine_size
