@@ -693,8 +693,8 @@ def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
              "pose_format": "c2w 3x4 row-major, NeRF world, "
              "OpenGL axes; dataset = world.scale^-1 * average_c2w * pose",
              # The NeRF-P of the run (for test-time refinement): its checkpoint relative to the
-             # folder of this one, and the render settings the APR was trained with.
-             # The NeRF-P's camera (refinement's resolution; apr.downsample times the APR's).
+             # folder of this one, its camera (refinement's resolution: apr.downsample times
+             # the APR's) and the render settings the APR was trained with.
              "nerf": {"checkpoint": _relative_nerf(cfg),
                       "image_size": [kn.width, kn.height],
                       "intrinsics": [kn.fx, kn.fy, kn.cx, kn.cy],
