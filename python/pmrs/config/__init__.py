@@ -369,6 +369,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             "rvs_pool": 16,
             "rvs_refresh_every": 100,
             "rvs_batch": 2,
+            # RVS views within 3 deg / 0.05 units of the training poses: wider views (the
+            # stage-2 bounds, 10 deg) look like no test frame and cost PMNet accuracy on lego's
+            # training-split validation frames (BENCHMARKS.md, issue 14).
+            "rvs_rot_deg": 3.0,
+            "rvs_trans_m": 0.05,
             "log_every": 10,
             "eval_every": 50,
             "checkpoint_every": 200,
