@@ -3,16 +3,18 @@
 1. the built-in room (``pmrs.synthetic``) written as a 7-Scenes-layout dataset (300 training
    frames on loops, 100 test frames on a separate path, 80x60 after downsampling);
 2. NeRF-H (stage 1, colour) and NeRF-P (stage 2, pose branch + PoseMap decoder), the
-   ``quick`` preset of :mod:`pmrs.config`;
+   ``quick_hash`` preset of :mod:`pmrs.config` (the ``quick`` preset with the hash field);
 3. the APR trained as Exp. 1 (L_pose + L_image + L_rvs, no PoseMap) and Exp. 4 (PMNet: every
    term, L_posemap through the frozen NeRF-P), then Exp. 6 (PMNet_ud: Exp. 4 fine-tuned on the
    unlabelled 10 % of the test path with L_image + L_posemap);
 4. ``pm-eval`` (the Rust binary) on each best-validation checkpoint over the labelled test
-   frames: errors, recalls, throughput, the outlier table;
+   frames: errors, recalls, throughput, the outlier table; then ``pm-eval --refine`` on
+   PMNet's poses of every fifth test frame (test-time refinement against the NeRF-P);
 5. reports: trajectory plots (ground truth green, predictions red, rotation-error colour bar)
    and a PoseMap panel (input, render at the predicted pose, PoseMap PCA, APR features);
 6. the table of the three models against the mean-pose baseline and nearest-neighbour image
-   retrieval (the pose of the most similar training image).
+   retrieval (the pose of the most similar training image), and the refined poses beside
+   Exp. 4's on the same frames.
 
 Everything goes under ``$PMRS_OUT`` (default ``out/demo``). A second run reuses finished
 stages (checkpoints are resumed); delete the folder to start over. No GPU needed; a visible
@@ -38,6 +40,12 @@ from .nerf import train as nerf_train
 
 OUT = Path(os.environ.get("PMRS_OUT", "out/demo"))
 REPO = Path(__file__).resolve().parents[2]
+# The quick preset with the hash field: on the built-in scene it reaches a higher held-out PSNR
+# than the MLP field in a fraction of the time (BENCHMARKS.md, NeRF training block).
+PRESET = "quick_hash"
+# Refinement (step 4b): every REFINE_EVERY-th labelled test frame, REFINE_ITERATIONS each.
+REFINE_EVERY = 5
+REFINE_ITERATIONS = 10
 
 
 def _pm_eval_binary() -> Path | None:
@@ -64,12 +72,12 @@ def _names_file(data: apr_train.AprData, path: Path) -> Path:
 def main() -> int:
     t_start = time.perf_counter()
     OUT.mkdir(parents=True, exist_ok=True)
-    cfg = cfgmod.load_config(preset="quick", overrides=[
+    cfg = cfgmod.load_config(preset=PRESET, overrides=[
         f"run_dir={OUT / 'run'}", f"data.root={OUT / 'dataset'}"])
     run = Path(cfg.run_dir)
     cfgmod.save_config(cfg, OUT / "demo.toml")
     device = nerf_train.resolve_device(cfg.device)
-    print(f"pmrs demo: built-in scene, preset 'quick', device {device}, output {OUT}")
+    print(f"pmrs demo: built-in scene, preset {PRESET!r}, device {device}, output {OUT}")
 
     _step("1-2. NeRF-H (stage 1) and NeRF-P (stage 2)")
     t = time.perf_counter()
@@ -107,6 +115,7 @@ def main() -> int:
     _step("4. pm-eval (Rust) on the labelled test frames")
     binary = _pm_eval_binary()
     evals = {}
+    refined = None
     if binary is None:
         print("pm-eval was not built (make build builds it); skipping")
     else:
@@ -123,6 +132,23 @@ def main() -> int:
                 print(f"pm-eval failed ({rc})", file=sys.stderr)
                 return rc
             evals[name] = json.loads(out_json.read_text())
+        # Test-time refinement of PMNet's poses against the NeRF-P (pmrs.refine through
+        # pm-eval --refine), on every REFINE_EVERY-th labelled test frame to keep the demo short.
+        subset = OUT / "refine_frames.txt"
+        subset.write_text("".join(n + "\n" for n in data.test_names[::REFINE_EVERY]),
+                          encoding="utf-8")
+        out_json = OUT / "pm-eval-exp4-refined.json"
+        cmd = [str(binary), "--checkpoint", str(run / "exp4" / "best.safetensors"),
+               "--frames", str(subset), "--json", str(out_json), "--quiet",
+               "--refine", str(REFINE_ITERATIONS),
+               "--poses", str(OUT / "poses-exp4-refined.txt")]
+        _step(f"4b. refinement: Exp. 4's poses, {REFINE_ITERATIONS} iterations against NeRF-P")
+        print("$ " + " ".join(cmd), flush=True)
+        rc = subprocess.run(cmd).returncode
+        if rc != 0:
+            print(f"pm-eval --refine failed ({rc})", file=sys.stderr)
+            return rc
+        refined = json.loads(out_json.read_text())
 
     _step("5. reports")
     from .apr import AprNet  # noqa: F401  (the networks are loaded by the Localizer)
@@ -191,6 +217,20 @@ def main() -> int:
             row["note"] = (f"{row['note']}, pm-eval "
                            f"{timing.get('ms_per_image', float('nan')):.1f} ms/image")
         rows.append(row)
+    if refined is not None:
+        n = refined["summary"]["n"]
+        x = refined["refined"]
+        rows.append({"name": f"Exp. 4 on the refinement's {n} frames",
+                     **{k: refined["summary"].get(k) for k in (
+                         "median_t_err_m", "median_r_err_deg", "mean_t_err_m",
+                         "mean_r_err_deg")},
+                     "note": f"every {REFINE_EVERY}th test frame"})
+        rows.append({"name": f"Exp. 4 + refinement ({x['iterations']} iterations)",
+                     **{k: x["summary"].get(k) for k in (
+                         "median_t_err_m", "median_r_err_deg", "mean_t_err_m",
+                         "mean_r_err_deg")},
+                     "note": f"same {n} frames, {x['ms_per_image'] / 1000:.1f} s/image, "
+                             f"{100 * x['converged_fraction']:.0f}% converged"})
     text = report.write_table(rows, OUT / "results.md")
     print(text)
     total = time.perf_counter() - t_start
@@ -199,6 +239,7 @@ def main() -> int:
     (OUT / "demo-summary.json").write_text(json.dumps({
         "total_s": total, "nerf": {"s": nerf_s, "final": final},
         "runs": {k: v[1] for k, v in runs.items()}, "pm_eval": evals,
+        "pm_eval_refined": refined,
         "plots": [str(p) for p in plots]}, indent=2, default=str) + "\n")
     return 0
 
