@@ -199,6 +199,45 @@ def test_loss_balancing_caps_each_share():
     assert stats["scale_image"] == 1.0 and "share_image" not in stats
 
 
+def test_loss_balancing_projects_out_conflicts_with_l_pose():
+    """_optimise(project=True): a bounded term whose gradient opposes L_pose's loses its
+    component along L_pose's gradient (then the bound applies); an aligned one is untouched;
+    checked against the projection written out with autograd gradients."""
+    w = torch.tensor([0.3, -1.2, 0.8, 2.0], requires_grad=True)
+    target = torch.tensor([1.0, 0.0, -1.0, 0.5])
+
+    def terms(sign: float):
+        # L_pose pulls w towards target; the other term, weighted per coordinate, pulls it
+        # there too (sign +1: aligned) or pushes it away (sign -1: a conflict, not parallel).
+        return {"pose": ((w - target) ** 2).sum(),
+                "posemap": sign * ((w - target) ** 2 * torch.tensor([1.0, 0.2, 0.0, 3.0])).sum()}
+
+    weights = {"pose": 1.0, "posemap": 1.0}
+    opt = torch.optim.SGD([w], lr=0.0)
+    for sign, conflict in ((-1.0, True), (1.0, False)):
+        g = {k: torch.autograd.grad(v, w)[0] for k, v in terms(sign).items()}
+        dot = float(g["posemap"] @ g["pose"])
+        assert (dot < 0) == conflict
+        want_pm = g["posemap"] - (dot / float(g["pose"] @ g["pose"])) * g["pose"] \
+            if conflict else g["posemap"]
+        for ratio in (0.0, 0.5):
+            stats = T._optimise(opt, terms(sign), weights, 0.0, ratio, project=True)
+            s_pm = min(1.0, ratio * float(g["pose"].norm()) / float(want_pm.norm())) \
+                if ratio > 0 else 1.0
+            torch.testing.assert_close(w.grad, g["pose"] + s_pm * want_pm)
+            assert stats["projected_posemap"] == (1.0 if conflict else 0.0)
+            # The cosine is the raw gradient's; the logged norm the projected one's.
+            assert stats["cos_posemap"] == pytest.approx(
+                dot / float(g["posemap"].norm() * g["pose"].norm()), rel=1e-6)
+            assert stats["gnorm_posemap"] == pytest.approx(float(want_pm.norm()), rel=1e-6)
+        if conflict:
+            # What is left is orthogonal to L_pose's gradient.
+            assert abs(float(want_pm @ g["pose"])) < 1e-5
+        # Without the rule the raw gradient is used.
+        T._optimise(opt, terms(sign), weights, 0.0, 0.0)
+        torch.testing.assert_close(w.grad, g["pose"] + g["posemap"])
+
+
 @pytest.mark.parametrize("hw, stride, grid", [((50, 50), 6, (8, 8)), ((45, 80), 5, (9, 16)),
                                               ((240, 427), 16, (15, 26)), ((60, 80), 7, (8, 11)),
                                               ((16, 20), 2, (8, 10)), ((7, 9), 1, (7, 9))])

@@ -31,7 +31,9 @@ space is computed on its own; L_image and the PoseMap terms (:data:`BALANCED_TER
 scaled down where needed so that each gradient norm is at most ``max_grad_ratio`` times
 L_pose's in the same step (see :func:`_optimise`). Measured before this rule: L_posemap's gradient was 10-50x L_pose's and,
 after clipping of the sum, switched L_pose off. L_posemap points the right way only near the
-true pose, so it may refine L_pose's direction but never replace it. Every step then clips the
+true pose, so it may refine L_pose's direction but never replace it. With
+``apr.project_conflicts`` a bounded term whose gradient opposes L_pose's first loses its
+component along L_pose's gradient (see :func:`_optimise`). Every step then clips the
 global gradient norm to ``apr.grad_clip``. Each term's loss ``L_k``, gradient norm
 ``gnorm_k``, scale and share, and the share of active triplets go to ``metrics.jsonl``
 (``"split": "train"`` lines) and TensorBoard (``train/...``) every ``apr.log_every`` steps.
@@ -493,7 +495,8 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
                                 p.hist[j].to(device), grad=True)
                 terms["rvs_posemap"] = posemap_l2_loss(pm_r,
                                                        p.posemaps(nerf, cfg, data, j, device))
-    stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac)
+    stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
+                      project=a.project_conflicts)
     _sync_buffers(apr, ctx)
     if w["image"] > 0 and ctx.active:  # the same keys on every rank, for the reduction
         extra = ctx.mean(extra or {k: 0.0 for k in TRIPLET_STATS}, frac["image"])
@@ -530,7 +533,8 @@ def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsP
     return _optimise(opt, terms, {"image": f.w_image, "posemap": f.w_posemap,
                                   "pose": f.w_pose, "pseudo": f.w_pseudo}, cfg.apr.grad_clip,
                      cfg.apr.max_grad_ratio, ctx=ctx, frac=frac,
-                     balanced=BALANCED_TERMS + (("pseudo",) if f.bound_pseudo else ()))
+                     balanced=BALANCED_TERMS + (("pseudo",) if f.bound_pseudo else ()),
+                     project=cfg.apr.project_conflicts)
 
 
 def _pseudo_labels(teacher: AprNet, nerf, cfg: TrainConfig, data) -> torch.Tensor:
@@ -601,7 +605,8 @@ TRIPLET_STATS = ("triplet_active", "triplet_d_pos", "triplet_d_neg")
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
               clip: float, max_ratio: float, *, ctx: Context | None = None,
               frac: dict[str, float] | None = None,
-              balanced: tuple[str, ...] = BALANCED_TERMS) -> dict[str, float]:
+              balanced: tuple[str, ...] = BALANCED_TERMS,
+              project: bool = False) -> dict[str, float]:
     """One optimiser step on the weighted terms, with loss balancing.
 
     Each term's gradient ``g_k = d(w_k L_k) / d(params)`` is taken on its own. With
@@ -610,7 +615,10 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     ``s_k = min(1, max_ratio * |g_pose| / |g_k|)``, so that its gradient norm is at most
     ``max_ratio`` times L_pose's (its *share*, ``s_k |g_k| / |g_pose|``, stays within
     ``max_ratio``); the step uses ``g_pose + sum_k s_k g_k``, then the global norm is clipped to
-    ``clip`` (unless 0). Returns the loss, each term ``L_k``, its gradient norm before scaling
+    ``clip`` (unless 0). With ``project`` (``apr.project_conflicts``) and an L_pose term, a
+    term of ``balanced`` whose gradient has a negative dot product with L_pose's first loses
+    its component along it, ``g_k - (g_k . g_pose / |g_pose|^2) g_pose`` (PCGrad's projection
+    against L_pose alone), before the bound is applied. Returns the loss, each term ``L_k``, its gradient norm before scaling
     ``gnorm_k``, its scale ``scale_k`` and share ``share_k`` (against L_pose), and the global
     gradient norm before clipping.
 
@@ -640,6 +648,26 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
         per[k] = ctx.reduce_grads(g, frac[k], params) if ctx.active and frac else g
     norms = {k: _norm(g) for k, g in per.items()}
     ref = norms.get("pose")
+    # Cosine of each term's gradient to L_pose's (before any projection): > 0 helps L_pose,
+    # < 0 fights it.
+    cos: dict[str, float] = {}
+    projected: dict[str, float] = {}
+    if ref is not None and float(ref) > 0:
+        gp = per["pose"]
+        for k in active:
+            if k == "pose" or float(norms[k]) <= 0:
+                continue
+            dot = sum(float((a.detach() * b.detach()).sum()) for a, b in zip(per[k], gp)
+                      if a is not None and b is not None)
+            cos[k] = dot / (float(norms[k]) * float(ref))
+            if project and k in balanced:
+                projected[k] = 1.0 if dot < 0 else 0.0
+                if dot < 0:
+                    c = dot / float(ref) ** 2
+                    per[k] = tuple(
+                        (a if b is None else (-c * b if a is None else a - c * b))
+                        for a, b in zip(per[k], gp))
+                    norms[k] = _norm(per[k])
     scale = {k: 1.0 for k in active}
     if max_ratio > 0 and ref is not None:
         for k in active:
@@ -668,11 +696,10 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
         stats[f"scale_{k}"] = scale[k]
         if ref is not None and float(ref) > 0:
             stats[f"share_{k}"] = scale[k] * float(norms[k]) / float(ref)
-            if k != "pose" and float(norms[k]) > 0:
-                # Alignment with L_pose's gradient: > 0 helps L_pose, < 0 fights it.
-                dot = sum(float((a.detach() * b.detach()).sum()) for a, b in
-                          zip(per[k], per["pose"]) if a is not None and b is not None)
-                stats[f"cos_{k}"] = dot / (float(norms[k]) * float(ref))
+        if k in cos:
+            stats[f"cos_{k}"] = cos[k]
+        if k in projected:
+            stats[f"projected_{k}"] = projected[k]
     return stats
 
 

@@ -125,6 +125,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     w_rvs_posemap = 1.0
     triplet_margin = 0.5          # on the cosine distance, in [0, 2]
     max_grad_ratio = 0.5          # each auxiliary term's gradient <= this x L_pose's; 0: off
+    project_conflicts = false     # remove a bounded term's component opposing L_pose's
     downsample = 1                # the APR reads the images at 1/k of the NeRF-P's
     render_downsample = 1         # renders for L_image / RVS at 1/k resolution
     image_pairs = 0               # real/rendered pairs of L_image; 0: the whole batch

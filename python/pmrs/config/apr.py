@@ -104,6 +104,12 @@ class AprConfig(Section):
     of L_pose's gradient in the same step (L_rvs's pose term, an L2 of the same kind as L_pose,
     is not bounded); 0: no balancing (the plain weighted sum). The PoseMap terms then refine
     L_pose's direction, never drown it."""
+    project_conflicts: bool = False
+    """Loss balancing, second rule: where a bounded term's gradient opposes L_pose's (negative
+    dot product in parameter space), its component along L_pose's gradient is removed first
+    (a projection, as in PCGrad), so that to first order no bounded term raises L_pose; then
+    the ``max_grad_ratio`` bound applies. Logged as ``projected_k`` (1 in a step where term
+    ``k`` was projected). Measured on lego (BENCHMARKS.md, *issue 14*)."""
     downsample: int = 1
     """The APR reads the dataset's images (``data.downsample``) downsampled by this further
     integer factor (area filter; its PoseMap, RVS and L_image renders follow), while the NeRF-P
