@@ -67,6 +67,10 @@ COMMON = [
     # 0.443 -> 0.219 units at seed 0, Exp. 4 0.378 / 4.95 -> 0.293 / 4.30 (mean of 2 seeds).
     # A 10 deg turn moves these object-centric scenes far off-centre, unlike any test view.
     "apr.rvs_rot_deg=3", "apr.rvs_trans_m=0.05",
+    # A bounded term that opposes L_pose loses its component along L_pose's gradient: chosen on
+    # lego's training-split validation frames (3 seeds, BENCHMARKS.md): Exp. 4 0.345 / 4.01 deg
+    # -> 0.258 / 4.05 (mean of the per-seed best validation medians).
+    "apr.project_conflicts=true",
     "finetune.select=last", "finetune.lr=1e-4",
 ]
 
