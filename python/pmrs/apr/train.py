@@ -618,9 +618,11 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     ``clip`` (unless 0). With ``project`` (``apr.project_conflicts``) and an L_pose term, a
     term of ``balanced`` whose gradient has a negative dot product with L_pose's first loses
     its component along it, ``g_k - (g_k . g_pose / |g_pose|^2) g_pose`` (PCGrad's projection
-    against L_pose alone), before the bound is applied. Returns the loss, each term ``L_k``, its gradient norm before scaling
-    ``gnorm_k``, its scale ``scale_k`` and share ``share_k`` (against L_pose), and the global
-    gradient norm before clipping.
+    against L_pose alone), before the bound is applied. Returns the loss, each term ``L_k``,
+    its gradient norm before scaling (after any projection) ``gnorm_k``, its scale
+    ``scale_k`` and share ``share_k`` (against L_pose), the cosine ``cos_k`` of its unprojected
+    gradient to L_pose's, ``projected_k`` (1 where projected, with ``project``) and the
+    global gradient norm before clipping.
 
     Distributed (``ctx``, :mod:`pmrs.distributed`): ``terms`` are this rank's means over its
     share, ``frac[k]`` that share's fraction of term ``k``'s batch, and the keys of ``frac``
