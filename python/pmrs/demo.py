@@ -64,9 +64,31 @@ def _resume(run_dir: Path) -> bool:
     return ckpt.latest_checkpoint(run_dir) is not None
 
 
-def _names_file(data: apr_train.AprData, path: Path) -> Path:
-    path.write_text("".join(n + "\n" for n in data.test_names), encoding="utf-8")
+def _names_file(names: list[str], path: Path) -> Path:
+    path.write_text("".join(n + "\n" for n in names), encoding="utf-8")
     return path
+
+
+ERROR_KEYS = ("median_t_err_m", "median_r_err_deg", "mean_t_err_m", "mean_r_err_deg")
+
+
+def _errors(summary: dict) -> dict:
+    """The table's error columns of a summary (missing ones as None)."""
+    return {k: summary.get(k) for k in ERROR_KEYS}
+
+
+def _pm_eval(binary: Path, checkpoint: Path, frames: Path, out_json: Path, poses: Path,
+             *extra: str) -> tuple[int, dict | None]:
+    """Runs pm-eval on ``frames``: its exit code and JSON report (None, the error printed,
+    when it failed)."""
+    cmd = [str(binary), "--checkpoint", str(checkpoint), "--frames", str(frames),
+           "--json", str(out_json), "--poses", str(poses), *extra]
+    print("$ " + " ".join(cmd), flush=True)
+    rc = subprocess.run(cmd).returncode
+    if rc != 0:
+        print(f"pm-eval failed ({rc})", file=sys.stderr)
+        return rc, None
+    return rc, json.loads(out_json.read_text())
 
 
 def main() -> int:
@@ -111,7 +133,7 @@ def main() -> int:
               f"{test.get('median_r_err_deg', float('nan')):.2f} deg ({r['wall_s']:.0f} s)")
 
     data = apr_train.load_apr_data(cfg)
-    names = _names_file(data, OUT / "test_frames.txt")
+    names = _names_file(data.test_names, OUT / "test_frames.txt")
     _step("4. pm-eval (Rust) on the labelled test frames")
     binary = _pm_eval_binary()
     evals = {}
@@ -120,35 +142,22 @@ def main() -> int:
         print("pm-eval was not built (make build builds it); skipping")
     else:
         for name, (label, _) in runs.items():
-            out_json = OUT / f"pm-eval-{name}.json"
-            cmd = [str(binary), "--checkpoint", str(run / name / "best.safetensors"),
-                   "--frames", str(names), "--json", str(out_json),
-                   "--poses", str(OUT / f"poses-{name}.txt")]
-            if name != "exp6":
-                cmd.append("--quiet")
-            print("$ " + " ".join(cmd), flush=True)
-            rc = subprocess.run(cmd).returncode
-            if rc != 0:
-                print(f"pm-eval failed ({rc})", file=sys.stderr)
+            rc, report_ = _pm_eval(binary, run / name / "best.safetensors", names,
+                                   OUT / f"pm-eval-{name}.json", OUT / f"poses-{name}.txt",
+                                   *(() if name == "exp6" else ("--quiet",)))
+            if report_ is None:
                 return rc
-            evals[name] = json.loads(out_json.read_text())
+            evals[name] = report_
         # Test-time refinement of PMNet's poses against the NeRF-P (pmrs.refine through
         # pm-eval --refine), on every REFINE_EVERY-th labelled test frame to keep the demo short.
-        subset = OUT / "refine_frames.txt"
-        subset.write_text("".join(n + "\n" for n in data.test_names[::REFINE_EVERY]),
-                          encoding="utf-8")
-        out_json = OUT / "pm-eval-exp4-refined.json"
-        cmd = [str(binary), "--checkpoint", str(run / "exp4" / "best.safetensors"),
-               "--frames", str(subset), "--json", str(out_json), "--quiet",
-               "--refine", str(REFINE_ITERATIONS),
-               "--poses", str(OUT / "poses-exp4-refined.txt")]
         _step(f"4b. refinement: Exp. 4's poses, {REFINE_ITERATIONS} iterations against NeRF-P")
-        print("$ " + " ".join(cmd), flush=True)
-        rc = subprocess.run(cmd).returncode
-        if rc != 0:
-            print(f"pm-eval --refine failed ({rc})", file=sys.stderr)
+        rc, refined = _pm_eval(binary, run / "exp4" / "best.safetensors",
+                           _names_file(data.test_names[::REFINE_EVERY],
+                                       OUT / "refine_frames.txt"),
+                           OUT / "pm-eval-exp4-refined.json", OUT / "poses-exp4-refined.txt",
+                           "--quiet", "--refine", str(REFINE_ITERATIONS))
+        if refined is None:
             return rc
-        refined = json.loads(out_json.read_text())
 
     _step("5. reports")
     from .apr import AprNet  # noqa: F401  (the networks are loaded by the Localizer)
@@ -202,14 +211,11 @@ def main() -> int:
                                      torch.cat([data.train_c2w, data.val_c2w]),
                                      data.test_images.all(), data.test_c2w, scale=data.scale)
     rows.append({"name": "retrieval (32x32 thumbnails)",
-                 **{k: ret[k] for k in ("median_t_err_m", "median_r_err_deg", "mean_t_err_m",
-                                        "mean_r_err_deg")},
+                 **_errors(ret),
                  "note": "the pose of the nearest training image"})
     for name, (label, r) in runs.items():
         e = evals.get(name, {}).get("summary") or r.get("test") or {}
-        row = {"name": label, "median_t_err_m": e.get("median_t_err_m"),
-               "median_r_err_deg": e.get("median_r_err_deg"),
-               "mean_t_err_m": e.get("mean_t_err_m"), "mean_r_err_deg": e.get("mean_r_err_deg"),
+        row = {"name": label, **_errors(e),
                "note": f"{r['steps']} steps, " + ("reused from an earlier run" if r["reused"]
                                                    else f"{r['wall_s']:.0f} s")}
         timing = evals.get(name, {}).get("timing")
@@ -221,14 +227,10 @@ def main() -> int:
         n = refined["summary"]["n"]
         x = refined["refined"]
         rows.append({"name": f"Exp. 4 on the refinement's {n} frames",
-                     **{k: refined["summary"].get(k) for k in (
-                         "median_t_err_m", "median_r_err_deg", "mean_t_err_m",
-                         "mean_r_err_deg")},
+                     **_errors(refined["summary"]),
                      "note": f"every {REFINE_EVERY}th test frame"})
         rows.append({"name": f"Exp. 4 + refinement ({x['iterations']} iterations)",
-                     **{k: x["summary"].get(k) for k in (
-                         "median_t_err_m", "median_r_err_deg", "mean_t_err_m",
-                         "mean_r_err_deg")},
+                     **_errors(x["summary"]),
                      "note": f"same {n} frames, {x['ms_per_image'] / 1000:.1f} s/image, "
                              f"{100 * x['converged_fraction']:.0f}% converged"})
     text = report.write_table(rows, OUT / "results.md")
