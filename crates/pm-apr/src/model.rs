@@ -387,8 +387,10 @@ impl NerfModel {
             .f_unsqueeze(1)?
             .f_expand([b, h * w, bins], false)?
             .f_reshape([-1, bins])?;
+        // Only the pose features are read: the hash field skips its colour branch.
         let settings = RenderSettings {
             transient: false,
+            colour: false,
             ..*settings
         };
         let out = self.render_rays(&o, &d, &hist, &settings, true)?;

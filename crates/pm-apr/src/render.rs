@@ -49,6 +49,9 @@ pub struct RenderSettings {
     /// jitter they get when the whole batch is rendered at once (a rank's share of a batch in
     /// distributed training). 0 for a whole batch.
     pub first_ray: u64,
+    /// Hash field only: evaluate and composite the colour branch (`false`: `rgb` holds the
+    /// background alone; PoseMap renders, which read only the pose features, set this).
+    pub colour: bool,
 }
 
 impl Default for RenderSettings {
@@ -66,6 +69,7 @@ impl Default for RenderSettings {
             march_steps: 0,
             min_transmittance: 1e-4,
             first_ray: 0,
+            colour: true,
         }
     }
 }
@@ -464,7 +468,7 @@ fn march_hash(
         } else {
             histogram.shallow_clone()
         };
-        let out = field.evaluate(&p, &d, &hist, pose.is_some())?;
+        let out = field.evaluate(&p, &d, &hist, pose.is_some(), s.colour || s.transient)?;
         let dl = d_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let tl = t_seg.f_reshape([-1])?.f_index_select(0, &flat)?;
         let dense = |v: &Tensor| -> Result<Tensor> {
@@ -484,7 +488,9 @@ fn march_hash(
             .f_mul(&excl.f_neg()?.f_exp()?)?
             .f_mul(&alpha(&tau_s)?)?;
         let wp = packed(&w)?;
-        rgb = rgb.f_index_add(0, &ray, &out.rgb.f_mul(&wp.f_unsqueeze(-1)?)?)?;
+        if s.colour {
+            rgb = rgb.f_index_add(0, &ray, &out.rgb.f_mul(&wp.f_unsqueeze(-1)?)?)?;
+        }
         depth = depth.f_index_add(0, &ray, &wp.f_mul(&tl)?)?;
         opacity = opacity.f_index_add(0, &ray, &wp)?;
         trans = trans.f_mul(
@@ -675,6 +681,63 @@ mod tests {
         assert!(same(&ta.rgb, &tj.rgb) && same(&ta.beta, &tj.beta) && same(&ta.sigma, &tj.sigma));
         assert_eq!(all.samples, joined.samples);
         assert!(all.samples > 0);
+    }
+
+    /// Without the colour branch (`colour: false`, as PoseMap renders ask) the pose features,
+    /// their gradient with respect to the rays, the depths and opacities are those of the
+    /// full render, and `rgb` is the background alone.
+    #[test]
+    fn a_render_without_colour_keeps_the_pose_features_and_their_gradient() {
+        use crate::hashgrid::testing::{small_field, small_hash};
+        use crate::hashgrid::OccupancyGrid;
+        tch::manual_seed(7);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let field = HashField::new(&vs.root(), small_field(), small_hash()).expect("field");
+        let grid = OccupancyGrid::new(&vs.root().sub("occ"), 8, 1.0).expect("grid");
+        let pose = PoseBranch::new(&vs.root().sub("pose"), field.feature_width(), 8).expect("pose");
+        let o = (Kind::Float, Device::Cpu);
+        let n = 64;
+        let origins = (Tensor::rand([n, 3], o) * 0.4 - 0.2).set_requires_grad(true);
+        let dirs = Tensor::randn([n, 3], o);
+        let dirs = &dirs / dirs.norm_scalaropt_dim(2.0, [-1], true);
+        let hist = Tensor::rand([n, 10], o);
+        let target = Tensor::randn([n, 8], o);
+        let run = |colour: bool| {
+            let s = RenderSettings {
+                near: 0.05,
+                far: 1.5,
+                march_steps: 40,
+                seed: Some(3),
+                detach_weights: false,
+                background: Some(0.25),
+                colour,
+                ..Default::default()
+            };
+            let out = render_rays_hash(&field, &grid, Some(&pose), &origins, &dirs, &hist, &s)
+                .expect("render");
+            let f = out.pose_features.as_ref().expect("features");
+            let g =
+                Tensor::run_backward(&[(f * &target).sum(Kind::Float)], &[&origins], false, false);
+            (out, g[0].shallow_clone())
+        };
+        let (full, g_full) = run(true);
+        let (bare, g_bare) = run(false);
+        let pf = |r: &RenderedRays| r.pose_features.as_ref().expect("f").shallow_clone();
+        assert!(pf(&full).equal(&pf(&bare)));
+        assert!(g_full.equal(&g_bare) && g_full.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+        assert!(full.depth.equal(&bare.depth) && full.opacity.equal(&bare.opacity));
+        assert_eq!(full.samples, bare.samples);
+        let bg = bare
+            .opacity
+            .neg()
+            .f_add_scalar(1.0)
+            .expect("t")
+            .unsqueeze(1)
+            * 0.25;
+        assert!(bare
+            .rgb
+            .allclose(&bg.expand([n, 3], false), 1e-6, 1e-7, false));
+        assert!(!full.rgb.allclose(&bare.rgb, 1e-3, 1e-3, false));
     }
 
     fn small() -> NerfHConfig {

@@ -221,18 +221,21 @@ impl HashField {
         dirs: &Tensor,
         histogram: &Tensor,
     ) -> Result<FieldOutput> {
-        self.evaluate(points, dirs, histogram, true)
+        self.evaluate(points, dirs, histogram, true, true)
     }
 
     /// [`HashField::forward`], building the pose-branch input only when `pose_input`: without
     /// it, `features` is the hidden layer `h` alone `[M, width]` (the renderer passes `false`
     /// when no pose branch reads the features, which saves the encoding and concatenation).
+    /// Without `colour` the colour branch is skipped and `rgb` is zero (`[M, 3]`, expanded
+    /// from one row): a PoseMap render reads only density and features.
     pub(crate) fn evaluate(
         &self,
         points: &Tensor,
         dirs: &Tensor,
         histogram: &Tensor,
         pose_input: bool,
+        colour: bool,
     ) -> Result<FieldOutput> {
         let p = check::ndim("points", points, 2, "[M, 3]")?;
         if p[1] != 3 || dirs.size() != p {
@@ -255,15 +258,19 @@ impl HashField {
             .into());
         }
         let (sigma, geo, h) = self.trunk(points)?;
-        let d_enc = positional_encoding(dirs, self.config.dir_freqs, true)?;
-        let a = self
-            .appearance
-            .forward(histogram)?
-            .f_expand([m, -1], false)?;
-        let c = self
-            .color_1
-            .relu(&Tensor::f_cat(&[&geo, &d_enc, &a], -1)?)?;
-        let rgb = self.color_3.forward(&self.color_2.relu(&c)?)?.f_sigmoid()?;
+        let rgb = if colour {
+            let d_enc = positional_encoding(dirs, self.config.dir_freqs, true)?;
+            let a = self
+                .appearance
+                .forward(histogram)?
+                .f_expand([m, -1], false)?;
+            let c = self
+                .color_1
+                .relu(&Tensor::f_cat(&[&geo, &d_enc, &a], -1)?)?;
+            self.color_3.forward(&self.color_2.relu(&c)?)?.f_sigmoid()?
+        } else {
+            Tensor::f_zeros([1, 3], (sigma.f_kind()?, sigma.device()))?.f_expand([m, 3], false)?
+        };
         let transient = match &self.transient {
             None => None,
             Some(t) => {
@@ -297,7 +304,6 @@ mod tests {
     #[test]
     fn pose_input_appends_the_position_encoding() {
         let make = |pose_freqs: i64| {
-            tch::manual_seed(4);
             let mut vs = nn::VarStore::new(Device::Cpu);
             let hash = HashConfig {
                 pose_freqs,
@@ -307,8 +313,11 @@ mod tests {
             vs.double();
             (vs, field)
         };
-        let (_v0, plain) = make(0);
-        let (_v3, rich) = make(3);
+        let (mut v0, plain) = make(0);
+        let (v3, rich) = make(3);
+        // The same variables in both (copied, not drawn from the global seed, which tests
+        // running in parallel share).
+        v0.copy(&v3).expect("copy");
         assert_eq!(plain.feature_width(), 16);
         assert_eq!(rich.feature_width(), 16 + 3 * 7);
         let pts = Tensor::rand([11, 3], (Kind::Double, Device::Cpu)) * 1.6 - 0.8;
@@ -324,7 +333,7 @@ mod tests {
         assert!(a.sigma.equal(&b.sigma) && a.rgb.equal(&b.rgb));
         // Without a pose branch to feed, the renderer's evaluation skips the encoding.
         let c = rich
-            .evaluate(&pts, &dirs, &hist, false)
+            .evaluate(&pts, &dirs, &hist, false, true)
             .expect("no pose input");
         assert_eq!(c.features.size(), vec![11, 16]);
         assert!(c.features.equal(&a.features));
