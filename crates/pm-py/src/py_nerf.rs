@@ -123,6 +123,8 @@ pub(crate) fn settings_arg(obj: &Bound<'_, PyAny>) -> PyResult<RenderSettings> {
         march_steps: opt_field(obj, "march_steps", 0i64)?,
         min_transmittance: opt_field(obj, "min_transmittance", 1e-4f64)?,
         first_ray: opt_field(obj, "first_ray", 0u64)?,
+        // Colour always (NerfModel.render_posemap leaves it out on its own).
+        colour: true,
     })
 }
 
