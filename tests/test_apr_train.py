@@ -238,6 +238,37 @@ def test_loss_balancing_projects_out_conflicts_with_l_pose():
         torch.testing.assert_close(w.grad, g["pose"] + g["posemap"])
 
 
+def test_decoupled_poses_keep_one_predicted_block():
+    """apr.posemap_decouple: a row marked for rotation has the predicted rotation and the
+    target's translation, the other rows the predicted translation and the target's rotation;
+    the gradient reaches exactly the kept predicted entries."""
+    torch.manual_seed(3)
+    pred = torch.randn(3, 12, requires_grad=True)
+    target = torch.randn(3, 3, 4)
+    rows = torch.tensor([True, False, True])
+    out = T._decoupled(pred, target, rows)
+    want = target.reshape(3, 12).clone()
+    rot = list(T.POSE12_ROTATION)
+    trans = [3, 7, 11]
+    assert sorted(rot + trans) == list(range(12))
+    for i, r in enumerate(rows.tolist()):
+        kept = rot if r else trans
+        want[i, kept] = pred[i, kept].detach()
+        # Row-major [R | t]: the kept entries are the rotation's 3x3 or the last column.
+        block = out[i].detach().reshape(3, 4)
+        src = pred[i].detach().reshape(3, 4) if r else target[i]
+        torch.testing.assert_close(block[:, :3], src[:, :3])
+    torch.testing.assert_close(out.detach(), want)
+    (out * torch.arange(36.0).reshape(3, 12)).sum().backward()
+    mask = torch.zeros(3, 12)
+    for i, r in enumerate(rows.tolist()):
+        mask[i, rot if r else trans] = 1.0
+    torch.testing.assert_close(pred.grad, mask * torch.arange(36.0).reshape(3, 12))
+    # A target given as 4x4 reads its 3x4 top.
+    full = torch.cat([target, torch.tensor([0.0, 0, 0, 1]).expand(3, 1, 4)], 1)
+    torch.testing.assert_close(T._decoupled(pred, full, rows), out)
+
+
 @pytest.mark.parametrize("hw, stride, grid", [((50, 50), 6, (8, 8)), ((45, 80), 5, (9, 16)),
                                               ((240, 427), 16, (15, 26)), ((60, 80), 7, (8, 11)),
                                               ((16, 20), 2, (8, 10)), ((7, 9), 1, (7, 9))])
@@ -373,17 +404,25 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
     torch.testing.assert_close(labels, direct[:, :3].float(), rtol=0, atol=0)
 
 
-def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path):
+@pytest.mark.parametrize("decouple", [False, True])
+def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path, decouple):
     over = {"apr.steps": 6, "apr.eval_every": 3, "apr.checkpoint_every": 3,
-            "apr.rvs_refresh_every": 2}
-    a = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": "full"})
-    b = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": "part"})
+            "apr.rvs_refresh_every": 2, "apr.posemap_decouple": decouple}
+    a = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": f"full{int(decouple)}"})
+    b = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": f"part{int(decouple)}"})
     full = T.train_apr(a, progress=False)["model"]
     s = T.train_apr(b, progress=False, stop_after=4)
     assert s["interrupted"]
     part = T.train_apr(b, progress=False, resume=True)["model"]
     for k, v in full.named_parameters().items():
         assert torch.equal(v, part.named_parameters()[k]), k
+    if decouple:
+        # The option acts: the same run with the PoseMap terms coupled ends elsewhere.
+        c = cfgmod.replace(trained_nerf, **{**over, "apr.posemap_decouple": False},
+                           **{"apr.run_name": "coupled"})
+        coupled = T.train_apr(c, progress=False)["model"]
+        assert any(not torch.equal(v, coupled.named_parameters()[k])
+                   for k, v in full.named_parameters().items())
 
 
 def test_cli_errors(tmp_path):

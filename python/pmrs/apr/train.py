@@ -29,13 +29,17 @@ carry no signal.
 **Loss balancing** (``apr.max_grad_ratio``, default 0.5): each term's gradient in parameter
 space is computed on its own; L_image and the PoseMap terms (:data:`BALANCED_TERMS`) are
 scaled down where needed so that each gradient norm is at most ``max_grad_ratio`` times
-L_pose's in the same step (see :func:`_optimise`). Measured before this rule: L_posemap's gradient was 10-50x L_pose's and,
-after clipping of the sum, switched L_pose off. L_posemap points the right way only near the
-true pose, so it may refine L_pose's direction but never replace it. With
-``apr.project_conflicts`` a bounded term whose gradient opposes L_pose's first loses its
-component along L_pose's gradient (see :func:`_optimise`). Every step then clips the
-global gradient norm to ``apr.grad_clip``. Each term's loss ``L_k``, gradient norm
-``gnorm_k``, scale and share, and the share of active triplets go to ``metrics.jsonl``
+L_pose's in the same step (see :func:`_optimise`). Measured before this rule: L_posemap's
+gradient was 10-50x L_pose's and, after clipping of the sum, switched L_pose off. L_posemap
+points the right way only near the true pose, so it may refine L_pose's direction but never
+replace it. With ``apr.project_conflicts`` a bounded term whose gradient opposes L_pose's
+first loses its component along L_pose's gradient (see :func:`_optimise`). With
+``apr.posemap_decouple`` each image's PoseMap term is taken per block: its PoseMap is
+rendered at the predicted rotation with the true translation, or at the predicted
+translation with the true rotation (one at random per image and step), so that neither
+block's gradient compensates the other block's error. Every step then clips the global
+gradient norm to ``apr.grad_clip``. Each term's loss ``L_k``, gradient norm ``gnorm_k``,
+scale and share, and the share of active triplets go to ``metrics.jsonl``
 (``"split": "train"`` lines) and TensorBoard (``train/...``) every ``apr.log_every`` steps.
 
 Batch norm runs in training mode (batch statistics) on the real images only; the rendered
@@ -444,6 +448,25 @@ def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
             else 0.0}
 
 
+POSE12_ROTATION = (0, 1, 2, 4, 5, 6, 8, 9, 10)
+"""Indices of the rotation entries in the 12 numbers of a pose (row-major 3x4 ``[R | t]``); the
+others, 3, 7 and 11, are the translation."""
+
+
+def _decoupled(pred12: torch.Tensor, target_c2w: torch.Tensor,
+               rotation_rows: torch.Tensor) -> torch.Tensor:
+    """``apr.posemap_decouple``: ``[B, 12]`` poses whose rows ``rotation_rows`` (bool ``[B]``)
+    keep the predicted rotation with the target's translation and whose other rows keep the
+    predicted translation with the target's rotation; the gradient reaches only the kept
+    predicted entries."""
+    target = target_c2w[:, :3, :4].reshape(-1, 12).to(pred12)
+    rot = torch.zeros(12, dtype=torch.bool, device=pred12.device)
+    rot[list(POSE12_ROTATION)] = True
+    rows = rotation_rows.to(pred12.device).unsqueeze(1)
+    keep = torch.where(rows, rot.unsqueeze(0), ~rot.unsqueeze(0))
+    return torch.where(keep, pred12, target)
+
+
 def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
               ctx: Context | None = None):
     ctx = ctx or Context()
@@ -478,8 +501,16 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         f_r = apr(rendered, train=False, features=True).features
         terms["image"], extra = triplet_loss(out.features[:k], f_r, a.triplet_margin,
                                              return_stats=True)
+    # apr.posemap_decouple: which rows of the batch (and of the RVS batch) render the
+    # predicted rotation (else the predicted translation); a stream of its own, so the draws
+    # above and below are those of a run without it.
+    blocks = torch.Generator().manual_seed(_apr_seed(cfg, 13, step))
+    rot_rows = torch.rand(len(batch), generator=blocks) < 0.5
+    rvs_rot_rows = torch.rand(a.rvs_batch, generator=blocks) < 0.5
     if w["posemap"] > 0:
-        pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(out.pose), data.train_hist[idx].to(
+        pose = (_decoupled(out.pose, gt, rot_rows[ctx.share(len(batch))])
+                if a.posemap_decouple else out.pose)
+        pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(pose), data.train_hist[idx].to(
             device), grad=True)
         terms["posemap"] = posemap_loss(pm_pred, cache.posemaps(nerf, cfg, data, idx, device))
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
@@ -491,7 +522,10 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
             r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
             terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
             if w["rvs_posemap"] > 0:
-                pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(r_out.pose),
+                pose = (_decoupled(r_out.pose, p.c2w[j].to(device),
+                                   rvs_rot_rows[ctx.share(len(j_all))])
+                        if a.posemap_decouple else r_out.pose)
+                pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(pose),
                                 p.hist[j].to(device), grad=True)
                 terms["rvs_posemap"] = posemap_l2_loss(pm_r,
                                                        p.posemaps(nerf, cfg, data, j, device))

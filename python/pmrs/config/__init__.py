@@ -126,6 +126,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     triplet_margin = 0.5          # on the cosine distance, in [0, 2]
     max_grad_ratio = 0.5          # each auxiliary term's gradient <= this x L_pose's; 0: off
     project_conflicts = false     # remove a bounded term's component opposing L_pose's
+    posemap_decouple = false      # PoseMap terms per block: predicted R with true t, or vice versa
     downsample = 1                # the APR reads the images at 1/k of the NeRF-P's
     render_downsample = 1         # renders for L_image / RVS at 1/k resolution
     image_pairs = 0               # real/rendered pairs of L_image; 0: the whole batch
@@ -448,6 +449,12 @@ PRESETS["quick_hash"] = _merged(PRESETS["quick"], {
     "model": {"field": "hash", "hash_log2_table_size": 17, "hash_max_resolution": 1024},
     "render": {"march_steps": 128},
     "stage1": {"lr": 1e-2, "lr_final": 1e-3},
+    # PMNet with both balancing rules' companions: conflicts with L_pose projected out and the
+    # PoseMap terms taken per block (rotation or translation at the true value of the other).
+    # Chosen on the built-in scene's training-split validation frames, 2 seeds (BENCHMARKS.md,
+    # issue 14, 2026-12-18): 0.92x / 0.83x of Exp. 1 where the coupled terms gave 1.05x /
+    # 1.05x. On lego the per-block terms measured worse; the accuracy section keeps them off.
+    "apr": {"project_conflicts": True, "posemap_decouple": True},
 })
 """Named partial overrides of the defaults, as nested tables (see the comments in the source)."""
 

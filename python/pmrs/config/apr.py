@@ -110,6 +110,14 @@ class AprConfig(Section):
     (a projection, as in PCGrad), so that to first order no bounded term raises L_pose; then
     the ``max_grad_ratio`` bound applies. Logged as ``projected_k`` (1 in a step where term
     ``k`` was projected). Measured on lego (BENCHMARKS.md, *issue 14*)."""
+    posemap_decouple: bool = False
+    """The PoseMap terms per block: each image's PoseMap is rendered at the predicted rotation
+    with the target's translation or at the predicted translation with the target's rotation
+    (one of the two at random per image and step), so that each block's gradient is not
+    confounded by the other block's error (measured: at an APR's errors the coupled gradient's
+    rotation block raised the rotation error on lego at 62 % of the training images, the
+    decoupled one lowered it at 96 %; BENCHMARKS.md, *issue 14*). Labelled images and RVS
+    views only (their target poses are known); one render per image, as without it."""
     downsample: int = 1
     """The APR reads the dataset's images (``data.downsample``) downsampled by this further
     integer factor (area filter; its PoseMap, RVS and L_image renders follow), while the NeRF-P
