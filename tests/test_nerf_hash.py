@@ -313,8 +313,12 @@ def test_quick_hash_preset():
     cfg = cfgmod.load_config(preset="quick_hash")
     assert cfg.model.field == "hash" and cfg.render.march_steps == 128
     quick = cfgmod.load_config(preset="quick")
+    # PMNet's two optional balancing companions, chosen on the built-in scene (BENCHMARKS.md).
+    assert cfg.apr.project_conflicts and cfg.apr.posemap_decouple
+    assert not (quick.apr.project_conflicts or quick.apr.posemap_decouple)
     # Everything else is the quick preset's.
-    assert cfg.data == quick.data and cfg.apr == quick.apr and cfg.stage2 == quick.stage2
+    same = cfgmod.replace(cfg, **{"apr.project_conflicts": False, "apr.posemap_decouple": False})
+    assert cfg.data == quick.data and same.apr == quick.apr and cfg.stage2 == quick.stage2
 
 
 def test_fused_table_gradient_equals_autograd():
