@@ -451,9 +451,10 @@ PRESETS["quick_hash"] = _merged(PRESETS["quick"], {
     "stage1": {"lr": 1e-2, "lr_final": 1e-3},
     # PMNet with both balancing rules' companions: conflicts with L_pose projected out and the
     # PoseMap terms taken per block (rotation or translation at the true value of the other).
-    # Chosen on the built-in scene's training-split validation frames, 2 seeds (BENCHMARKS.md,
-    # issue 14, 2026-12-18): 0.92x / 0.83x of Exp. 1 where the coupled terms gave 1.05x /
-    # 1.05x. On lego the per-block terms measured worse; the accuracy section keeps them off.
+    # Chosen on the built-in scene's training-split validation frames (BENCHMARKS.md, issue
+    # 14, 2026-12-18): over 3 seeds 0.91x / 0.92x of Exp. 1 where the coupled terms gave
+    # 1.02x / 1.07x. On lego the per-block terms measured worse; the accuracy section keeps
+    # them off.
     "apr": {"project_conflicts": True, "posemap_decouple": True},
 })
 """Named partial overrides of the defaults, as nested tables (see the comments in the source)."""
