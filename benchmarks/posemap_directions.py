@@ -33,8 +33,7 @@ from pmrs import metrics as M
 from pmrs.apr import pose12_to_c2w, posemap_l2_loss, posemap_loss
 from pmrs.apr import train as T
 
-TRANSLATION = [3, 7, 11]
-BLOCKS = {"rotation": list(T.POSE12_ROTATION), "translation": TRANSLATION}
+BLOCKS = {"rotation": list(T.POSE12_ROTATION), "translation": list(T.POSE12_TRANSLATION)}
 
 
 def _errors(pose12: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
@@ -49,22 +48,23 @@ def study(apr, nerf, cfg, data, images, gt, hist, target_pm, loss_fn) -> dict:
     for mode in ("coupled", "decoupled"):
         rows: dict[str, list[tuple[float, float]]] = {b: [] for b in BLOCKS}
         for i in range(pred.shape[0]):
-            gt12 = gt[i:i + 1, :3, :4].reshape(1, 12).to(pred)
-            e = pred[i] - gt12[0]
-            v = torch.zeros(12)
-            for name, blk in BLOCKS.items():
-                if mode == "coupled" and name == "translation":
-                    break  # one render gave both blocks
+            e = pred[i] - gt[i, :3, :4].reshape(12).to(pred)
+
+            def grad_at(mix) -> torch.Tensor:
+                """The term's gradient w.r.t. the pose, its PoseMap rendered at mix(pose)."""
                 p = pred[i:i + 1].clone().requires_grad_(True)
-                pose = p if mode == "coupled" else T._decoupled(
-                    p, gt[i:i + 1], torch.tensor([name == "rotation"]))
-                pm = T._posemap(nerf, cfg, data, pose12_to_c2w(pose), hist[i:i + 1], grad=True)
+                pm = T._posemap(nerf, cfg, data, pose12_to_c2w(mix(p)), hist[i:i + 1],
+                                grad=True)
                 loss_fn(pm, target_pm[i:i + 1]).backward()
-                g = p.grad[0]
-                if mode == "coupled":
-                    v = g
-                else:
-                    v[blk] = g[blk]
+                return p.grad[0]
+
+            if mode == "coupled":
+                v = grad_at(lambda p: p)  # one render gives both blocks
+            else:
+                v = torch.zeros(12)
+                for name, blk in BLOCKS.items():
+                    rows_ = torch.tensor([name == "rotation"])
+                    v[blk] = grad_at(lambda p: T._decoupled(p, gt[i:i + 1], rows_))[blk]
             t0, r0 = _errors(pred[i:i + 1], gt[i:i + 1])
             for name, blk in BLOCKS.items():
                 d = torch.zeros(12)

@@ -621,24 +621,58 @@ mod tests {
     use pm_render::camera::{posemap_rays, Intrinsics};
     use tch::{nn, Device, Kind};
 
-    /// More rays than one pass are rendered in passes of [`RAY_CHUNK`] and joined: the same
-    /// colours, depths, PoseMap features, transient outputs and sample count as two renders
-    /// split elsewhere, jitter included (the depths are drawn for all rays at once).
-    #[test]
-    fn a_render_in_passes_equals_the_render_split_elsewhere() {
+    /// A small hash field with an occupancy grid of 8 cells per side and a pose branch of 8
+    /// channels, and `n` random rays starting inside its box with per-ray histograms, all
+    /// drawn after `tch::manual_seed(seed)`.
+    struct HashScene {
+        _vs: nn::VarStore,
+        field: HashField,
+        grid: crate::hashgrid::OccupancyGrid,
+        pose: PoseBranch,
+        origins: Tensor,
+        dirs: Tensor,
+        hist: Tensor,
+    }
+
+    fn hash_scene(seed: i64, n: i64) -> HashScene {
         use crate::hashgrid::testing::{small_field, small_hash};
         use crate::hashgrid::OccupancyGrid;
-        tch::manual_seed(5);
+        tch::manual_seed(seed);
         let vs = nn::VarStore::new(Device::Cpu);
         let field = HashField::new(&vs.root(), small_field(), small_hash()).expect("field");
         let grid = OccupancyGrid::new(&vs.root().sub("occ"), 8, 1.0).expect("grid");
         let pose = PoseBranch::new(&vs.root().sub("pose"), field.feature_width(), 8).expect("pose");
         let o = (Kind::Float, Device::Cpu);
-        let n = RAY_CHUNK + 5;
         let origins = Tensor::rand([n, 3], o) * 0.4 - 0.2;
         let dirs = Tensor::randn([n, 3], o);
         let dirs = &dirs / dirs.norm_scalaropt_dim(2.0, [-1], true);
         let hist = Tensor::rand([n, 10], o);
+        HashScene {
+            _vs: vs,
+            field,
+            grid,
+            pose,
+            origins,
+            dirs,
+            hist,
+        }
+    }
+
+    /// More rays than one pass are rendered in passes of [`RAY_CHUNK`] and joined: the same
+    /// colours, depths, PoseMap features, transient outputs and sample count as two renders
+    /// split elsewhere, jitter included (the depths are drawn for all rays at once).
+    #[test]
+    fn a_render_in_passes_equals_the_render_split_elsewhere() {
+        let n = RAY_CHUNK + 5;
+        let HashScene {
+            field,
+            grid,
+            pose,
+            origins,
+            dirs,
+            hist,
+            ..
+        } = hash_scene(5, n);
         let s = RenderSettings {
             near: 0.05,
             far: 1.5,
@@ -688,19 +722,18 @@ mod tests {
     /// full render, and `rgb` is the background alone.
     #[test]
     fn a_render_without_colour_keeps_the_pose_features_and_their_gradient() {
-        use crate::hashgrid::testing::{small_field, small_hash};
-        use crate::hashgrid::OccupancyGrid;
-        tch::manual_seed(7);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let field = HashField::new(&vs.root(), small_field(), small_hash()).expect("field");
-        let grid = OccupancyGrid::new(&vs.root().sub("occ"), 8, 1.0).expect("grid");
-        let pose = PoseBranch::new(&vs.root().sub("pose"), field.feature_width(), 8).expect("pose");
-        let o = (Kind::Float, Device::Cpu);
         let n = 64;
-        let origins = (Tensor::rand([n, 3], o) * 0.4 - 0.2).set_requires_grad(true);
-        let dirs = Tensor::randn([n, 3], o);
-        let dirs = &dirs / dirs.norm_scalaropt_dim(2.0, [-1], true);
-        let hist = Tensor::rand([n, 10], o);
+        let HashScene {
+            field,
+            grid,
+            pose,
+            origins,
+            dirs,
+            hist,
+            ..
+        } = hash_scene(7, n);
+        let origins = origins.set_requires_grad(true);
+        let o = (Kind::Float, Device::Cpu);
         let target = Tensor::randn([n, 8], o);
         let run = |colour: bool| {
             let s = RenderSettings {

@@ -449,8 +449,9 @@ def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
 
 
 POSE12_ROTATION = (0, 1, 2, 4, 5, 6, 8, 9, 10)
-"""Indices of the rotation entries in the 12 numbers of a pose (row-major 3x4 ``[R | t]``); the
-others, 3, 7 and 11, are the translation."""
+"""Indices of the rotation entries in the 12 numbers of a pose (row-major 3x4 ``[R | t]``)."""
+POSE12_TRANSLATION = tuple(i for i in range(12) if i not in POSE12_ROTATION)
+"""Indices of the translation entries (3, 7, 11): the others."""
 
 
 def _decoupled(pred12: torch.Tensor, target_c2w: torch.Tensor,
@@ -501,12 +502,13 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         f_r = apr(rendered, train=False, features=True).features
         terms["image"], extra = triplet_loss(out.features[:k], f_r, a.triplet_margin,
                                              return_stats=True)
-    # apr.posemap_decouple: which rows of the batch (and of the RVS batch) render the
-    # predicted rotation (else the predicted translation); a stream of its own, so the draws
-    # above and below are those of a run without it.
-    blocks = torch.Generator().manual_seed(_apr_seed(cfg, 13, step))
-    rot_rows = torch.rand(len(batch), generator=blocks) < 0.5
-    rvs_rot_rows = torch.rand(a.rvs_batch, generator=blocks) < 0.5
+    if a.posemap_decouple:
+        # Which rows of the batch (and of the RVS batch) render the predicted rotation (else
+        # the predicted translation); a stream of its own, so the draws above and below are
+        # those of a run without it.
+        blocks = torch.Generator().manual_seed(_apr_seed(cfg, 13, step))
+        rot_rows = torch.rand(len(batch), generator=blocks) < 0.5
+        rvs_rot_rows = torch.rand(a.rvs_batch, generator=blocks) < 0.5
     if w["posemap"] > 0:
         pose = (_decoupled(out.pose, gt, rot_rows[ctx.share(len(batch))])
                 if a.posemap_decouple else out.pose)
