@@ -238,6 +238,80 @@ def test_loss_balancing_projects_out_conflicts_with_l_pose():
         torch.testing.assert_close(w.grad, g["pose"] + g["posemap"])
 
 
+@pytest.mark.parametrize("project", [False, True])
+def test_loss_balancing_on_the_head_follows_the_rule(project):
+    """_optimise_on_head (apr.balance_on = "head"): the rule of _optimise measured on the pose
+    head's gradient, one backward pass: checked against the rule written out on autograd's
+    head gradients, and the step's gradient of every parameter against autograd on the sum
+    of the terms with the coefficients the rule gave."""
+    torch.manual_seed(7)
+    v = torch.randn(5, 3, requires_grad=True)      # the "backbone"
+    w = torch.randn(12, 5, requires_grad=True)     # the pose head
+    b = torch.randn(12, requires_grad=True)
+    x, xr = torch.randn(4, 3), torch.randn(2, 3)   # a labelled batch, an RVS batch
+    target = torch.randn(4, 12)
+    t3 = torch.randn(2, 12)
+    mask = torch.rand(12)
+
+    def outputs():
+        return (torch.tanh(x @ v.T) @ w.T + b, torch.tanh(xr @ v.T) @ w.T + b)
+
+    def terms(pose, r_pose):
+        # posemap pushes the labelled poses away from L_pose's targets, weighted per entry (a
+        # conflict, not parallel), rvs_posemap reads the other batch.
+        return {"pose": ((pose - target) ** 2).mean(),
+                "posemap": -30.0 * (((pose - target) ** 2) * mask).mean(),
+                "rvs_posemap": 5.0 * ((r_pose - t3) ** 2).mean()}
+
+    weights = {"pose": 1.0, "posemap": 2.0, "rvs_posemap": 0.5}
+    head = [w, b]
+    ratio = 0.5
+    # The rule written out on the head's gradients.
+    hg = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(weights[k] * t, head,
+                                                                    retain_graph=True)])
+          for k, t in terms(*outputs()).items()}
+    gp = hg["pose"]
+    mult = {"pose": 1.0}
+    want_norm = {"pose": float(gp.norm())}
+    for k in ("posemap", "rvs_posemap"):
+        g, c = hg[k], 0.0
+        dot = float(g @ gp)
+        if project and dot < 0:
+            c = dot / float(gp @ gp)
+            g = g - c * gp
+        want_norm[k] = float(g.norm())
+        s_k = min(1.0, ratio * float(gp.norm()) / float(g.norm()))
+        mult[k] = s_k
+        mult["pose"] -= s_k * c
+    assert float(hg["posemap"] @ gp) < 0  # a conflict to project
+    tot = sum(mult[k] * weights[k] * t for k, t in terms(*outputs()).items())
+    want = torch.autograd.grad(tot, [v, w, b])
+    opt = torch.optim.SGD([v, w, b], lr=0.0)
+    pose, r_pose = outputs()
+    stats = T._optimise_on_head(opt, terms(pose, r_pose), weights,
+                                {"pose": pose, "posemap": pose, "rvs_posemap": r_pose}, head,
+                                0.0, ratio, project=project)
+    for p, g in zip([v, w, b], want):
+        torch.testing.assert_close(p.grad, g)
+    for k in weights:
+        assert stats[f"gnorm_{k}"] == pytest.approx(want_norm[k], rel=1e-5)
+        if k != "pose":
+            assert stats[f"share_{k}"] <= ratio * (1 + 1e-9)
+            assert ("projected_" + k in stats) == project
+    # The head's part of the step is the rule's combination of the head gradients.
+    combined = sum(mult[k] * hg[k] for k in weights)
+    torch.testing.assert_close(torch.cat([w.grad.reshape(-1), b.grad]), combined)
+
+
+def test_balance_on_head_needs_no_image_term():
+    with pytest.raises(pmrs.ConfigError, match=r"apr\.balance_on.*apr\.w_image"):
+        cfgmod.load_config(overrides=["apr.balance_on=head", "apr.w_image=0.1"])
+    with pytest.raises(pmrs.ConfigError, match="apr.balance_on"):
+        cfgmod.load_config(overrides=["apr.balance_on=tail"])
+    assert cfgmod.load_config(overrides=["apr.balance_on=head",
+                                         "apr.w_image=0"]).apr.balance_on == "head"
+
+
 def test_decoupled_poses_keep_one_predicted_block():
     """apr.posemap_decouple: a row marked for rotation has the predicted rotation and the
     target's translation, the other rows the predicted translation and the target's rotation;
@@ -404,24 +478,31 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
     torch.testing.assert_close(labels, direct[:, :3].float(), rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("decouple", [False, True])
-def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path, decouple):
+@pytest.mark.parametrize("option", ["none", "decouple", "head"])
+def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path, option):
     over = {"apr.steps": 6, "apr.eval_every": 3, "apr.checkpoint_every": 3,
-            "apr.rvs_refresh_every": 2, "apr.posemap_decouple": decouple}
-    a = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": f"full{int(decouple)}"})
-    b = cfgmod.replace(trained_nerf, **over, **{"apr.run_name": f"part{int(decouple)}"})
+            "apr.rvs_refresh_every": 2}
+    # Each option against the same run without it (L_image off for the head rule, which
+    # needs that).
+    base = {"decouple": {}, "none": {}, "head": {"apr.w_image": 0.0}}[option]
+    changed = {"decouple": {"apr.posemap_decouple": True}, "none": {},
+               "head": {"apr.balance_on": "head"}}[option]
+    a = cfgmod.replace(trained_nerf, **over, **base, **changed,
+                       **{"apr.run_name": f"full_{option}"})
+    b = cfgmod.replace(trained_nerf, **over, **base, **changed,
+                       **{"apr.run_name": f"part_{option}"})
     full = T.train_apr(a, progress=False)["model"]
     s = T.train_apr(b, progress=False, stop_after=4)
     assert s["interrupted"]
     part = T.train_apr(b, progress=False, resume=True)["model"]
     for k, v in full.named_parameters().items():
         assert torch.equal(v, part.named_parameters()[k]), k
-    if decouple:
-        # The option acts: the same run with the PoseMap terms coupled ends elsewhere.
-        c = cfgmod.replace(trained_nerf, **{**over, "apr.posemap_decouple": False},
-                           **{"apr.run_name": "coupled"})
-        coupled = T.train_apr(c, progress=False)["model"]
-        assert any(not torch.equal(v, coupled.named_parameters()[k])
+    if changed:
+        # The option acts: the same run without it ends elsewhere.
+        c = cfgmod.replace(trained_nerf, **over, **base,
+                           **{"apr.run_name": f"without_{option}"})
+        other = T.train_apr(c, progress=False)["model"]
+        assert any(not torch.equal(v, other.named_parameters()[k])
                    for k, v in full.named_parameters().items())
 
 

@@ -448,6 +448,10 @@ def _weights(cfg: TrainConfig, step: int) -> dict[str, float]:
             else 0.0}
 
 
+POSE_HEAD = ("pose_head.weight", "pose_head.bias")
+"""The pose head's parameters (the last layer, linear C -> 12): where ``apr.balance_on =
+"head"`` measures each term's gradient."""
+
 POSE12_ROTATION = (0, 1, 2, 4, 5, 6, 8, 9, 10)
 """Indices of the rotation entries in the 12 numbers of a pose (row-major 3x4 ``[R | t]``)."""
 POSE12_TRANSLATION = tuple(i for i in range(12) if i not in POSE12_ROTATION)
@@ -515,6 +519,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(pose), data.train_hist[idx].to(
             device), grad=True)
         terms["posemap"] = posemap_loss(pm_pred, cache.posemaps(nerf, cfg, data, idx, device))
+    r_out = None
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
         p = pool.get(nerf, cfg, data, step, device, ctx)
         j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
@@ -531,8 +536,19 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
                                 p.hist[j].to(device), grad=True)
                 terms["rvs_posemap"] = posemap_l2_loss(pm_r,
                                                        p.posemaps(nerf, cfg, data, j, device))
-    stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
-                      project=a.project_conflicts)
+    if a.balance_on == "head":
+        # Every term reaches the network through a pose output (L_image, which reads the
+        # features, is ruled out by the config's check).
+        through = {"pose": out.pose, "posemap": out.pose}
+        if r_out is not None:
+            through.update(rvs=r_out.pose, rvs_posemap=r_out.pose)
+        named = apr.named_parameters()
+        stats = _optimise_on_head(opt, terms, w, through, [named[n] for n in POSE_HEAD],
+                                  a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
+                                  project=a.project_conflicts)
+    else:
+        stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
+                          project=a.project_conflicts)
     _sync_buffers(apr, ctx)
     if w["image"] > 0 and ctx.active:  # the same keys on every rank, for the reduction
         extra = ctx.mean(extra or {k: 0.0 for k in TRIPLET_STATS}, frac["image"])
@@ -638,6 +654,126 @@ gradient is 1.5-3x L_pose's throughout, as a second batch of the same loss would
 TRIPLET_STATS = ("triplet_active", "triplet_d_pos", "triplet_d_neg")
 
 
+class _Rule:
+    """The balancing rule of :func:`_optimise` on per-term gradients ``per`` (term -> a tuple of
+    gradients, None where a tensor has none; those of projected terms are replaced by their
+    projection): ``norms`` (after any projection), ``cos`` (of each unprojected gradient to
+    L_pose's), ``projected`` (1 / 0 per bounded term, with ``project``), ``coef`` (the
+    projection's ``c_k``: the term's gradient became ``g_k - c_k g_pose``) and ``scale``."""
+
+    def __init__(self, per: dict[str, Any], active: list[str], balanced: tuple[str, ...],
+                 max_ratio: float, project: bool) -> None:
+        self.norms = norms = {k: _norm(g) for k, g in per.items()}
+        self.ref = ref = norms.get("pose")
+        # Cosine of each term's gradient to L_pose's (before any projection): > 0 helps
+        # L_pose, < 0 fights it.
+        self.cos: dict[str, float] = {}
+        self.projected: dict[str, float] = {}
+        self.coef: dict[str, float] = {}
+        if ref is not None and float(ref) > 0:
+            gp = per["pose"]
+            for k in active:
+                if k == "pose" or float(norms[k]) <= 0:
+                    continue
+                dot = sum(float((a.detach() * b.detach()).sum()) for a, b in zip(per[k], gp)
+                          if a is not None and b is not None)
+                self.cos[k] = dot / (float(norms[k]) * float(ref))
+                if project and k in balanced:
+                    self.projected[k] = 1.0 if dot < 0 else 0.0
+                    if dot < 0:
+                        c = self.coef[k] = dot / float(ref) ** 2
+                        per[k] = tuple(
+                            (a if b is None else (-c * b if a is None else a - c * b))
+                            for a, b in zip(per[k], gp))
+                        norms[k] = _norm(per[k])
+        self.scale = {k: 1.0 for k in active}
+        if max_ratio > 0 and ref is not None:
+            for k in active:
+                if k in balanced and float(norms[k]) > 0:
+                    self.scale[k] = min(1.0, max_ratio * float(ref) / float(norms[k]))
+
+
+def _step(opt, params: list[torch.Tensor], terms: dict[str, torch.Tensor],
+          weights: dict[str, float], active: list[str], rule: _Rule, clip: float,
+          ctx: Context, frac: dict[str, float] | None) -> dict[str, float]:
+    """Clip the gradients in ``p.grad``, step, and the statistics of :func:`_optimise`."""
+    with_grad = [p for p in params if p.grad is not None]
+    norm = torch.nn.utils.clip_grad_norm_(with_grad, clip if clip > 0 else float("inf")) \
+        if with_grad else torch.zeros(())
+    opt.step()
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    if ctx.active and frac:
+        values = ctx.mean({k: values.get(k, 0.0) * frac[k] for k in frac}, 1.0)
+    loss = sum(rule.scale[k] * weights[k] * values[k] for k in active)
+    stats = {"loss": float(loss), "grad_norm": float(norm)}
+    stats.update({f"L_{k}": v for k, v in values.items()})
+    ref = rule.ref
+    for k in active:
+        stats[f"gnorm_{k}"] = float(rule.norms[k])
+        stats[f"scale_{k}"] = rule.scale[k]
+        if ref is not None and float(ref) > 0:
+            stats[f"share_{k}"] = rule.scale[k] * float(rule.norms[k]) / float(ref)
+        if k in rule.cos:
+            stats[f"cos_{k}"] = rule.cos[k]
+        if k in rule.projected:
+            stats[f"projected_{k}"] = rule.projected[k]
+    return stats
+
+
+def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
+                      through: dict[str, torch.Tensor], head: list[torch.Tensor], clip: float,
+                      max_ratio: float, *, ctx: Context | None = None,
+                      frac: dict[str, float] | None = None,
+                      balanced: tuple[str, ...] = BALANCED_TERMS,
+                      project: bool = False) -> dict[str, float]:
+    """:func:`_optimise`'s rule (bound, projection, the same statistics) measured on the
+    gradient of the pose head's parameters ``head`` instead of all parameters, with one
+    backward pass through the network for the whole step (``apr.balance_on = "head"``).
+
+    Every term ``k`` must reach the network only through the pose output ``through[k]``
+    (``[B, 12]``; terms on one batch share its tensor): its gradient there, ``o_k``, is taken
+    first (through the renders of the PoseMap terms, not the backbone); its head gradient
+    ``J_head^T o_k`` (a linear layer's backward) feeds the rule; the rule's result
+    ``g_pose + sum_k s_k (g_k - c_k g_pose)`` is linear in the ``o_k``, so one backward of
+    ``(1 - sum_k s_k c_k) o_pose + sum_k s_k o_k`` from the outputs gives it exactly. The head's
+    part of that gradient is what the rule saw; the rest of the network follows the same
+    coefficients. Distributed: the head gradients are reduced per term, the whole gradient once
+    after the backward pass."""
+    ctx = ctx or Context()
+    keys = frac if frac is not None else terms
+    active = [k for k in weights if k in keys and weights[k] > 0]
+    params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
+    opt.zero_grad(set_to_none=True)
+    at_output: dict[str, torch.Tensor] = {}
+    per: dict[str, Any] = {}
+    for k in active:
+        o = None
+        if k in terms and terms[k].requires_grad:
+            (o,) = torch.autograd.grad(weights[k] * terms[k], through[k], retain_graph=True,
+                                       allow_unused=True)
+        h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
+        if o is not None:
+            at_output[k] = o
+            h = torch.autograd.grad(through[k], head, grad_outputs=o, retain_graph=True,
+                                    allow_unused=True)
+        per[k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
+    rule = _Rule(per, active, balanced, max_ratio, project)
+    mult = {k: rule.scale[k] for k in active}
+    if "pose" in mult:
+        mult["pose"] = 1.0 - sum(rule.scale[k] * c for k, c in rule.coef.items())
+    outs: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    for k, o in at_output.items():
+        w = mult[k] * (frac[k] if ctx.active and frac else 1.0)
+        t = through[k]
+        prev = outs.get(id(t))
+        outs[id(t)] = (t, o * w if prev is None else prev[1] + o * w)
+    if outs:
+        torch.autograd.backward([t for t, _ in outs.values()], [g for _, g in outs.values()])
+    if ctx.active:
+        ctx.reduce_param_grads(params, 1.0)
+    return _step(opt, params, terms, weights, active, rule, clip, ctx, frac)
+
+
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
               clip: float, max_ratio: float, *, ctx: Context | None = None,
               frac: dict[str, float] | None = None,
@@ -684,61 +820,16 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
             # pose whose rays all miss the occupied cells has no path to the parameters.
             g = (None,) * len(params)
         per[k] = ctx.reduce_grads(g, frac[k], params) if ctx.active and frac else g
-    norms = {k: _norm(g) for k, g in per.items()}
-    ref = norms.get("pose")
-    # Cosine of each term's gradient to L_pose's (before any projection): > 0 helps L_pose,
-    # < 0 fights it.
-    cos: dict[str, float] = {}
-    projected: dict[str, float] = {}
-    if ref is not None and float(ref) > 0:
-        gp = per["pose"]
-        for k in active:
-            if k == "pose" or float(norms[k]) <= 0:
-                continue
-            dot = sum(float((a.detach() * b.detach()).sum()) for a, b in zip(per[k], gp)
-                      if a is not None and b is not None)
-            cos[k] = dot / (float(norms[k]) * float(ref))
-            if project and k in balanced:
-                projected[k] = 1.0 if dot < 0 else 0.0
-                if dot < 0:
-                    c = dot / float(ref) ** 2
-                    per[k] = tuple(
-                        (a if b is None else (-c * b if a is None else a - c * b))
-                        for a, b in zip(per[k], gp))
-                    norms[k] = _norm(per[k])
-    scale = {k: 1.0 for k in active}
-    if max_ratio > 0 and ref is not None:
-        for k in active:
-            if k in balanced and float(norms[k]) > 0:
-                scale[k] = min(1.0, max_ratio * float(ref) / float(norms[k]))
+    rule = _Rule(per, active, balanced, max_ratio, project)
     for j, p in enumerate(params):
         acc = None
         for k in active:
             gk = per[k][j]
             if gk is not None:
-                gk = gk * scale[k] if scale[k] != 1.0 else gk
+                gk = gk * rule.scale[k] if rule.scale[k] != 1.0 else gk
                 acc = gk if acc is None else acc + gk
         p.grad = acc
-    with_grad = [p for p in params if p.grad is not None]
-    norm = torch.nn.utils.clip_grad_norm_(with_grad, clip if clip > 0 else float("inf")) \
-        if with_grad else torch.zeros(())
-    opt.step()
-    values = {k: float(v.detach()) for k, v in terms.items()}
-    if ctx.active and frac:
-        values = ctx.mean({k: values.get(k, 0.0) * frac[k] for k in frac}, 1.0)
-    loss = sum(scale[k] * weights[k] * values[k] for k in active)
-    stats = {"loss": float(loss), "grad_norm": float(norm)}
-    stats.update({f"L_{k}": v for k, v in values.items()})
-    for k in active:
-        stats[f"gnorm_{k}"] = float(norms[k])
-        stats[f"scale_{k}"] = scale[k]
-        if ref is not None and float(ref) > 0:
-            stats[f"share_{k}"] = scale[k] * float(norms[k]) / float(ref)
-        if k in cos:
-            stats[f"cos_{k}"] = cos[k]
-        if k in projected:
-            stats[f"projected_{k}"] = projected[k]
-    return stats
+    return _step(opt, params, terms, weights, active, rule, clip, ctx, frac)
 
 
 def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:

@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from ._base import NON_EMPTY, Rule, Section, ge, gt, one_of, within
+from ..errors import ConfigError
+from ._base import NON_EMPTY, Rule, Section, fmt, ge, gt, one_of, within
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,7 @@ class AprConfig(Section):
         "triplet_margin": gt(0),
         "backbone": one_of(("compact", "vgg16_bn", "vgg16")),
         "max_grad_ratio": ge(0, "a number"),
+        "balance_on": one_of(("parameters", "head")),
         "render_downsample": ge(1),
         "downsample": ge(1),
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
@@ -110,6 +112,15 @@ class AprConfig(Section):
     (a projection, as in PCGrad), so that to first order no bounded term raises L_pose; then
     the ``max_grad_ratio`` bound applies. Logged as ``projected_k`` (1 in a step where term
     ``k`` was projected). Measured on lego (BENCHMARKS.md, *issue 14*)."""
+    balance_on: str = "parameters"
+    """Where the loss-balancing rules (``max_grad_ratio``, ``project_conflicts``) measure each
+    term's gradient: ``"parameters"`` (every parameter: one backward pass through the network
+    per term) or ``"head"`` (the pose head's parameters, the last layer; every term reaches the
+    network through the predicted poses, so the step then needs one backward pass through the
+    backbone instead of one per term, and the rest of the network follows the coefficients the
+    head's gradients gave; needs ``w_image = 0``, whose gradient reads the features instead).
+    The logged ``gnorm_k`` / ``cos_k`` are then the head's. APR training only; PMNet_ud keeps
+    ``"parameters"``. Measured in BENCHMARKS.md (*issue 14*)."""
     posemap_decouple: bool = False
     """The PoseMap terms per block: each image's PoseMap is rendered at the predicted rotation
     with the target's translation or at the predicted translation with the target's rotation
@@ -164,6 +175,13 @@ class AprConfig(Section):
     """Steps between checkpoints (>= 1)."""
     run_name: str = "apr"
     """Sub-folder of ``run_dir`` for this APR run."""
+
+    def _cross_check(self) -> None:
+        if self.balance_on == "head" and self.w_image > 0:
+            raise ConfigError(
+                f"apr.balance_on: \"head\" measures each term on the pose head, which "
+                f"L_image's gradient does not pass through: it needs apr.w_image = 0, got "
+                f"apr.w_image = {fmt(self.w_image)} (or use \"parameters\")")
 
 
 @dataclass(frozen=True)
