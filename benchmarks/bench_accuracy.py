@@ -71,6 +71,11 @@ COMMON = [
     # lego's training-split validation frames (3 seeds, BENCHMARKS.md): Exp. 4 0.345 / 4.01 deg
     # -> 0.258 / 4.05 (mean of the per-seed best validation medians).
     "apr.project_conflicts=true",
+    # The balancing rules measured on the pose head's gradient: one backward pass per step
+    # (1.21x faster Exp. 4 runs on lego); on lego's training-split validation frames (3 seeds,
+    # BENCHMARKS.md) 0.307 / 4.07 deg against 0.321 / 3.96 with the rules on every parameter,
+    # whose ratios and signs the head's follow (median ratio 0.997-1.003, same sign every step).
+    "apr.balance_on=head",
     "finetune.select=last", "finetune.lr=1e-4",
 ]
 
