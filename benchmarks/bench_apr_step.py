@@ -1,6 +1,8 @@
 """APR training step time (issue 19): one Exp. 4 (PMNet) step with the hash field's fused
 encoding Jacobian against the same step through libtorch's autograd graph of the encoding (the
-code path before it), side by side in one run, with Exp. 1 (L_pose alone) for scale.
+code path before it), and with the balancing rules on the pose head (``apr.balance_on =
+"head"``: one backward pass per step) against the rules on every parameter (one per term), side
+by side in one run, with Exp. 1 (L_pose alone) for scale.
 
 Uses the NeRF-P of the *accuracy* section (``benchmarks/bench_accuracy.py``,
 ``out/bench_accuracy/<scene>``; trained here first with the same settings when missing) and a
@@ -40,8 +42,12 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     res: dict = {"scene": scene, "resolution": [data.intrinsics.width, data.intrinsics.height],
                  "rounds": rounds, "steps": steps}
     runs = {}
-    for exp in (1, 4):
-        c = replace(cfg, **{"apr.experiment": exp})
+    # Exp. 4 with the balancing rules on every parameter (one backward pass per term) and on
+    # the pose head (one backward pass per step, apr.balance_on = "head").
+    setups = {"exp1": (1, "parameters"), "exp4_params": (4, "parameters"),
+              "exp4_head": (4, "head")}
+    for key, (exp, on) in setups.items():
+        c = replace(cfg, **{"apr.experiment": exp, "apr.balance_on": on})
         apr = T.build_apr(c, "cpu", announce=False)
         opt = torch.optim.Adam(apr.parameters(), lr=c.apr.lr)
         cache, pool = T._Views(data.train_c2w, data.train_hist, cfg, data), T._RvsPool()
@@ -49,14 +55,16 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
         t0 = time.perf_counter()
         cache.posemaps(nerf, c, data, list(range(data.train_c2w.shape[0])), "cpu")
         T._apr_step(apr, nerf, c, data, opt, start, "cpu", cache, pool)
-        res[f"exp{exp}_fill_s"] = time.perf_counter() - t0
-        runs[exp] = (c, apr, opt, cache, pool)
-    variants = {"exp1": (1, True), "exp4_tch": (4, False), "exp4_fused": (4, True)}
+        res[f"{key}_fill_s"] = time.perf_counter() - t0
+        runs[key] = (c, apr, opt, cache, pool)
+    # (setup, fused encoding Jacobian): tch + parameters is the step before both levers.
+    variants = {"exp1": ("exp1", True), "exp4_tch": ("exp4_params", False),
+                "exp4_fused": ("exp4_params", True), "exp4_fused_head": ("exp4_head", True)}
     per: dict[str, list[float]] = {k: [] for k in variants}
     step = start + 1
     for _ in range(rounds):
-        for name, (exp, fused) in variants.items():
-            c, apr, opt, cache, pool = runs[exp]
+        for name, (key, fused) in variants.items():
+            c, apr, opt, cache, pool = runs[key]
             nerf.set_fused_position_grad(fused)
             for _ in range(steps):
                 t0 = time.perf_counter()
@@ -66,7 +74,7 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     nerf.set_fused_position_grad(True)
     res["step_s"] = {k: statistics.median(v) for k, v in per.items()}
     # L_posemap's render alone: PoseMaps at 8 predicted poses and their backward to the poses.
-    c, apr, *_ = runs[4]
+    c, apr, *_ = runs["exp4_params"]
     idx = list(range(min(8, data.train_c2w.shape[0])))
     with torch.no_grad():
         pred = apr(T._f32(data.train_images[idx]), train=False).pose
@@ -88,7 +96,9 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
                                          / grads["tch"].norm())
     s = res["step_s"]
     print(f"  {scene}: Exp. 4 step {s['exp4_tch']:.3f} s (tch) -> {s['exp4_fused']:.3f} s "
-          f"(fused), {s['exp4_tch'] / s['exp4_fused']:.2f}x; Exp. 1 {s['exp1']:.3f} s; "
+          f"(fused), {s['exp4_tch'] / s['exp4_fused']:.2f}x -> {s['exp4_fused_head']:.3f} s "
+          f"(fused, head rule), {s['exp4_tch'] / s['exp4_fused_head']:.2f}x in all; "
+          f"Exp. 1 {s['exp1']:.3f} s; "
           f"PoseMap render + backward {res['posemap_grad_s']['tch']:.3f} -> "
           f"{res['posemap_grad_s']['fused']:.3f} s", flush=True)
     return res
@@ -96,18 +106,23 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
 
 def markdown(results: list[dict]) -> str:
     lines = ["Median seconds per APR step (compact backbone, batch 8, the *accuracy* section's "
-             "settings: L_posemap on the batch, the PoseMap term of L_rvs on 2 RVS views, "
-             "balanced per term) after the PoseMap terms switch on, caches filled; `tch` is "
-             "the same step with the encoding differentiated by libtorch's autograd (the path "
-             "before the fused Jacobian), alternated with the fused path in the same run.", "",
-             "| scene | size | Exp. 1 step s | Exp. 4 step s, tch | Exp. 4 step s, fused | "
-             "speed-up | L_posemap render + backward s, tch / fused | gradient rel. diff |",
-             "|---|---|---:|---:|---:|---:|---|---:|"]
+             "settings: L_posemap on the batch, the PoseMap term of L_rvs on 2 RVS views) after "
+             "the PoseMap terms switch on, caches filled. `tch`: the encoding differentiated by "
+             "libtorch's autograd (the path before the fused Jacobian) and the balancing rules "
+             "on every parameter (one backward pass per term); `fused`: the fused Jacobian; "
+             "`fused, head`: and the rules on the pose head (`apr.balance_on = \"head\"`, one "
+             "backward pass per step); all alternated in the same run.", "",
+             "| scene | size | Exp. 1 step s | Exp. 4 step s, tch | fused | fused, head | "
+             "speed-up fused / head / both | L_posemap render + backward s, tch / fused | "
+             "gradient rel. diff |",
+             "|---|---|---:|---:|---:|---:|---|---|---:|"]
     for r in results:
         s, g = r["step_s"], r["posemap_grad_s"]
         lines.append(f"| {r['scene']} | {r['resolution'][0]}x{r['resolution'][1]} | "
                      f"{s['exp1']:.3f} | {s['exp4_tch']:.3f} | {s['exp4_fused']:.3f} | "
-                     f"{s['exp4_tch'] / s['exp4_fused']:.2f}x | {g['tch']:.3f} / "
+                     f"{s['exp4_fused_head']:.3f} | {s['exp4_tch'] / s['exp4_fused']:.2f}x / "
+                     f"{s['exp4_fused'] / s['exp4_fused_head']:.2f}x / "
+                     f"{s['exp4_tch'] / s['exp4_fused_head']:.2f}x | {g['tch']:.3f} / "
                      f"{g['fused']:.3f} | {r['posemap_grad_rel_diff']:.1e} |")
     lines.append("")
     lines.append(f"{results[0]['rounds']} rounds of {results[0]['steps']} steps per variant.")
