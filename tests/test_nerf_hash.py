@@ -313,14 +313,11 @@ def test_quick_hash_preset():
     cfg = cfgmod.load_config(preset="quick_hash")
     assert cfg.model.field == "hash" and cfg.render.march_steps == 128
     quick = cfgmod.load_config(preset="quick")
-    # PMNet's two optional balancing companions, chosen on the built-in scene, and the rules
-    # measured on the pose head (BENCHMARKS.md).
+    # PMNet's two optional balancing companions, chosen on the built-in scene (BENCHMARKS.md).
     assert cfg.apr.project_conflicts and cfg.apr.posemap_decouple
-    assert cfg.apr.balance_on == "head" and quick.apr.balance_on == "parameters"
     assert not (quick.apr.project_conflicts or quick.apr.posemap_decouple)
     # Everything else is the quick preset's.
-    same = cfgmod.replace(cfg, **{"apr.project_conflicts": False, "apr.posemap_decouple": False,
-                                  "apr.balance_on": "parameters"})
+    same = cfgmod.replace(cfg, **{"apr.project_conflicts": False, "apr.posemap_decouple": False})
     assert cfg.data == quick.data and same.apr == quick.apr and cfg.stage2 == quick.stage2
 
 

@@ -455,10 +455,10 @@ PRESETS["quick_hash"] = _merged(PRESETS["quick"], {
     # Chosen on the built-in scene's training-split validation frames (BENCHMARKS.md, issue
     # 14, 2026-12-18): over 3 seeds 0.91x / 0.92x of Exp. 1 where the coupled terms gave
     # 1.02x / 1.07x. On lego the per-block terms measured worse; the accuracy section keeps
-    # them off. The rules measured on the pose head (one backward pass per step): on lego the
-    # head's gradient ratios and signs follow the parameters' (median ratio 0.997-1.003, the
-    # same sign at every step; BENCHMARKS.md, issue 14, 2026-12-23).
-    "apr": {"project_conflicts": True, "posemap_decouple": True, "balance_on": "head"},
+    # them off. The rules stay on every parameter here: measured with them on the pose head
+    # (BENCHMARKS.md, issue 14, 2026-12-23), this scene's Exp. 4 validated worse (seed 0:
+    # 0.236 / 5.84 against 0.214 / 5.42).
+    "apr": {"project_conflicts": True, "posemap_decouple": True},
 })
 """Named partial overrides of the defaults, as nested tables (see the comments in the source)."""
 
