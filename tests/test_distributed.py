@@ -196,6 +196,28 @@ def test_nerf_resume_at_any_world_size(scene, nerf_runs):
                  "nerf resumed at 1", NERF_OFF)
 
 
+def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs):
+    """apr.balance_on = "head": the head gradients reduced per term and the whole gradient once
+    give two processes the single process's run."""
+    base, config = scene
+    nerf = nerf_runs[0]
+    apr = ["apr", "train", "--config", str(config), "--run-dir", str(nerf), "--set",
+           "apr.balance_on=head"]
+    _single([*apr, "--set", "apr.run_name=head_a"], base)
+    _torchrun(2, [*apr, "--set", "apr.run_name=head_b"], base)
+    one, two = nerf / "head_a", nerf / "head_b"
+    _assert_same(_params(ckpt.latest_checkpoint(one)), _params(ckpt.latest_checkpoint(two)),
+                 "apr head", APR_OFF, RARE_APR)
+    rows1 = [json.loads(x) for x in (one / "metrics.jsonl").read_text().splitlines()]
+    rows2 = [json.loads(x) for x in (two / "metrics.jsonl").read_text().splitlines()]
+    t1 = [r for r in rows1 if r.get("split") == "train"]
+    t2 = [r for r in rows2 if r.get("split") == "train"]
+    assert len(t1) == len(t2) == 4
+    for k in ("L_pose", "L_posemap", "L_rvs_posemap", "gnorm_pose", "gnorm_posemap",
+              "grad_norm"):
+        assert t1[0][k] == pytest.approx(t2[0][k], rel=1e-5, abs=1e-9), k
+
+
 def test_apr_and_finetune_two_processes_equal_one(scene, nerf_runs):
     base, config = scene
     nerf = nerf_runs[0]

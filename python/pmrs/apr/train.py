@@ -693,6 +693,18 @@ class _Rule:
                     self.scale[k] = min(1.0, max_ratio * float(ref) / float(norms[k]))
 
 
+def _begin(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
+           frac: dict[str, float] | None) -> tuple[list[str], list[torch.Tensor]]:
+    """The step's active terms (weighted, and present on some rank: the keys of ``frac``
+    where given) and trainable parameters; the gradients cleared."""
+    keys = frac if frac is not None else terms
+    # The order of ``weights`` (the same on every rank) fixes the order of the sums.
+    active = [k for k in weights if k in keys and weights[k] > 0]
+    params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
+    opt.zero_grad(set_to_none=True)
+    return active, params
+
+
 def _step(opt, params: list[torch.Tensor], terms: dict[str, torch.Tensor],
           weights: dict[str, float], active: list[str], rule: _Rule, clip: float,
           ctx: Context, frac: dict[str, float] | None) -> dict[str, float]:
@@ -740,10 +752,7 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     coefficients. Distributed: the head gradients are reduced per term, the whole gradient once
     after the backward pass."""
     ctx = ctx or Context()
-    keys = frac if frac is not None else terms
-    active = [k for k in weights if k in keys and weights[k] > 0]
-    params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
-    opt.zero_grad(set_to_none=True)
+    active, params = _begin(opt, terms, weights, frac)
     at_output: dict[str, torch.Tensor] = {}
     per: dict[str, Any] = {}
     for k in active:
@@ -802,11 +811,7 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     ``terms``). Each term's gradient is summed over the ranks with these weights before
     anything else, so balancing, clipping and the step see the whole batch's gradient."""
     ctx = ctx or Context()
-    keys = frac if frac is not None else terms
-    # The order of ``weights`` (the same on every rank) fixes the order of the sums.
-    active = [k for k in weights if k in keys and weights[k] > 0]
-    params = [p for g in opt.param_groups for p in g["params"] if p.requires_grad]
-    opt.zero_grad(set_to_none=True)
+    active, params = _begin(opt, terms, weights, frac)
     per: dict[str, Any] = {}
     local = [k for k in active if k in terms and terms[k].requires_grad]
     for k in active:
