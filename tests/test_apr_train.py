@@ -478,15 +478,47 @@ def test_end_to_end_beats_the_mean_pose(trained_nerf):
     torch.testing.assert_close(labels, direct[:, :3].float(), rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("option", ["none", "decouple", "head"])
+def test_weight_average_follows_its_recursion(trained_nerf):
+    """apr.ema_decay: every checkpoint holds the raw weights and their average; the average
+    of step k + 1 is d * avg_k + (1 - d) * w_{k+1} with d = min(decay, (2 + k) / (11 + k));
+    validation keeps, and the test evaluates, the average."""
+    decay = 0.6
+    c = cfgmod.replace(trained_nerf, **{"apr.steps": 4, "apr.eval_every": 4,
+                                        "apr.checkpoint_every": 1, "apr.ema_decay": decay,
+                                        "apr.run_name": "ema"})
+    s = T.train_apr(c, progress=False)
+    run = Path(c.run_dir) / "ema"
+    states = {k: ckpt.read_tensors(ckpt.checkpoint_path(run, k)) for k in range(1, 5)}
+    names = [k for k in states[1] if not k.startswith("ema.")]
+    assert names and all("ema." + k in states[1] for k in names)
+    for k in range(1, 4):
+        d = min(decay, (2.0 + k) / (11.0 + k))
+        for name in names:
+            want = d * states[k]["ema." + name] + (1 - d) * states[k + 1][name]
+            torch.testing.assert_close(states[k + 1]["ema." + name], want, rtol=1e-6,
+                                       atol=1e-7)
+    best = ckpt.read_tensors(run / "best.safetensors")
+    assert set(best) == set(names)
+    assert all(torch.equal(best[k], states[4]["ema." + k]) for k in names)
+    assert any(not torch.equal(best[k], states[4][k]) for k in names)
+    data = T.load_apr_data(c)
+    net = T.build_apr(c, "cpu", announce=False)
+    net.load_state_dict(best)
+    e = T.evaluate(net, data.test_images, data.test_c2w, data.scale)
+    assert e["median_t_err_m"] == s["test"]["median_t_err_m"]
+    with pytest.raises(pmrs.ConfigError, match="apr.ema_decay"):
+        cfgmod.replace(trained_nerf, **{"apr.ema_decay": 1.0})
+
+
+@pytest.mark.parametrize("option", ["none", "decouple", "head", "ema"])
 def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path, option):
     over = {"apr.steps": 6, "apr.eval_every": 3, "apr.checkpoint_every": 3,
             "apr.rvs_refresh_every": 2}
     # Each option against the same run without it (L_image off for the head rule, which
     # needs that).
-    base = {"decouple": {}, "none": {}, "head": {"apr.w_image": 0.0}}[option]
+    base = {"decouple": {}, "none": {}, "head": {"apr.w_image": 0.0}, "ema": {}}[option]
     changed = {"decouple": {"apr.posemap_decouple": True}, "none": {},
-               "head": {"apr.balance_on": "head"}}[option]
+               "head": {"apr.balance_on": "head"}, "ema": {"apr.ema_decay": 0.5}}[option]
     a = cfgmod.replace(trained_nerf, **over, **base, **changed,
                        **{"apr.run_name": f"full_{option}"})
     b = cfgmod.replace(trained_nerf, **over, **base, **changed,

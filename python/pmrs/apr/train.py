@@ -47,6 +47,12 @@ views of L_image and L_rvs go through it in evaluation mode, normalised by the r
 running statistics, so that the running statistics (used at test time) are those of real
 images.
 
+With ``apr.ema_decay > 0`` validation, the kept best model and the test evaluation use an
+exponential moving average of the weights (and running statistics) instead of the last step's
+raw weights (:class:`_Ema`); training itself is unchanged. Measured on lego (BENCHMARKS.md,
+*issue 14*): the raw weights' validation error jumps by up to 1.5x from one evaluation to the
+next at this budget, the average's falls smoothly.
+
 Renders at the true training poses are cached (the NeRF is frozen); the RVS views are a pool of
 ``apr.rvs_pool`` renders refreshed every ``apr.rvs_refresh_every`` steps. NeRF renders are made
 at the APR resolution divided by ``apr.render_downsample`` (default 1: full resolution).
@@ -837,6 +843,50 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
     return _step(opt, params, terms, weights, active, rule, clip, ctx, frac)
 
 
+class _Ema:
+    """``apr.ema_decay``: an exponential moving average of the APR's floating-point variables
+    (the parameters and batch norm's running statistics), updated after every optimiser step
+    ``n = 1, 2, ...`` as ``avg <- d avg + (1 - d) x`` with ``d = min(decay, (1 + n) / (10 + n))``
+    (the ramp lets the average forget the initial weights early on, as in timm's ``ModelEmaV2``
+    warm-up). Validation, the kept best model and the test evaluation use the average; the
+    optimiser keeps training the raw weights. Saved in every checkpoint as ``ema.<name>``."""
+
+    PREFIX = "ema."
+
+    def __init__(self, tensors: dict[str, torch.Tensor], decay: float) -> None:
+        self.decay = decay
+        self.avg = {k: v.detach().clone() for k, v in tensors.items() if v.is_floating_point()}
+
+    def update(self, tensors: dict[str, torch.Tensor], n: int) -> None:
+        d = min(self.decay, (1.0 + n) / (10.0 + n))
+        with torch.no_grad():
+            for k, a in self.avg.items():
+                a.lerp_(tensors[k].detach(), 1.0 - d)
+
+    def named(self) -> dict[str, torch.Tensor]:
+        """The averages under their checkpoint names (aliasing them: loading fills them)."""
+        return {self.PREFIX + k: v for k, v in self.avg.items()}
+
+
+class _Averaged:
+    """``with _Averaged(apr, tensors, ema):`` the model holds the averaged weights inside the
+    block and its own again after it (a no-op without ``ema``)."""
+
+    def __init__(self, apr: AprNet, tensors: dict[str, torch.Tensor], ema: _Ema | None) -> None:
+        self.apr, self.tensors, self.ema = apr, tensors, ema
+        self.kept: dict[str, torch.Tensor] | None = None
+
+    def __enter__(self) -> None:
+        if self.ema is not None:
+            self.kept = {k: v.detach().clone() for k, v in self.tensors.items()}
+            self.apr.load_state_dict({**self.kept, **self.ema.avg})
+
+    def __exit__(self, *exc: object) -> None:
+        if self.kept is not None:
+            self.apr.load_state_dict(self.kept)
+            self.kept = None
+
+
 def _model_state(cfg: TrainConfig, data: AprData, kind: str) -> dict[str, Any]:
     """What a checkpoint needs to be used on its own (e.g. by ``pm-eval``), checked against the
     schema its readers use (``pm_apr::checkpoint``) before anything is written."""
@@ -907,6 +957,8 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             apr.named_parameters()["pose_head.bias"].copy_(mean12)
     opt = torch.optim.Adam(apr.parameters(), lr=sect.lr)
     tensors = apr.named_parameters()
+    ema = None if is_ud or cfg.apr.ema_decay == 0 else _Ema(tensors, cfg.apr.ema_decay)
+    saved = {**tensors, **(ema.named() if ema is not None else {})}
     val_ref = {"median_t_err_m": 1.0, "median_r_err_deg": 1.0}
     if data.val_images.shape[0]:
         val_ref = _mean_pose_errors(data, data.val_c2w)
@@ -915,7 +967,7 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         # A run killed before its first complete checkpoint starts again from step 0.
         # (Rank 0 first: it removes temporaries and sets unreadable checkpoints aside.)
         path, state = ctx.main_first(lambda: ckpt.resume_checkpoint(
-            run_dir, tensors, {"apr": opt}, missing_ok=True))
+            run_dir, saved, {"apr": opt}, missing_ok=True))
         if path is not None:
             done, history, best = int(state["step"]), list(state["history"]), state["best"]
     if ctx.main:
@@ -939,11 +991,15 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
 
     def save(n: int) -> None:
         if ctx.main:  # every rank holds the same state; rank 0 writes it
-            ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, n), tensors, {"apr": opt},
+            ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, n), saved, {"apr": opt},
                                  {"step": n, "history": history, "best": best,
                                   "config": config_to_dict(cfg), **state_extra})
 
     def validate(n: int) -> None:
+        with _Averaged(apr, tensors, ema):
+            _validate(n)
+
+    def _validate(n: int) -> None:
         nonlocal best
         e = evaluate(apr, data.val_images, data.val_c2w, data.scale, ctx) \
             if data.val_images.shape[0] else evaluate(apr, data.train_images, data.train_c2w,
@@ -978,6 +1034,8 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             stats = step_fn(apr, nerf, cfg, data, opt, step, device, cache, pool, ctx)
             losses.append(stats["loss"])
             n = step + 1
+            if ema is not None:
+                ema.update(tensors, n)
             bar.update(1)
             if n % sect.log_every == 0 or n == steps:
                 bar.set_postfix(**{k: f"{v:.4g}" for k, v in stats.items()

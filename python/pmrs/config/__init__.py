@@ -133,6 +133,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     image_pairs = 0               # real/rendered pairs of L_image; 0: the whole batch
     posemap_start = 0.25          # share of the steps before the PoseMap terms switch on
     grad_clip = 10.0
+    ema_decay = 0.0               # validate / keep a moving average of the weights; 0: off
     rvs_pool = 32
     rvs_refresh_every = 200
     rvs_batch = 4

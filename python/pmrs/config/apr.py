@@ -45,6 +45,7 @@ class AprConfig(Section):
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
         "posemap_start": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
         "grad_clip": ge(0, "a number"),
+        "ema_decay": ((lambda v: 0 <= v < 1), "a number in [0, 1)"),
         "rvs_pool": ge(1),
         "rvs_refresh_every": ge(1),
         "rvs_batch": ge(0),
@@ -148,6 +149,12 @@ class AprConfig(Section):
     explode; 0 uses them from the first step (sensible with a pretrained backbone)."""
     grad_clip: float = 10.0
     """Clip the global gradient norm of each step to this (> 0), or 0 for no clipping."""
+    ema_decay: float = 0.0
+    """Validate, keep and test an exponential moving average of the weights (and batch norm's
+    running statistics) instead of the last step's: the average's decay per step, in [0, 1)
+    (0: off; 0.99 averages over about the last 100 steps; a ramp ``(1 + n) / (10 + n)`` caps
+    it early on). Training itself is unchanged. APR training only; measured in BENCHMARKS.md
+    (*issue 14*)."""
     rvs_pool: int = 32
     """Rendered RVS views kept (>= 1), re-rendered every ``rvs_refresh_every`` steps."""
     rvs_refresh_every: int = 200
