@@ -13,11 +13,14 @@ error (dataset units; lego: Blender units, fox: instant-ngp units, neither is me
 rotation error on the labelled val frames (the test part; never used for selection, which is
 on every 10th training frame), the mean over seeds of the per-seed medians, the loss-balancing
 statistics of the PMNet runs (per-term gradient norms and shares, active triplets, from
-``metrics.jsonl``), whether Exp. 6 moved away from its starting weights, and every stage's wall
-time.
+``metrics.jsonl``), whether Exp. 6 moved away from its starting weights, every stage's wall
+time, and how far the ratios against the targets can be trusted given the test frames (a paired
+bootstrap over them: each ratio's 5-95 % interval and the share of resamplings that meet the
+target). The budget is common to both scenes except the APR schedule of ``SCENE_BUDGET``.
 
     python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3]
                                         [--out out/bench_accuracy] [--json FILE]
+                                        [--finetune-only | --intervals-only]
 """
 
 from __future__ import annotations
@@ -80,7 +83,21 @@ COMMON = [
 ]
 
 
-def budget(quick: bool) -> list[str]:
+# Per scene, after the common budget (full runs only). lego: 2000 APR steps and the weights'
+# moving average, chosen on lego's training-split validation frames (3 seeds, BENCHMARKS.md,
+# issue 14, 2026-12-23): at 800 steps both Exp. 1 and Exp. 4 were still falling; at 2000 Exp. 1
+# stops improving after about 1000 steps while Exp. 4 goes on (mean of the per-seed best
+# validation medians: Exp. 1 0.279 / 3.67 deg -> 0.239 / 3.14, Exp. 4 0.274 / 3.98 -> 0.204 / 2.64).
+# fox keeps 800 steps without the average: 2000 Exp. 4 steps there would take about 21 min a
+# seed, and its 5 validation frames cannot resolve the choice.
+SCENE_BUDGET = {
+    "lego": ["apr.steps=2000", "apr.checkpoint_every=1000", "apr.ema_decay=0.99"],
+    "fox": [],
+}
+
+
+def budget(quick: bool, scene: str | None = None) -> list[str]:
+    """The compute budget: the common one and, for a full run of ``scene``, its own."""
     if quick:
         return ["stage1.steps=200", "stage2.steps=60", "apr.steps=40", "finetune.steps=10",
                 "stage1.eval_every=200", "stage2.eval_every=60", "apr.eval_every=20",
@@ -89,7 +106,8 @@ def budget(quick: bool) -> list[str]:
     return ["stage1.steps=1000", "stage2.steps=4000", "apr.steps=800", "finetune.steps=40",
             "stage1.eval_every=500", "stage2.eval_every=1000", "apr.eval_every=50",
             "finetune.eval_every=10", "apr.checkpoint_every=400",
-            "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100"]
+            "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100",
+            *SCENE_BUDGET.get(scene or "", [])]
 
 
 def _errors(e: dict) -> dict:
@@ -122,6 +140,56 @@ def retrieval_errors(data: T.AprData) -> dict:
     return _errors(e)
 
 
+def frame_errors(cfg, data: T.AprData, seeds: int) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Per test frame errors (dataset units, degrees) of each seed's kept Exp. 1 and Exp. 4
+    model and of retrieval."""
+    out = {}
+    for exp in (1, 4):
+        for seed in range(seeds):
+            name = f"exp{exp}_s{seed}"
+            apr = T.build_apr(cfg, "cpu", announce=False)
+            apr.load_state_dict(ckpt.read_tensors(Path(cfg.run_dir) / name / "best.safetensors"))
+            t, r = pm_metrics.pose_errors(T.predict(apr, data.test_images),
+                                          data.test_c2w.double())
+            out[name] = (t / data.scale, r)
+    images = torch.cat([data.train_images.all(), data.val_images.all()], 0)
+    c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
+    pred, _, _ = pm_retrieval.RetrievalIndex(images, c2w).localize(data.test_images.all())
+    t, r = pm_metrics.pose_errors(pred, data.test_c2w.double())
+    out["retrieval"] = (t / data.scale, r)
+    return out
+
+
+def paired_intervals(errors: dict[str, tuple[torch.Tensor, torch.Tensor]], seeds: int,
+                     draws: int = 4000, seed: int = 0) -> dict:
+    """How far the block's ratios can be trusted, given its test frames: a paired bootstrap
+    over the frames (each draw resamples the frames once, with replacement, for every model) of
+    Exp. 4 / Exp. 1 and Exp. 4 / retrieval, each Exp.'s figure the mean over seeds of the
+    per-seed medians as in the table. Returns the ratios on all frames, their 5th-95th
+    percentile interval and the share of draws in which the ratio is <= 0.8 (Exp. 1) or < 1
+    (retrieval), for translation (``t``) and rotation (``r``)."""
+    n = errors["retrieval"][0].shape[0]
+    idx = torch.randint(n, (draws, n), generator=torch.Generator().manual_seed(seed))
+
+    def fig(name_or_exp, k: int, rows: torch.Tensor | None) -> torch.Tensor:
+        names = ([name_or_exp] if name_or_exp == "retrieval" else
+                 [f"exp{name_or_exp}_s{s}" for s in range(seeds)])
+        vals = [errors[m][k] if rows is None else errors[m][k][rows] for m in names]
+        return torch.stack([v.median(-1).values for v in vals]).mean(0)
+
+    res: dict = {"frames": n, "draws": draws}
+    for k, what in ((0, "t"), (1, "r")):
+        for ref, bound in ((1, 0.8), ("retrieval", 1.0)):
+            key = f"{what}_vs_{'exp1' if ref == 1 else 'retrieval'}"
+            ratio = fig(4, k, None) / fig(ref, k, None)
+            boot = fig(4, k, idx) / fig(ref, k, idx)
+            lo, hi = torch.quantile(boot, torch.tensor([0.05, 0.95], dtype=boot.dtype))
+            res[key] = {"ratio": float(ratio), "lo": float(lo), "hi": float(hi),
+                        "p_met": float((boot <= bound).double().mean() if ref == 1
+                                       else (boot < bound).double().mean())}
+    return res
+
+
 def balance_stats(run_dir: Path, start: int) -> dict:
     """Means over the logged steps from ``start`` on of each term's gradient norm and share
     (against L_pose) and of the share of active triplets."""
@@ -146,7 +214,7 @@ def moved(run: Path, init: Path) -> float:
 
 def scene_config(scene: str, quick: bool, out: Path):
     over = [f"data.root={DATA / scene}", f"data.world_dir={out / (scene + '_world')}",
-            f"run_dir={out / scene}", *SCENES[scene], *COMMON, *budget(quick)]
+            f"run_dir={out / scene}", *SCENES[scene], *COMMON, *budget(quick, scene)]
     return load_config(None, preset="quick", overrides=over)
 
 
@@ -184,7 +252,7 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     if run_dir.exists():
         shutil.rmtree(run_dir)
     cfg = scene_config(scene, quick, out)
-    res: dict = {"scene": scene, "budget": budget(quick), "common": COMMON, "runs": {}}
+    res: dict = {"scene": scene, "budget": budget(quick, scene), "common": COMMON, "runs": {}}
     t0 = time.perf_counter()
     s = train(cfg, progress=False)
     res["nerf"] = {"s": time.perf_counter() - t0, "psnr": s["final"]["psnr"],
@@ -222,6 +290,7 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     apr(2, 0)
     apr(3, 0)
     finetune_runs(cfg, res, seeds)
+    res["intervals"] = paired_intervals(frame_errors(cfg, data, seeds), seeds)
     return res
 
 
@@ -280,6 +349,17 @@ def markdown(results: list[dict]) -> str:
                       f"{e4['r'] / e1['r']:.2f}x (target <= 0.8x each). Exp. 4 / retrieval: "
                       f"{e4['t'] / r['retrieval']['t']:.2f}x, "
                       f"{e4['r'] / r['retrieval']['r']:.2f}x."]
+        iv = r.get("intervals")
+        if iv:
+            def band(key: str) -> str:
+                x = iv[key]
+                return f"{x['ratio']:.2f}x [{x['lo']:.2f}, {x['hi']:.2f}]"
+            lines.append(
+                f"Over the {iv['frames']} test frames (paired bootstrap, {iv['draws']} draws, "
+                f"5-95 %): Exp. 4 / Exp. 1 translation {band('t_vs_exp1')}, rotation "
+                f"{band('r_vs_exp1')} (<= 0.8x in {100 * iv['t_vs_exp1']['p_met']:.0f} % / "
+                f"{100 * iv['r_vs_exp1']['p_met']:.0f} % of draws); Exp. 4 / retrieval "
+                f"{band('t_vs_retrieval')}, {band('r_vs_retrieval')}.")
         if e4 and e6:
             mv = [v["moved"] for k, v in r["runs"].items() if k.startswith("exp6_")]
             lines.append(f"Exp. 6 / Exp. 4: translation {e6['t'] / e4['t']:.2f}x, rotation "
@@ -304,9 +384,21 @@ def main() -> None:
     ap.add_argument("--finetune-only", action="store_true",
                     help="re-run only the PMNet_ud runs of an earlier run's --out and --json "
                          "(its NeRF-P and Exp. 1-4 models are kept)")
+    ap.add_argument("--intervals-only", action="store_true",
+                    help="add the paired bootstrap intervals of an earlier run's --out and "
+                         "--json (its models are read, nothing is trained)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.intervals_only:
+        results = json.loads(Path(args.json).read_text())
+        for res in results:
+            cfg = scene_config(res["scene"], args.quick, out)
+            n = len([k for k in res["runs"] if k.startswith("exp1_s")])
+            res["intervals"] = paired_intervals(frame_errors(cfg, T.load_apr_data(cfg), n), n)
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+        print(markdown(results))
+        return
     if args.finetune_only:
         results = json.loads(Path(args.json).read_text())
         for res in results:
