@@ -175,7 +175,8 @@ def paired_intervals(errors: dict[str, tuple[torch.Tensor, torch.Tensor]], seeds
         names = ([name_or_exp] if name_or_exp == "retrieval" else
                  [f"exp{name_or_exp}_s{s}" for s in range(seeds)])
         vals = [errors[m][k] if rows is None else errors[m][k][rows] for m in names]
-        return torch.stack([v.median(-1).values for v in vals]).mean(0)
+        # The mean of the two middle values for an even count, as pmrs.metrics reports.
+        return torch.stack([torch.quantile(v, 0.5, dim=-1) for v in vals]).mean(0)
 
     res: dict = {"frames": n, "draws": draws}
     for k, what in ((0, "t"), (1, "r")):

@@ -28,12 +28,13 @@ def test_paired_bootstrap_matches_every_resampling():
     errors = _errors(seeds, n)
     res = B.paired_intervals(errors, seeds, draws=20000, seed=1)
     # Exact: all n^n resamplings (each equally likely), the same frames for every model; the
-    # median of an even count is the lower middle value, as torch.median gives.
-    def lower_median(v):
-        return sorted(v)[(len(v) - 1) // 2]
+    # median of an even count is the mean of the two middle values, as pmrs.metrics reports.
+    def median(v):
+        v = sorted(v)
+        return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
 
     def figure(names, k, rows):
-        return sum(lower_median([errors[m][k][i].item() for i in rows]) for m in names) / len(names)
+        return sum(median([errors[m][k][i].item() for i in rows]) for m in names) / len(names)
 
     e1 = [f"exp1_s{s}" for s in range(seeds)]
     e4 = [f"exp4_s{s}" for s in range(seeds)]
