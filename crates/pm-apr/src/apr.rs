@@ -320,11 +320,24 @@ impl Conv {
         bias: bool,
     ) -> Result<Self> {
         let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
-        let ws = p.f_var(
+        let mut ws = p.f_var(
             "weight",
             &[c_out, c_in, k, k],
             nn::init::DEFAULT_KAIMING_UNIFORM,
         )?;
+        // The activations are channels-last (the images arrive `[B, H, W, 3]` and are
+        // permuted, not copied), so libtorch's convolution would convert a contiguous weight to
+        // that layout on every call and its gradient back (measured on a lego PMNet step:
+        // about 7 copies of every weight, 1.09x on the step). The same values, held in that
+        // layout from the start; checkpoints store them contiguous.
+        tch::no_grad(|| -> Result<()> {
+            let cl = ws
+                .f_permute([0, 2, 3, 1])?
+                .f_contiguous()?
+                .f_permute([0, 3, 1, 2])?;
+            ws.f_set_data(&cl)?;
+            Ok(())
+        })?;
         let bs = if bias {
             Some(p.f_var(
                 "bias",
@@ -962,6 +975,58 @@ mod tests {
         let x = mean.permute([0, 3, 1, 2]);
         let z = (x - &net.mean) / &net.std;
         assert_eq!(z.abs().max().double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn conv_weights_are_channels_last_and_change_no_value() {
+        tch::manual_seed(4);
+        let net = AprNet::new(small(), Kind::Float, Device::Cpu).expect("net");
+        let x = images(2, 32, 32, Kind::Float);
+        let weights: Vec<(String, Tensor)> = net
+            .variables()
+            .into_iter()
+            .filter(|(n, v)| n.ends_with("weight") && v.dim() == 4)
+            .collect();
+        let spatial: Vec<&(String, Tensor)> =
+            weights.iter().filter(|(_, v)| v.size()[2] > 1).collect();
+        assert!(!spatial.is_empty());
+        for (n, v) in &spatial {
+            // Channels-last strides: the input channel is the innermost dimension.
+            let (size, stride) = (v.size(), v.stride());
+            assert_eq!(stride[1], 1, "{n}: strides {stride:?}");
+            assert_eq!(stride[3], size[1], "{n}: strides {stride:?}");
+        }
+        let run = || -> (Tensor, Tensor, Vec<Tensor>) {
+            for (_, v) in &weights {
+                v.shallow_clone().zero_grad();
+            }
+            let out = net.forward(&x, true, true).expect("forward");
+            let loss = out.pose.square().sum(Kind::Float)
+                + out.features.as_ref().expect("features").sum(Kind::Float);
+            loss.backward();
+            let grads = weights.iter().map(|(_, v)| v.grad().copy()).collect();
+            (
+                out.pose.detach(),
+                out.features.expect("features").detach(),
+                grads,
+            )
+        };
+        let (p0, f0, g0) = run();
+        // The same values in the contiguous layout give the same outputs and gradients.
+        tch::no_grad(|| {
+            for (_, v) in &weights {
+                let mut w = v.shallow_clone();
+                let c = w.contiguous().copy();
+                w.set_data(&c);
+            }
+        });
+        assert!(weights.iter().all(|(_, v)| v.is_contiguous()));
+        let (p1, f1, g1) = run();
+        assert!(p0.equal(&p1));
+        assert!(f0.equal(&f1));
+        for ((n, _), (a, b)) in weights.iter().zip(g0.iter().zip(g1.iter())) {
+            assert!(a.equal(b), "{n}: gradient differs");
+        }
     }
 
     #[test]
