@@ -130,13 +130,18 @@ def decoder_errors(cfg, nerf, data: T.AprData, images_u8: torch.Tensor,
             "grid": list(pm.shape[1:3]), "channels": int(pm.shape[3])}
 
 
+def _retrieval_database(data: T.AprData) -> tuple[torch.Tensor, torch.Tensor]:
+    """What retrieval searches: the labelled training images (training and validation
+    frames) and their poses."""
+    return (torch.cat([data.train_images.all(), data.val_images.all()], 0),
+            torch.cat([data.train_c2w, data.val_c2w], 0))
+
+
 def retrieval_errors(data: T.AprData) -> dict:
     """The nearest labelled training image (training and validation frames) by a 32x32
     thumbnail descriptor, its pose, against the labelled test frames."""
-    images = torch.cat([data.train_images.all(), data.val_images.all()], 0)
-    c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
-    e = pm_retrieval.retrieval_errors(images, c2w, data.test_images.all(), data.test_c2w,
-                                      scale=data.scale)
+    e = pm_retrieval.retrieval_errors(*_retrieval_database(data), data.test_images.all(),
+                                      data.test_c2w, scale=data.scale)
     return _errors(e)
 
 
@@ -152,9 +157,8 @@ def frame_errors(cfg, data: T.AprData, seeds: int) -> dict[str, tuple[torch.Tens
             t, r = pm_metrics.pose_errors(T.predict(apr, data.test_images),
                                           data.test_c2w.double())
             out[name] = (t / data.scale, r)
-    images = torch.cat([data.train_images.all(), data.val_images.all()], 0)
-    c2w = torch.cat([data.train_c2w, data.val_c2w], 0)
-    pred, _, _ = pm_retrieval.RetrievalIndex(images, c2w).localize(data.test_images.all())
+    pred, _, _ = pm_retrieval.RetrievalIndex(*_retrieval_database(data)).localize(
+        data.test_images.all())
     t, r = pm_metrics.pose_errors(pred, data.test_c2w.double())
     out["retrieval"] = (t / data.scale, r)
     return out

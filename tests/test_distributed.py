@@ -196,6 +196,12 @@ def test_nerf_resume_at_any_world_size(scene, nerf_runs):
                  "nerf resumed at 1", NERF_OFF)
 
 
+def _logged(run: Path, split: str) -> list[dict]:
+    """The ``metrics.jsonl`` lines of a run folder for one split (``"train"``, ``"val"``)."""
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if r.get("split") == split]
+
+
 def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs):
     """apr.balance_on = "head": the head gradients reduced per term and the whole gradient once
     give two processes the single process's run."""
@@ -208,10 +214,7 @@ def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs):
     one, two = nerf / "head_a", nerf / "head_b"
     _assert_same(_params(ckpt.latest_checkpoint(one)), _params(ckpt.latest_checkpoint(two)),
                  "apr head", APR_OFF, RARE_APR)
-    rows1 = [json.loads(x) for x in (one / "metrics.jsonl").read_text().splitlines()]
-    rows2 = [json.loads(x) for x in (two / "metrics.jsonl").read_text().splitlines()]
-    t1 = [r for r in rows1 if r.get("split") == "train"]
-    t2 = [r for r in rows2 if r.get("split") == "train"]
+    t1, t2 = _logged(one, "train"), _logged(two, "train")
     assert len(t1) == len(t2) == 4
     for k in ("L_pose", "L_posemap", "L_rvs_posemap", "gnorm_pose", "gnorm_posemap",
               "grad_norm"):
@@ -234,18 +237,14 @@ def test_apr_and_finetune_two_processes_equal_one(scene, nerf_runs):
     # The logged per-term statistics are the whole batch's: the losses and the norms of the
     # all-reduced gradients equal the single process's, to rounding at the first step (the
     # same parameters), then within the drift the parameters picked up (see TOL).
-    rows1 = [json.loads(x) for x in (one / "metrics.jsonl").read_text().splitlines()]
-    rows2 = [json.loads(x) for x in (two / "metrics.jsonl").read_text().splitlines()]
-    t1 = [r for r in rows1 if r.get("split") == "train"]
-    t2 = [r for r in rows2 if r.get("split") == "train"]
+    t1, t2 = _logged(one, "train"), _logged(two, "train")
     assert len(t1) == len(t2) == 4
     for i, (a, b) in enumerate(zip(t1, t2)):
         for k in ("L_pose", "L_posemap", "L_rvs", "L_rvs_posemap", "gnorm_pose", "gnorm_rvs",
                   "grad_norm"):
             assert a[k] == pytest.approx(b[k], rel=1e-5 if i == 0 else 1e-2, abs=1e-9), \
                 (a["step"], k)
-    v1 = [r for r in rows1 if r.get("split") == "val"][-1]
-    v2 = [r for r in rows2 if r.get("split") == "val"][-1]
+    v1, v2 = _logged(one, "val")[-1], _logged(two, "val")[-1]
     assert v1["n"] == v2["n"] and v1["median_t_err_m"] == pytest.approx(v2["median_t_err_m"],
                                                                         rel=1e-3)
     # PMNet_ud from the same start (batch norm in evaluation mode there: exact, as the rest).
