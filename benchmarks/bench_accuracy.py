@@ -16,7 +16,8 @@ statistics of the PMNet runs (per-term gradient norms and shares, active triplet
 ``metrics.jsonl``), whether Exp. 6 moved away from its starting weights, every stage's wall
 time, and how far the ratios against the targets can be trusted given the test frames (a paired
 bootstrap over them: each ratio's 5-95 % interval and the share of resamplings that meet the
-target). The budget is common to both scenes except the APR schedule of ``SCENE_BUDGET``.
+target). The budget is common to both scenes except the APR schedule of ``SCENE_BUDGET`` and
+the ray-marching steps of ``SCENES``.
 
     python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3]
                                         [--out out/bench_accuracy] [--json FILE]
@@ -48,15 +49,22 @@ DATA = HERE.parent.parent / "shared" / "data"
 SCENES = {
     # 800x800 at downsample 16 = 50x50; white background.
     "lego": ["data.kind=transforms", "data.downsample=16", "data.eval_split=val",
-             "data.white_background=true", "render.background=1.0"],
+             "data.white_background=true", "render.background=1.0", "render.march_steps=128"],
     # 1080x1920 portrait at downsample 24 = 45x80; a real capture, dark surroundings.
+    # 64 ray-marching steps instead of 128: fox's NeRF fills its whole volume with haze (97 % of
+    # the occupancy cells stay occupied, 60 samples a ray against lego's 12.5), so every render
+    # costs in proportion to the step count. Chosen on fox's training-split validation frames
+    # held out of the NeRF (BENCHMARKS.md, issue 14, 2026-12-23): colour PSNR 21.25 / 21.67 /
+    # 21.71 / 21.45 dB at 128 / 96 / 64 / 32 steps (60 / 49 / 33 / 17 samples a ray); after
+    # 1000 stage-2 steps the pose decoder there errs 0.149 / 2.62 deg at 64 against 0.332 /
+    # 2.29 at 32.
     "fox": ["data.kind=transforms", "data.downsample=24", "data.eval_split=val",
-            "render.background=0.0"],
+            "render.background=0.0", "render.march_steps=64"],
 }
 COMMON = [
     "model.field=hash", "model.hash_log2_table_size=17", "model.hash_max_resolution=1024",
     "model.width=64", "model.dir_freqs=2", "model.appearance_dim=8", "model.transient=false",
-    "model.pose_feature_dim=256", "render.march_steps=128", "render.chunk=4096",
+    "model.pose_feature_dim=256", "render.chunk=4096",
     "render.posemap_stride=0", "data.max_eval_images=4",
     "apr.backbone=compact", "apr.batch_size=8", "apr.lr=1e-3", "apr.lr_final=1e-4",
     "apr.image_pairs=4", "apr.rvs_batch=2", "apr.rvs_pool=32", "apr.render_downsample=1",
@@ -257,7 +265,8 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
     if run_dir.exists():
         shutil.rmtree(run_dir)
     cfg = scene_config(scene, quick, out)
-    res: dict = {"scene": scene, "budget": budget(quick, scene), "common": COMMON, "runs": {}}
+    res: dict = {"scene": scene, "budget": budget(quick, scene),
+                 "common": [*SCENES[scene], *COMMON], "runs": {}}
     t0 = time.perf_counter()
     s = train(cfg, progress=False)
     res["nerf"] = {"s": time.perf_counter() - t0, "psnr": s["final"]["psnr"],
