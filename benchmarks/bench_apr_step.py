@@ -2,7 +2,8 @@
 encoding Jacobian against the same step through libtorch's autograd graph of the encoding (the
 code path before it), and with the balancing rules on the pose head (``apr.balance_on =
 "head"``: one backward pass per step) against the rules on every parameter (one per term), side
-by side in one run, with Exp. 1 (L_pose alone) for scale.
+by side in one run, with Exp. 1 (L_pose alone) for scale, and the step before all three levers
+(the convolution weights also contiguous, as before they were held channels-last).
 
 Uses the NeRF-P of the *accuracy* section (``benchmarks/bench_accuracy.py``,
 ``out/bench_accuracy/<scene>``; trained here first with the same settings when missing) and a
@@ -43,12 +44,18 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
                  "rounds": rounds, "steps": steps}
     runs = {}
     # Exp. 4 with the balancing rules on every parameter (one backward pass per term) and on
-    # the pose head (one backward pass per step, apr.balance_on = "head").
-    setups = {"exp1": (1, "parameters"), "exp4_params": (4, "parameters"),
-              "exp4_head": (4, "head")}
-    for key, (exp, on) in setups.items():
+    # the pose head (one backward pass per step, apr.balance_on = "head"); "exp4_before" as
+    # "exp4_params" with its convolution weights contiguous (the layout before 7875fb9, which
+    # holds them channels-last like the activations; set here in Python, same values).
+    setups = {"exp1": (1, "parameters", False), "exp4_before": (4, "parameters", True),
+              "exp4_params": (4, "parameters", False), "exp4_head": (4, "head", False)}
+    for key, (exp, on, contiguous) in setups.items():
         c = replace(cfg, **{"apr.experiment": exp, "apr.balance_on": on})
         apr = T.build_apr(c, "cpu", announce=False)
+        if contiguous:
+            for v in apr.named_parameters().values():
+                if v.dim() == 4:
+                    v.data = v.data.contiguous()
         opt = torch.optim.Adam(apr.parameters(), lr=c.apr.lr)
         cache, pool = T._Views(data.train_c2w, data.train_hist, cfg, data), T._RvsPool()
         # Fill the caches of every training frame and the RVS pool first (done once per run).
@@ -57,8 +64,10 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
         T._apr_step(apr, nerf, c, data, opt, start, "cpu", cache, pool)
         res[f"{key}_fill_s"] = time.perf_counter() - t0
         runs[key] = (c, apr, opt, cache, pool)
-    # (setup, fused encoding Jacobian): tch + parameters is the step before both levers.
-    variants = {"exp1": ("exp1", True), "exp4_tch": ("exp4_params", False),
+    # (setup, fused encoding Jacobian): "exp4_before" is the step before all three levers (the
+    # fused Jacobian, the head rule, channels-last weights), "exp4_tch" before the first two.
+    variants = {"exp1": ("exp1", True), "exp4_before": ("exp4_before", False),
+                "exp4_tch": ("exp4_params", False),
                 "exp4_fused": ("exp4_params", True), "exp4_fused_head": ("exp4_head", True)}
     per: dict[str, list[float]] = {k: [] for k in variants}
     step = start + 1
@@ -97,7 +106,8 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     s = res["step_s"]
     print(f"  {scene}: Exp. 4 step {s['exp4_tch']:.3f} s (tch) -> {s['exp4_fused']:.3f} s "
           f"(fused), {s['exp4_tch'] / s['exp4_fused']:.2f}x -> {s['exp4_fused_head']:.3f} s "
-          f"(fused, head rule), {s['exp4_tch'] / s['exp4_fused_head']:.2f}x in all; "
+          f"(fused, head rule), {s['exp4_tch'] / s['exp4_fused_head']:.2f}x; "
+          f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x from contiguous weights; "
           f"Exp. 1 {s['exp1']:.3f} s; "
           f"PoseMap render + backward {res['posemap_grad_s']['tch']:.3f} -> "
           f"{res['posemap_grad_s']['fused']:.3f} s", flush=True)
@@ -111,18 +121,22 @@ def markdown(results: list[dict]) -> str:
              "libtorch's autograd (the path before the fused Jacobian) and the balancing rules "
              "on every parameter (one backward pass per term); `fused`: the fused Jacobian; "
              "`fused, head`: and the rules on the pose head (`apr.balance_on = \"head\"`, one "
-             "backward pass per step); all alternated in the same run.", "",
-             "| scene | size | Exp. 1 step s | Exp. 4 step s, tch | fused | fused, head | "
-             "speed-up fused / head / both | L_posemap render + backward s, tch / fused | "
-             "gradient rel. diff |",
-             "|---|---|---:|---:|---:|---:|---|---|---:|"]
+             "backward pass per step); `before`: `tch` with the convolution weights contiguous "
+             "(the layout before they were held channels-last, 7875fb9), i.e. the step before "
+             "all three levers; all alternated in the same run.", "",
+             "| scene | size | Exp. 1 step s | Exp. 4 step s, before | tch | fused | fused, head | "
+             "speed-up fused / head / both / all three | L_posemap render + backward s, tch / "
+             "fused | gradient rel. diff |",
+             "|---|---|---:|---:|---:|---:|---:|---|---|---:|"]
     for r in results:
         s, g = r["step_s"], r["posemap_grad_s"]
         lines.append(f"| {r['scene']} | {r['resolution'][0]}x{r['resolution'][1]} | "
-                     f"{s['exp1']:.3f} | {s['exp4_tch']:.3f} | {s['exp4_fused']:.3f} | "
-                     f"{s['exp4_fused_head']:.3f} | {s['exp4_tch'] / s['exp4_fused']:.2f}x / "
+                     f"{s['exp1']:.3f} | {s['exp4_before']:.3f} | {s['exp4_tch']:.3f} | "
+                     f"{s['exp4_fused']:.3f} | {s['exp4_fused_head']:.3f} | "
+                     f"{s['exp4_tch'] / s['exp4_fused']:.2f}x / "
                      f"{s['exp4_fused'] / s['exp4_fused_head']:.2f}x / "
-                     f"{s['exp4_tch'] / s['exp4_fused_head']:.2f}x | {g['tch']:.3f} / "
+                     f"{s['exp4_tch'] / s['exp4_fused_head']:.2f}x / "
+                     f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x | {g['tch']:.3f} / "
                      f"{g['fused']:.3f} | {r['posemap_grad_rel_diff']:.1e} |")
     lines.append("")
     lines.append(f"{results[0]['rounds']} rounds of {results[0]['steps']} steps per variant.")
