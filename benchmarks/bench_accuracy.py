@@ -16,8 +16,8 @@ statistics of the PMNet runs (per-term gradient norms and shares, active triplet
 ``metrics.jsonl``), whether Exp. 6 moved away from its starting weights, every stage's wall
 time, and how far the ratios against the targets can be trusted given the test frames (a paired
 bootstrap over them: each ratio's 5-95 % interval and the share of resamplings that meet the
-target). The budget is common to both scenes except the APR schedule of ``SCENE_BUDGET`` and
-the ray-marching steps of ``SCENES``.
+target). The budget is common to both scenes except ``SCENE_BUDGET`` (lego's APR schedule,
+fox's stage-2 length) and the ray-marching steps of ``SCENES``.
 
     python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3]
                                         [--out out/bench_accuracy] [--json FILE]
@@ -96,11 +96,14 @@ COMMON = [
 # issue 14, 2026-12-23): at 800 steps both Exp. 1 and Exp. 4 were still falling; at 2000 Exp. 1
 # stops improving after about 1000 steps while Exp. 4 goes on (mean of the per-seed best
 # validation medians: Exp. 1 0.279 / 3.67 deg -> 0.239 / 3.14, Exp. 4 0.274 / 3.98 -> 0.204 / 2.64).
-# fox keeps 800 steps without the average: 2000 Exp. 4 steps there would take about 21 min a
-# seed, and its 5 validation frames cannot resolve the choice.
+# fox keeps 800 APR steps without the average: 2000 Exp. 4 steps there would take about 21 min
+# a seed (at 128 march steps), and its 5 validation frames cannot resolve the choice. fox: a
+# 2000-step stage 2, chosen on fox's training-split validation frames held out of the
+# NeRF (BENCHMARKS.md, 2026-12-23): the pose decoder there is flat from 2000 of 4000 steps on
+# (0.275 / 2.30 deg at 1000, 0.128 / 1.31 at 2000, 0.170 / 1.49 at 3000, 0.119 / 1.66 at 4000).
 SCENE_BUDGET = {
     "lego": ["apr.steps=2000", "apr.checkpoint_every=1000", "apr.ema_decay=0.99"],
-    "fox": [],
+    "fox": ["stage2.steps=2000"],
 }
 
 
