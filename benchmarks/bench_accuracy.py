@@ -108,17 +108,19 @@ SCENE_BUDGET = {
 
 
 def budget(quick: bool, scene: str | None = None) -> list[str]:
-    """The compute budget: the common one and, for a full run of ``scene``, its own."""
+    """The compute budget: the common one and, for a full run of ``scene``, its own (a key the
+    scene sets replaces the common value in place, so each key is listed once)."""
     if quick:
         return ["stage1.steps=200", "stage2.steps=60", "apr.steps=40", "finetune.steps=10",
                 "stage1.eval_every=200", "stage2.eval_every=60", "apr.eval_every=20",
                 "finetune.eval_every=5", "apr.checkpoint_every=40",
                 "finetune.checkpoint_every=10", "apr.rvs_refresh_every=20"]
-    return ["stage1.steps=1000", "stage2.steps=4000", "apr.steps=800", "finetune.steps=40",
-            "stage1.eval_every=500", "stage2.eval_every=1000", "apr.eval_every=50",
-            "finetune.eval_every=10", "apr.checkpoint_every=400",
-            "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100",
-            *SCENE_BUDGET.get(scene or "", [])]
+    items = ["stage1.steps=1000", "stage2.steps=4000", "apr.steps=800", "finetune.steps=40",
+             "stage1.eval_every=500", "stage2.eval_every=1000", "apr.eval_every=50",
+             "finetune.eval_every=10", "apr.checkpoint_every=400",
+             "finetune.checkpoint_every=20", "apr.rvs_refresh_every=100",
+             *SCENE_BUDGET.get(scene or "", [])]
+    return list({kv.split("=", 1)[0]: kv for kv in items}.values())
 
 
 def _errors(e: dict) -> dict:

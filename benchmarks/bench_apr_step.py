@@ -107,7 +107,8 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     print(f"  {scene}: Exp. 4 step {s['exp4_tch']:.3f} s (tch) -> {s['exp4_fused']:.3f} s "
           f"(fused), {s['exp4_tch'] / s['exp4_fused']:.2f}x -> {s['exp4_fused_head']:.3f} s "
           f"(fused, head rule), {s['exp4_tch'] / s['exp4_fused_head']:.2f}x; "
-          f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x from contiguous weights; "
+          f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x against the step before all three "
+          f"levers ({s['exp4_before']:.3f} s); "
           f"Exp. 1 {s['exp1']:.3f} s; "
           f"PoseMap render + backward {res['posemap_grad_s']['tch']:.3f} -> "
           f"{res['posemap_grad_s']['fused']:.3f} s", flush=True)
