@@ -36,6 +36,14 @@ pub const BETA_MIN: f64 = 0.03;
 /// Hidden width of [`PoseBranch`] (PoseMap: 256).
 pub const POSE_HIDDEN: i64 = 256;
 
+/// Samples per block in [`PoseBranch::composite`] and [`PoseBranch::composite_packed`]: the
+/// hidden layer's `[samples, 256]` float32 intermediates (and their gradients) are built a
+/// block at a time, 8 MiB each, instead of one `[M, 256]` tensor per op. glibc serves blocks
+/// above its mmap threshold (adaptive up to 32 MiB) with fresh pages that every first write
+/// faults in: on the 2-core benchmark machine a 38 000-sample multiply + ReLU took 47 ms as one
+/// tensor and 6.5 ms without the faults (BENCHMARKS.md, issue 19). Same sums, block by block.
+pub const POSE_COMPOSITE_BLOCK: i64 = 8192;
+
 /// Pooled grid of [`PoseDecoder`]: `(rows, cols)` cells of the PoseMap.
 pub const DECODER_GRID: (i64, i64) = (2, 3);
 
@@ -574,11 +582,37 @@ impl PoseBranch {
     /// the hidden layer first and applying the linear output layer once per ray: exact, since
     /// `sum_i w_i (W x_i + b) = W (sum_i w_i x_i) + b sum_i w_i`, and `N` times cheaper.
     pub fn composite(&self, features: &Tensor, weights: &Tensor) -> Result<Tensor> {
-        let hidden = self.hidden.relu(features)?; // [R, N, 256]
-        let pooled = weights
-            .f_unsqueeze(1)?
-            .f_matmul(&hidden)?
-            .f_squeeze_dim(1)?; // [R, 256]
+        // Blocks of whole rays of about POSE_COMPOSITE_BLOCK samples (see there).
+        let size = weights.size();
+        let (rays, n) = match size.as_slice() {
+            [r, n] => (*r, (*n).max(1)),
+            _ => {
+                return Err(RenderError::Shape {
+                    arg: "weights".into(),
+                    expected: "shape [R, N]".into(),
+                    got: size,
+                }
+                .into())
+            }
+        };
+        let per = (POSE_COMPOSITE_BLOCK / n).max(1);
+        let pooled = if rays <= per {
+            let hidden = self.hidden.relu(features)?; // [R, N, 256]
+            weights
+                .f_unsqueeze(1)?
+                .f_matmul(&hidden)?
+                .f_squeeze_dim(1)? // [R, 256]
+        } else {
+            // `split` as in composite_packed.
+            let f = features.f_split(per, 0)?;
+            let w = weights.f_split(per, 0)?;
+            let mut parts = Vec::with_capacity(f.len());
+            for (f, w) in f.iter().zip(&w) {
+                let hidden = self.hidden.relu(f)?; // [r, N, 256]
+                parts.push(w.f_unsqueeze(1)?.f_matmul(&hidden)?.f_squeeze_dim(1)?);
+            }
+            Tensor::f_cat(&parts, 0)?
+        };
         let opacity = weights.f_sum_dim_intlist(-1, true, None)?; // [R, 1]
         Ok(pooled
             .f_linear(&self.out.ws, None::<&Tensor>)?
@@ -586,7 +620,8 @@ impl PoseBranch {
     }
 
     /// [`composite`](Self::composite) for packed samples: features `[M, width]` and weights
-    /// `[M]` of samples on rays `ray` `[M]` (int64 in `0..rays`) give `[rays, C]`.
+    /// `[M]` of samples on rays `ray` `[M]` (int64 in `0..rays`) give `[rays, C]`. The hidden
+    /// layer runs in blocks of [`POSE_COMPOSITE_BLOCK`] samples, accumulated in sample order.
     pub fn composite_packed(
         &self,
         features: &Tensor,
@@ -594,14 +629,21 @@ impl PoseBranch {
         ray: &Tensor,
         rays: i64,
     ) -> Result<Tensor> {
-        let hidden = self.hidden.relu(features)?; // [M, 256]
-        let kind = hidden.f_kind()?;
-        let dev = hidden.device();
-        let pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?.f_index_add(
-            0,
-            ray,
-            &hidden.f_mul(&weights.f_unsqueeze(-1)?)?,
-        )?;
+        let kind = features.f_kind()?;
+        let dev = features.device();
+        let m = weights.size().first().copied().unwrap_or(0);
+        let mut pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?;
+        if m > 0 {
+            // `split`, not `narrow`: its backward is one concatenation of the blocks'
+            // gradients, where each `narrow`'s would fill a zero tensor of all M samples.
+            let f = features.f_split(POSE_COMPOSITE_BLOCK, 0)?;
+            let w = weights.f_split(POSE_COMPOSITE_BLOCK, 0)?;
+            let r = ray.f_split(POSE_COMPOSITE_BLOCK, 0)?;
+            for ((f, w), r) in f.iter().zip(&w).zip(&r) {
+                let hidden = self.hidden.relu(f)?; // [block, 256]
+                pooled = pooled.f_index_add(0, r, &hidden.f_mul(&w.f_unsqueeze(-1)?)?)?;
+            }
+        }
         let opacity = Tensor::f_zeros([rays], (kind, dev))?
             .f_index_add(0, ray, weights)?
             .f_unsqueeze(-1)?;
@@ -1194,5 +1236,77 @@ mod tests {
         let branch = PoseBranch::new(&vs.root().sub("pose"), 16, 8).expect("branch");
         err_starts(branch.forward(&Tensor::zeros([2, 3, 15], o)), "features");
         err_starts(PoseDecoder::new(&vs.root().sub("bad"), 0), "channels");
+        err_starts(
+            branch.composite(&Tensor::zeros([2, 3, 16], o), &Tensor::zeros([6], o)),
+            "weights",
+        );
+    }
+
+    /// The pose branch's composites, built block by block (`POSE_COMPOSITE_BLOCK` samples),
+    /// against compositing its per-sample output in one piece, in float64: values and the
+    /// gradients with respect to the features and the weights, for several blocks and a
+    /// partial last one, packed (samples of uneven rays) and per ray.
+    #[test]
+    fn pose_composites_in_blocks_match_the_per_sample_sum() {
+        tch::manual_seed(3);
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let branch = PoseBranch::new(&vs.root().sub("pose"), 6, 5).expect("branch");
+        vs.double();
+        let d = (Kind::Double, Device::Cpu);
+        let grads = |f: &Tensor, w: &Tensor, out: &Tensor, probe: &Tensor| {
+            let g = Tensor::run_backward(&[(out * probe).sum(Kind::Double)], &[f, w], false, false);
+            (g[0].shallow_clone(), g[1].shallow_clone())
+        };
+        // Packed: 2.5 blocks of samples on 300 rays of uneven length (sorted by ray).
+        let m = POSE_COMPOSITE_BLOCK * 5 / 2 + 7;
+        let rays = 300;
+        let ray = Tensor::randint(rays, [m], (Kind::Int64, Device::Cpu))
+            .sort(0, false)
+            .0;
+        let f = Tensor::randn([m, 6], d).set_requires_grad(true);
+        let w = Tensor::rand([m], d).set_requires_grad(true);
+        let probe = Tensor::randn([rays, 5], d);
+        let got = branch.composite_packed(&f, &w, &ray, rays).expect("packed");
+        let want = Tensor::zeros([rays, 5], d).index_add(
+            0,
+            &ray,
+            &(branch.forward(&f).expect("forward") * w.unsqueeze(-1)),
+        );
+        let close = |a: &Tensor, b: &Tensor| {
+            let e = (a - b).abs().max().double_value(&[]);
+            let s = b.abs().max().double_value(&[]);
+            assert!(e <= 1e-10 * s.max(1.0), "{e} against {s}");
+        };
+        close(&got, &want);
+        let (gf, gw) = grads(&f, &w, &got, &probe);
+        let (rf, rw) = grads(&f, &w, &want, &probe);
+        close(&gf, &rf);
+        close(&gw, &rw);
+        // Per ray: [R, N] with R N over two blocks; and no samples at all.
+        let (r, n) = (POSE_COMPOSITE_BLOCK / 40 + 3, 96);
+        let f = Tensor::randn([r, n, 6], d).set_requires_grad(true);
+        let w = Tensor::rand([r, n], d).set_requires_grad(true);
+        let probe = Tensor::randn([r, 5], d);
+        let got = branch.composite(&f, &w).expect("composite");
+        let want = (branch.forward(&f).expect("forward") * w.unsqueeze(-1)).sum_dim_intlist(
+            1,
+            false,
+            Kind::Double,
+        );
+        close(&got, &want);
+        let (gf, gw) = grads(&f, &w, &got, &probe);
+        let (rf, rw) = grads(&f, &w, &want, &probe);
+        close(&gf, &rf);
+        close(&gw, &rw);
+        let none = branch
+            .composite_packed(
+                &Tensor::zeros([0, 6], d),
+                &Tensor::zeros([0], d),
+                &Tensor::zeros([0], (Kind::Int64, Device::Cpu)),
+                4,
+            )
+            .expect("empty");
+        assert_eq!(none.size(), [4, 5]);
+        assert_eq!(none.abs().sum(Kind::Double).double_value(&[]), 0.0);
     }
 }
