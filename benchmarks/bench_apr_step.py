@@ -2,8 +2,9 @@
 encoding Jacobian against the same step through libtorch's autograd graph of the encoding (the
 code path before it), and with the balancing rules on the pose head (``apr.balance_on =
 "head"``: one backward pass per step) against the rules on every parameter (one per term), side
-by side in one run, with Exp. 1 (L_pose alone) for scale, and the step before all three levers
-(the convolution weights also contiguous, as before they were held channels-last).
+by side in one run, with Exp. 1 (L_pose alone) for scale, and the step before all four levers
+(the convolution weights also contiguous, as before they were held channels-last, and the pose
+branch composited in one piece, as before it ran in blocks of samples).
 
 Uses the NeRF-P of the *accuracy* section (``benchmarks/bench_accuracy.py``,
 ``out/bench_accuracy/<scene>``; trained here first with the same settings when missing) and a
@@ -64,23 +65,27 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
         T._apr_step(apr, nerf, c, data, opt, start, "cpu", cache, pool)
         res[f"{key}_fill_s"] = time.perf_counter() - t0
         runs[key] = (c, apr, opt, cache, pool)
-    # (setup, fused encoding Jacobian): "exp4_before" is the step before all three levers (the
-    # fused Jacobian, the head rule, channels-last weights), "exp4_tch" before the first two.
+    # (setup, fused encoding Jacobian): "exp4_before" is the step before all four levers (the
+    # fused Jacobian, the head rule, channels-last weights, the pose branch in blocks: it runs
+    # with one piece), "exp4_tch" before the first two.
     variants = {"exp1": ("exp1", True), "exp4_before": ("exp4_before", False),
                 "exp4_tch": ("exp4_params", False),
                 "exp4_fused": ("exp4_params", True), "exp4_fused_head": ("exp4_head", True)}
     per: dict[str, list[float]] = {k: [] for k in variants}
+    block = nerf.pose_composite_block
     step = start + 1
     for _ in range(rounds):
         for name, (key, fused) in variants.items():
             c, apr, opt, cache, pool = runs[key]
             nerf.set_fused_position_grad(fused)
+            nerf.set_pose_composite_block(0 if name == "exp4_before" else block)
             for _ in range(steps):
                 t0 = time.perf_counter()
                 T._apr_step(apr, nerf, c, data, opt, step, "cpu", cache, pool)
                 per[name].append(time.perf_counter() - t0)
                 step += 1
     nerf.set_fused_position_grad(True)
+    nerf.set_pose_composite_block(block)
     res["step_s"] = {k: statistics.median(v) for k, v in per.items()}
     # L_posemap's render alone: PoseMaps at 8 predicted poses and their backward to the poses.
     c, apr, *_ = runs["exp4_params"]
@@ -107,7 +112,7 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     print(f"  {scene}: Exp. 4 step {s['exp4_tch']:.3f} s (tch) -> {s['exp4_fused']:.3f} s "
           f"(fused), {s['exp4_tch'] / s['exp4_fused']:.2f}x -> {s['exp4_fused_head']:.3f} s "
           f"(fused, head rule), {s['exp4_tch'] / s['exp4_fused_head']:.2f}x; "
-          f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x against the step before all three "
+          f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x against the step before all four "
           f"levers ({s['exp4_before']:.3f} s); "
           f"Exp. 1 {s['exp1']:.3f} s; "
           f"PoseMap render + backward {res['posemap_grad_s']['tch']:.3f} -> "
@@ -123,10 +128,12 @@ def markdown(results: list[dict]) -> str:
              "on every parameter (one backward pass per term); `fused`: the fused Jacobian; "
              "`fused, head`: and the rules on the pose head (`apr.balance_on = \"head\"`, one "
              "backward pass per step); `before`: `tch` with the convolution weights contiguous "
-             "(the layout before they were held channels-last, 7875fb9), i.e. the step before "
-             "all three levers; all alternated in the same run.", "",
+             "(the layout before they were held channels-last, 7875fb9) and the pose branch "
+             "composited in one piece (`NerfModel.set_pose_composite_block(0)`, the layout "
+             "before blocks of 8192 samples), i.e. the step before all four levers; all "
+             "alternated in the same run.", "",
              "| scene | size | Exp. 1 step s | Exp. 4 step s, before | tch | fused | fused, head | "
-             "speed-up fused / head / both / all three | L_posemap render + backward s, tch / "
+             "speed-up fused / head / both / all four | L_posemap render + backward s, tch / "
              "fused | gradient rel. diff |",
              "|---|---|---:|---:|---:|---:|---:|---|---|---:|"]
     for r in results:

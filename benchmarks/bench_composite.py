@@ -8,8 +8,8 @@ Prints, for each (rays, samples, channels), the time per call and samples/s of
   * pmrs-fused: pmrs.composite(backend="fused") (Rust kernel)
   * pmrs-auto : pmrs.composite() (the default backend="auto"; the forward rows run under
                 torch.no_grad(), as renders do, the fwd+bwd rows with gradients)
-forward and forward+backward (the variants of a row take turns, ROUNDS each in a rotating order,
-and the median turn counts: the machine's speed drifts), plus ratios against einsum and against torch-full, auto against
+forward and forward+backward (the variants of a row take turns, ROUNDS each in a random order per
+turn, and the median turn counts: the machine's speed drifts), plus ratios against einsum and against torch-full, auto against
 the faster of the two pmrs backends, and the machine's copy bandwidth (the DRAM roof) measured
 in the same run.
 
@@ -27,16 +27,15 @@ import torch
 
 import pmrs
 
-from timing import median_ratio, paired_ratios, timeit, timeit_interleaved
+from timing import timeit, timeit_interleaved
 
 # The PoseMap's 256 channels at two ray counts, the narrower widths between colour and it
 # (where the fused kernel's forward + backward stops leading: ``FUSED_MAX_AUTO_CHANNELS``),
 # and colour at two ray counts.
 CASES = [(390, 128, 256), (1590, 128, 256), (390, 128, 64), (390, 128, 128), (4096, 64, 3),
          (65536, 64, 3)]
-# Turns per variant (the median counts; the order rotates each turn).
+# Turns per variant (the median counts; a fresh random order each turn).
 ROUNDS = 9
-PMRS = ("pmrs-torch", "pmrs-fused", "pmrs-auto")
 
 
 def copy_bandwidth(min_time: float) -> float:
@@ -106,19 +105,6 @@ def main() -> None:
                                                       "pmrs-auto")}, 2 * min_time, ROUNDS)
         # Backward alone of the fused kernel: forward+backward minus forward.
         t_bwd_fused = t_fb["pmrs-fused"] - t_fwd["pmrs-fused"]
-        # auto against the faster pmrs backend, call by call (see timing.paired_ratios): the
-        # turns above time the same code under two names 5-9 % apart on a drifting machine.
-        paired = {}
-        for mode, fns, t in (("fwd", {k: fwd[k] for k in PMRS}, t_fwd),
-                             ("fwd_bwd", {k: fb(k) for k in PMRS}, t_fb)):
-            calls = max(15, min(201, int(2 * min_time / (3 * max(t[k] for k in PMRS)))))
-            per = paired_ratios(fns, calls)
-            med = {k: sorted(v)[len(v) // 2] for k, v in per.items()}
-            best = min(("pmrs-torch", "pmrs-fused"), key=med.__getitem__)
-            paired[mode] = {"calls": calls, "best": best,
-                            "auto_vs_best": median_ratio(per[best], per["pmrs-auto"]),
-                            "fused_vs_torch": median_ratio(per["pmrs-torch"],
-                                                           per["pmrs-fused"])}
         row = {
             "rays": r, "samples": n, "channels": c,
             "fwd_s": t_fwd, "fwd_bwd_s": t_fb,
@@ -129,13 +115,9 @@ def main() -> None:
             "fused_vs_full_fwd": t_fwd["torch-full"] / t_fwd["pmrs-fused"],
             "fused_vs_full_fwd_bwd": t_fb["torch-full"] / t_fb["pmrs-fused"],
             "fused_bwd_over_fwd": t_bwd_fused / t_fwd["pmrs-fused"],
-            "auto_vs_best_fwd_turns": min(t_fwd["pmrs-torch"], t_fwd["pmrs-fused"])
-            / t_fwd["pmrs-auto"],
-            "auto_vs_best_fwd_bwd_turns": min(t_fb["pmrs-torch"], t_fb["pmrs-fused"])
+            "auto_vs_best_fwd": min(t_fwd["pmrs-torch"], t_fwd["pmrs-fused"]) / t_fwd["pmrs-auto"],
+            "auto_vs_best_fwd_bwd": min(t_fb["pmrs-torch"], t_fb["pmrs-fused"])
             / t_fb["pmrs-auto"],
-            "auto_vs_best_fwd": paired["fwd"]["auto_vs_best"],
-            "auto_vs_best_fwd_bwd": paired["fwd_bwd"]["auto_vs_best"],
-            "paired": paired,
         }
         rows.append(row)
         print(f"\n(R, N, C) = ({r}, {n}, {c}): {samples / 1e6:.2f} M samples, "
@@ -149,12 +131,7 @@ def main() -> None:
         print(f"  fused fwd+bwd: x{row['fused_vs_full_fwd_bwd']:.2f} vs PyTorch autograd (einsum form);"
               f" backward/forward = {row['fused_bwd_over_fwd']:.2f}")
         print(f"  auto: x{row['auto_vs_best_fwd']:.2f} (forward) / x{row['auto_vs_best_fwd_bwd']:.2f}"
-              f" (fwd+bwd) vs the faster pmrs backend ({paired['fwd']['best']} / "
-              f"{paired['fwd_bwd']['best']}), call by call ({paired['fwd']['calls']} / "
-              f"{paired['fwd_bwd']['calls']} alternating calls; from the turns above "
-              f"x{row['auto_vs_best_fwd_turns']:.2f} / x{row['auto_vs_best_fwd_bwd_turns']:.2f});"
-              f" fused vs torch x{paired['fwd']['fused_vs_torch']:.2f} / "
-              f"x{paired['fwd_bwd']['fused_vs_torch']:.2f}")
+              " (fwd+bwd) vs the faster pmrs backend")
 
     k = pmrs.camera.Intrinsics.from_fov_x(854, 480, 1.0)
     c2w = torch.eye(4)[:3].expand(8, 3, 4).contiguous()

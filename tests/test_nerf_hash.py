@@ -206,6 +206,43 @@ def test_float32_posemap_gradient_wrt_rays_matches_float64_reference():
                        transient=False, pose_feature_dim=8).set_fused_position_grad(False)
 
 
+def test_pose_composite_blocks_give_the_same_posemaps_and_gradients():
+    # The pose branch composited in blocks of samples (the default, and 50 samples: many
+    # blocks here) against one piece (0): the same PoseMaps and pose gradients in float64,
+    # each against the plain PyTorch reference render as well.
+    m = hash_model()
+    m.set_trainable("color", False)
+    m.set_trainable("pose", False)
+    assert m.pose_composite_block == 8192
+    o, d = rays(48)
+    hist = torch.full((1, 10), 0.1, dtype=torch.float64)
+    s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=40, background=1.0,
+                            detach_weights=False, min_transmittance=0.0)
+    proj = torch.randn(48, HASH["pose_feature_dim"], dtype=torch.float64,
+                       generator=torch.Generator().manual_seed(2))
+
+    def run(block):
+        if block is not None:
+            m.set_pose_composite_block(block)
+        og = o.detach().clone().requires_grad_(True)
+        if block is None:
+            feats = ref_render(m, og, d, hist, 0.05, 1.6, 40, 1.0)[2]
+        else:
+            feats = m.render_rays(og, d, hist, s, pose=True).pose_features
+        (feats * proj).sum().backward()
+        return feats.detach(), og.grad
+
+    ref = run(None)
+    outs = {b: run(b) for b in (0, 50, 8192)}
+    assert m.pose_composite_block == 8192
+    for b, (f, g) in outs.items():
+        assert torch.allclose(f, ref[0], atol=1e-9, rtol=1e-7), b
+        assert torch.allclose(g, ref[1], atol=1e-9, rtol=1e-6), b
+        assert torch.allclose(f, outs[0][0], atol=1e-12, rtol=1e-10), b
+    with pytest.raises(pmrs.ConfigError, match="samples"):
+        m.set_pose_composite_block(-1)
+
+
 def test_groups_state_and_round_trip():
     m = hash_model()
     assert m.field == "hash" and m.config["field"] == "hash"

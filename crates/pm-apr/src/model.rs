@@ -178,6 +178,11 @@ impl NerfModel {
         }
     }
 
+    /// The pose branch (its composites' block size: [`PoseBranch::set_composite_block`]).
+    pub fn pose_branch(&self) -> &PoseBranch {
+        &self.pose
+    }
+
     /// The hash field and its occupancy grid, when the model has them.
     pub fn hash_field(&self) -> Option<(&HashField, &OccupancyGrid)> {
         match &self.fields {

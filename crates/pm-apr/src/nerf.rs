@@ -546,6 +546,9 @@ pub struct PoseBranch {
     hidden: Dense,
     out: Dense,
     width: i64,
+    /// Samples per block of the composites (0: one piece); see
+    /// [`set_composite_block`](Self::set_composite_block).
+    block: std::sync::atomic::AtomicI64,
 }
 
 impl PoseBranch {
@@ -558,7 +561,32 @@ impl PoseBranch {
             hidden: Dense::new(path, "pose_1", width, POSE_HIDDEN)?,
             out: Dense::new(path, "pose_2", POSE_HIDDEN, pose_feature_dim)?,
             width,
+            block: std::sync::atomic::AtomicI64::new(POSE_COMPOSITE_BLOCK),
         })
+    }
+
+    /// Samples per block of the hidden layer in [`composite`](Self::composite) and
+    /// [`composite_packed`](Self::composite_packed): [`POSE_COMPOSITE_BLOCK`] by default, 0
+    /// for one piece (the layout before blocks, kept for side-by-side benchmarks). The same
+    /// values and input gradients either way (a weight gradient summed block by block may
+    /// differ by float rounding). Errors for a negative count.
+    pub fn set_composite_block(&self, samples: i64) -> Result<()> {
+        at_least("samples", samples, 0)?;
+        self.block
+            .store(samples, std::sync::atomic::Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// The current block size of the composites (0: one piece).
+    pub fn composite_block(&self) -> i64 {
+        self.block.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    fn block_samples(&self) -> i64 {
+        match self.composite_block() {
+            0 => i64::MAX,
+            n => n,
+        }
     }
 
     /// Pose features `[R, N, pose_feature_dim]` of `features` `[R, N, width]` (any leading
@@ -595,7 +623,7 @@ impl PoseBranch {
                 .into())
             }
         };
-        let per = (POSE_COMPOSITE_BLOCK / n).max(1);
+        let per = (self.block_samples() / n).max(1);
         let pooled = if rays <= per {
             let hidden = self.hidden.relu(features)?; // [R, N, 256]
             weights
@@ -633,12 +661,13 @@ impl PoseBranch {
         let dev = features.device();
         let m = weights.size().first().copied().unwrap_or(0);
         let mut pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?;
+        let block = self.block_samples().min(m.max(1));
         if m > 0 {
             // `split`, not `narrow`: its backward is one concatenation of the blocks'
             // gradients, where each `narrow`'s would fill a zero tensor of all M samples.
-            let f = features.f_split(POSE_COMPOSITE_BLOCK, 0)?;
-            let w = weights.f_split(POSE_COMPOSITE_BLOCK, 0)?;
-            let r = ray.f_split(POSE_COMPOSITE_BLOCK, 0)?;
+            let f = features.f_split(block, 0)?;
+            let w = weights.f_split(block, 0)?;
+            let r = ray.f_split(block, 0)?;
             for ((f, w), r) in f.iter().zip(&w).zip(&r) {
                 let hidden = self.hidden.relu(f)?; // [block, 256]
                 pooled = pooled.f_index_add(0, r, &hidden.f_mul(&w.f_unsqueeze(-1)?)?)?;
@@ -1240,6 +1269,8 @@ mod tests {
             branch.composite(&Tensor::zeros([2, 3, 16], o), &Tensor::zeros([6], o)),
             "weights",
         );
+        err_starts(branch.set_composite_block(-1), "samples");
+        assert_eq!(branch.composite_block(), POSE_COMPOSITE_BLOCK);
     }
 
     /// The pose branch's composites, built block by block (`POSE_COMPOSITE_BLOCK` samples),
@@ -1266,7 +1297,6 @@ mod tests {
         let f = Tensor::randn([m, 6], d).set_requires_grad(true);
         let w = Tensor::rand([m], d).set_requires_grad(true);
         let probe = Tensor::randn([rays, 5], d);
-        let got = branch.composite_packed(&f, &w, &ray, rays).expect("packed");
         let want = Tensor::zeros([rays, 5], d).index_add(
             0,
             &ray,
@@ -1277,11 +1307,20 @@ mod tests {
             let s = b.abs().max().double_value(&[]);
             assert!(e <= 1e-10 * s.max(1.0), "{e} against {s}");
         };
-        close(&got, &want);
-        let (gf, gw) = grads(&f, &w, &got, &probe);
         let (rf, rw) = grads(&f, &w, &want, &probe);
-        close(&gf, &rf);
-        close(&gw, &rw);
+        // The default blocks, one piece, and blocks of 1000 samples.
+        for block in [POSE_COMPOSITE_BLOCK, 0, 1000] {
+            branch.set_composite_block(block).expect("block");
+            assert_eq!(branch.composite_block(), block);
+            let got = branch.composite_packed(&f, &w, &ray, rays).expect("packed");
+            close(&got, &want);
+            let (gf, gw) = grads(&f, &w, &got, &probe);
+            close(&gf, &rf);
+            close(&gw, &rw);
+        }
+        branch
+            .set_composite_block(POSE_COMPOSITE_BLOCK)
+            .expect("block");
         // Per ray: [R, N] with R N over two blocks; and no samples at all.
         let (r, n) = (POSE_COMPOSITE_BLOCK / 40 + 3, 96);
         let f = Tensor::randn([r, n, 6], d).set_requires_grad(true);

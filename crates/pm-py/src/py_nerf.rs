@@ -441,6 +441,21 @@ impl PyNerfModel {
         self.with_hash_field(py, |f| f.set_fused_position_grad(on))
     }
 
+    /// Samples per block of the pose branch's composites (0: one piece; see
+    /// `PoseBranch::set_composite_block`).
+    fn set_pose_composite_block(&self, py: Python<'_>, samples: i64) -> PyResult<()> {
+        let m = self.lock().map_err(|e| e.into_py_err(py))?;
+        m.pose_branch()
+            .set_composite_block(samples)
+            .map_err(|e| BindError::from(e).into_py_err(py))
+    }
+
+    /// The current block size of the pose branch's composites (0: one piece).
+    fn pose_composite_block(&self, py: Python<'_>) -> PyResult<i64> {
+        let m = self.lock().map_err(|e| e.into_py_err(py))?;
+        Ok(m.pose_branch().composite_block())
+    }
+
     /// Hash field: the `(x01, leaf)` pairs of the renders since the last call.
     fn take_pending<'py>(&self, py: Python<'py>) -> PyResult<Vec<(PyObject, PyObject)>> {
         let pending = {

@@ -251,6 +251,20 @@ class NerfModel:
         equal up to float rounding. Raises :class:`pmrs.ConfigError` for the MLP field."""
         self._m.set_fused_position_grad(on)
 
+    def set_pose_composite_block(self, samples: int) -> None:
+        """Samples per block in which the pose branch's hidden layer is composited into
+        PoseMaps (default ``8192``; ``0``: all samples in one piece, the layout before blocks,
+        kept for side-by-side benchmarks). Blocks keep each ``[samples, 256]`` intermediate
+        small enough for the allocator to reuse (BENCHMARKS.md, issue 19). Same values and
+        gradients with respect to the poses; a weight gradient summed block by block may
+        differ by float rounding. Raises :class:`pmrs.ConfigError` for a negative count."""
+        self._m.set_pose_composite_block(samples)
+
+    @property
+    def pose_composite_block(self) -> int:
+        """The block size of :meth:`set_pose_composite_block` in use (``0``: one piece)."""
+        return self._m.pose_composite_block()
+
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Detached copies of every variable (all groups)."""
         return {k: v.detach().clone() for k, v in self.named_parameters().items()}
