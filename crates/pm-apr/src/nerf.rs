@@ -42,6 +42,7 @@ pub const POSE_HIDDEN: i64 = 256;
 /// above its mmap threshold (adaptive up to 32 MiB) with fresh pages that every first write
 /// faults in: on the 2-core benchmark machine a 38 000-sample multiply + ReLU took 47 ms as one
 /// tensor and 6.5 ms without the faults (BENCHMARKS.md, issue 19). Same sums, block by block.
+/// CPU tensors only (on a GPU the composites run in one piece).
 pub const POSE_COMPOSITE_BLOCK: i64 = 8192;
 
 /// Pooled grid of [`PoseDecoder`]: `(rows, cols)` cells of the PoseMap.
@@ -566,8 +567,9 @@ impl PoseBranch {
     }
 
     /// Samples per block of the hidden layer in [`composite`](Self::composite) and
-    /// [`composite_packed`](Self::composite_packed): [`POSE_COMPOSITE_BLOCK`] by default, 0
-    /// for one piece (the layout before blocks, kept for side-by-side benchmarks). The same
+    /// [`composite_packed`](Self::composite_packed) on the CPU: [`POSE_COMPOSITE_BLOCK`] by
+    /// default, 0 for one piece (the layout before blocks, kept for side-by-side benchmarks;
+    /// other devices always composite in one piece). The same
     /// values and input gradients either way (a weight gradient summed block by block may
     /// differ by float rounding). Errors for a negative count.
     pub fn set_composite_block(&self, samples: i64) -> Result<()> {
@@ -582,10 +584,12 @@ impl PoseBranch {
         self.block.load(std::sync::atomic::Ordering::Relaxed)
     }
 
-    fn block_samples(&self) -> i64 {
+    /// Samples per block on `device`: blocks on the CPU only (a GPU's caching allocator
+    /// reuses its memory, and blocks would only add kernel launches).
+    fn block_samples(&self, device: tch::Device) -> i64 {
         match self.composite_block() {
-            0 => i64::MAX,
-            n => n,
+            n if n > 0 && device == tch::Device::Cpu => n,
+            _ => i64::MAX,
         }
     }
 
@@ -623,7 +627,7 @@ impl PoseBranch {
                 .into())
             }
         };
-        let per = (self.block_samples() / n).max(1);
+        let per = (self.block_samples(features.device()) / n).max(1);
         let pooled = if rays <= per {
             let hidden = self.hidden.relu(features)?; // [R, N, 256]
             weights
@@ -661,7 +665,7 @@ impl PoseBranch {
         let dev = features.device();
         let m = weights.size().first().copied().unwrap_or(0);
         let mut pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?;
-        let block = self.block_samples().min(m.max(1));
+        let block = self.block_samples(dev).min(m.max(1));
         if m > 0 {
             // `split`, not `narrow`: its backward is one concatenation of the blocks'
             // gradients, where each `narrow`'s would fill a zero tensor of all M samples.

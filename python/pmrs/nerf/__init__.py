@@ -255,7 +255,8 @@ class NerfModel:
         """Samples per block in which the pose branch's hidden layer is composited into
         PoseMaps (default ``8192``; ``0``: all samples in one piece, the layout before blocks,
         kept for side-by-side benchmarks). Blocks keep each ``[samples, 256]`` intermediate
-        small enough for the allocator to reuse (BENCHMARKS.md, issue 19). Same values and
+        small enough for the allocator to reuse (BENCHMARKS.md, issue 19); CPU renders only
+        (other devices composite in one piece). Same values and
         gradients with respect to the poses; a weight gradient summed block by block may
         differ by float rounding. Raises :class:`pmrs.ConfigError` for a negative count."""
         self._m.set_pose_composite_block(samples)
