@@ -165,6 +165,19 @@ def test_posemap_gradcheck_wrt_pose():
     assert torch.autograd.gradcheck(fn, (c2w,), eps=1e-8, atol=1e-5, rtol=1e-4)
 
 
+def pose_grad_setup(seed: int):
+    """48 rays, a flat histogram, settings that keep the weights' gradient and every sample
+    (no early termination) on the reference render's 40 steps, and a random projection of the
+    pose features (seeded) to differentiate."""
+    o, d = rays(48)
+    hist = torch.full((1, 10), 0.1, dtype=torch.float64)
+    s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=40, background=1.0,
+                            detach_weights=False, min_transmittance=0.0)
+    proj = torch.randn(48, HASH["pose_feature_dim"], dtype=torch.float64,
+                       generator=torch.Generator().manual_seed(seed))
+    return o, d, hist, s, proj
+
+
 def test_float32_posemap_gradient_wrt_rays_matches_float64_reference():
     # float32 on the CPU in a frozen field: the encoding's gradient with respect to the
     # positions comes from the fused Jacobian (and, switched off, from libtorch's autograd of
@@ -175,12 +188,7 @@ def test_float32_posemap_gradient_wrt_rays_matches_float64_reference():
     for m in (m64, m32):
         m.set_trainable("color", False)
         m.set_trainable("pose", False)
-    o, d = rays(48)
-    hist = torch.full((1, 10), 0.1, dtype=torch.float64)
-    s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=40, background=1.0,
-                            detach_weights=False, min_transmittance=0.0)
-    proj = torch.randn(48, HASH["pose_feature_dim"], dtype=torch.float64,
-                       generator=torch.Generator().manual_seed(1))
+    o, d, hist, s, proj = pose_grad_setup(1)
 
     def grads(model, dtype, ref=False):
         og = o.detach().to(dtype).requires_grad_(True)
@@ -214,12 +222,7 @@ def test_pose_composite_blocks_give_the_same_posemaps_and_gradients():
     m.set_trainable("color", False)
     m.set_trainable("pose", False)
     assert m.pose_composite_block == 8192
-    o, d = rays(48)
-    hist = torch.full((1, 10), 0.1, dtype=torch.float64)
-    s = nerf.RenderSettings(near=0.05, far=1.6, march_steps=40, background=1.0,
-                            detach_weights=False, min_transmittance=0.0)
-    proj = torch.randn(48, HASH["pose_feature_dim"], dtype=torch.float64,
-                       generator=torch.Generator().manual_seed(2))
+    o, d, hist, s, proj = pose_grad_setup(2)
 
     def run(block):
         if block is not None:
