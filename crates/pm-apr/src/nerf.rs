@@ -627,6 +627,18 @@ impl PoseBranch {
                 .into())
             }
         };
+        let fsize = features.size();
+        if fsize.len() != 3 || fsize[..2] != size[..] {
+            return Err(RenderError::Shape {
+                arg: "features".into(),
+                expected: format!(
+                    "shape [{rays}, {}, width] (the weights' [R, N] first)",
+                    size[1]
+                ),
+                got: fsize,
+            }
+            .into());
+        }
         let per = (self.block_samples(features.device()) / n).max(1);
         let pooled = if rays <= per {
             let hidden = self.hidden.relu(features)?; // [R, N, 256]
@@ -664,6 +676,16 @@ impl PoseBranch {
         let kind = features.f_kind()?;
         let dev = features.device();
         let m = weights.size().first().copied().unwrap_or(0);
+        for (arg, t) in [("features", features), ("ray", ray)] {
+            if t.size().first() != Some(&m) {
+                return Err(RenderError::Shape {
+                    arg: arg.into(),
+                    expected: format!("{m} rows, one per sample of the weights"),
+                    got: t.size(),
+                }
+                .into());
+            }
+        }
         let mut pooled = Tensor::f_zeros([rays, POSE_HIDDEN], (kind, dev))?;
         let block = self.block_samples(dev).min(m.max(1));
         if m > 0 {
@@ -1274,6 +1296,24 @@ mod tests {
             "weights",
         );
         err_starts(branch.set_composite_block(-1), "samples");
+        err_starts(
+            branch.composite(&Tensor::zeros([2, 4, 16], o), &Tensor::zeros([2, 3], o)),
+            "features",
+        );
+        let ray = Tensor::zeros([6], (Kind::Int64, Device::Cpu));
+        err_starts(
+            branch.composite_packed(&Tensor::zeros([7, 16], o), &Tensor::zeros([6], o), &ray, 2),
+            "features",
+        );
+        err_starts(
+            branch.composite_packed(
+                &Tensor::zeros([6, 16], o),
+                &Tensor::zeros([6], o),
+                &ray.narrow(0, 0, 5),
+                2,
+            ),
+            "ray",
+        );
         assert_eq!(branch.composite_block(), POSE_COMPOSITE_BLOCK);
     }
 
