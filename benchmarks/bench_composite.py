@@ -8,10 +8,10 @@ Prints, for each (rays, samples, channels), the time per call and samples/s of
   * pmrs-fused: pmrs.composite(backend="fused") (Rust kernel)
   * pmrs-auto : pmrs.composite() (the default backend="auto"; the forward rows run under
                 torch.no_grad(), as renders do, the fwd+bwd rows with gradients)
-forward and forward+backward (the variants of a row take turns, ROUNDS each in a random order per
-turn, and the median turn counts: the machine's speed drifts), plus ratios against einsum and against torch-full, auto against
-the faster of the two pmrs backends, and the machine's copy bandwidth (the DRAM roof) measured
-in the same run.
+forward and forward+backward (the variants of a row take turns, ROUNDS each in a random order
+per turn, and the median turn counts: the machine's speed drifts), plus ratios against einsum
+and against torch-full, auto against the faster of the two pmrs backends, and the machine's
+copy bandwidth (the DRAM roof) measured in the same run.
 
     python benchmarks/bench_composite.py [--quick] [--json out.json]
 """

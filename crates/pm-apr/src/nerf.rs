@@ -615,18 +615,8 @@ impl PoseBranch {
     /// `sum_i w_i (W x_i + b) = W (sum_i w_i x_i) + b sum_i w_i`, and `N` times cheaper.
     pub fn composite(&self, features: &Tensor, weights: &Tensor) -> Result<Tensor> {
         // Blocks of whole rays of about POSE_COMPOSITE_BLOCK samples (see there).
-        let size = weights.size();
-        let (rays, n) = match size.as_slice() {
-            [r, n] => (*r, (*n).max(1)),
-            _ => {
-                return Err(RenderError::Shape {
-                    arg: "weights".into(),
-                    expected: "shape [R, N]".into(),
-                    got: size,
-                }
-                .into())
-            }
-        };
+        let size = check::ndim("weights", weights, 2, "[R, N]")?;
+        let (rays, n) = (size[0], size[1].max(1));
         let fsize = features.size();
         if fsize.len() != 3 || fsize[..2] != size[..] {
             return Err(RenderError::Shape {
@@ -639,22 +629,23 @@ impl PoseBranch {
             }
             .into());
         }
+        // sum_i w_i relu(W x_i + b) of rays `f` [r, N, width], `w` [r, N]: [r, 256].
+        let pool = |f: &Tensor, w: &Tensor| -> Result<Tensor> {
+            let hidden = self.hidden.relu(f)?; // [r, N, 256]
+            Ok(w.f_unsqueeze(1)?.f_matmul(&hidden)?.f_squeeze_dim(1)?)
+        };
         let per = (self.block_samples(features.device()) / n).max(1);
         let pooled = if rays <= per {
-            let hidden = self.hidden.relu(features)?; // [R, N, 256]
-            weights
-                .f_unsqueeze(1)?
-                .f_matmul(&hidden)?
-                .f_squeeze_dim(1)? // [R, 256]
+            pool(features, weights)?
         } else {
             // `split` as in composite_packed.
             let f = features.f_split(per, 0)?;
             let w = weights.f_split(per, 0)?;
-            let mut parts = Vec::with_capacity(f.len());
-            for (f, w) in f.iter().zip(&w) {
-                let hidden = self.hidden.relu(f)?; // [r, N, 256]
-                parts.push(w.f_unsqueeze(1)?.f_matmul(&hidden)?.f_squeeze_dim(1)?);
-            }
+            let parts = f
+                .iter()
+                .zip(&w)
+                .map(|(f, w)| pool(f, w))
+                .collect::<Result<Vec<_>>>()?;
             Tensor::f_cat(&parts, 0)?
         };
         let opacity = weights.f_sum_dim_intlist(-1, true, None)?; // [R, 1]
