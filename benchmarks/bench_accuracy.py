@@ -28,9 +28,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import shutil
 import statistics
 import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import torch
@@ -252,26 +256,14 @@ def ud(cfg, res: dict, exp: int, seed: int, name: str | None = None, **changes) 
           f"{res['runs'][name]['s']:.0f} s)", flush=True)
 
 
-def finetune_runs(cfg, res: dict, seeds: int) -> None:
-    """Exp. 6 for every seed, Exp. 5 and the anchor-only control for seed 0."""
-    for seed in range(seeds):
-        ud(cfg, res, 6, seed)
-    ud(cfg, res, 5, 0)
-    # Control: the L_pose anchor alone (no self-supervised term), to tell what fine-tuning's
-    # extra supervised steps give from what the unlabelled images give.
-    ud(cfg, res, 5, 0, name="anchor_s0", **{"finetune.w_image": 0.0})
-    # Our extension: Exp. 6 with refined pseudo-labels of the unlabelled images (the starting
-    # model's poses refined against the NeRF-P, 30 iterations; finetune.pseudo_iterations).
-    ud(cfg, res, 6, 0, name="exp6p_s0", **{"finetune.pseudo_iterations": 30})
-
-
-def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
+def nerf_part(scene: str, quick: bool, out: Path) -> dict:
+    """Train the scene's NeRF-P (stage 1 + stage 2) into a fresh ``out/<scene>`` and measure what
+    needs no APR: its pose decoder at the true poses, retrieval, the mean training pose."""
     run_dir = out / scene
     if run_dir.exists():
         shutil.rmtree(run_dir)
     cfg = scene_config(scene, quick, out)
-    res: dict = {"scene": scene, "budget": budget(quick, scene),
-                 "common": [*SCENES[scene], *COMMON], "runs": {}}
+    res: dict = {}
     t0 = time.perf_counter()
     s = train(cfg, progress=False)
     res["nerf"] = {"s": time.perf_counter() - t0, "psnr": s["final"]["psnr"],
@@ -289,28 +281,176 @@ def run_scene(scene: str, quick: bool, seeds: int, out: Path) -> dict:
           f"decoder at true test poses {res['decoder_test']['t']:.3f} / "
           f"{res['decoder_test']['r']:.2f} deg; retrieval {res['retrieval']['t']:.3f} / "
           f"{res['retrieval']['r']:.2f} deg", flush=True)
-
-    def apr(exp: int, seed: int) -> None:
-        name = f"exp{exp}_s{seed}"
-        c = replace(cfg, **{"apr.experiment": exp, "apr.run_name": name, "apr.seed": seed})
-        t = time.perf_counter()
-        r = train_apr(c, progress=False)
-        res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
-                             "best_step": r["best_val"]["step"]}
-        if exp != 1:
-            start = int(c.apr.posemap_start * c.apr.steps)
-            res["runs"][name]["balance"] = balance_stats(run_dir / name, start)
-        print(f"  {scene}: {name} {res['runs'][name]['t']:.3f} / {res['runs'][name]['r']:.2f} "
-              f"deg ({res['runs'][name]['s']:.0f} s)", flush=True)
-
-    for seed in range(seeds):
-        apr(1, seed)
-        apr(4, seed)
-    apr(2, 0)
-    apr(3, 0)
-    finetune_runs(cfg, res, seeds)
-    res["intervals"] = paired_intervals(frame_errors(cfg, data, seeds), seeds)
     return res
+
+
+def apr_run(cfg, res: dict, exp: int, seed: int) -> None:
+    """Exp. ``exp`` (1-4) of APR seed ``seed`` into ``res["runs"]["exp<exp>_s<seed>"]``."""
+    name = f"exp{exp}_s{seed}"
+    c = replace(cfg, **{"apr.experiment": exp, "apr.run_name": name, "apr.seed": seed})
+    t = time.perf_counter()
+    r = train_apr(c, progress=False)
+    res["runs"][name] = {"s": time.perf_counter() - t, **_errors(r["test"]),
+                         "best_step": r["best_val"]["step"]}
+    if exp != 1:
+        start = int(c.apr.posemap_start * c.apr.steps)
+        res["runs"][name]["balance"] = balance_stats(Path(cfg.run_dir) / name, start)
+    print(f"  {res['scene']}: {name} {res['runs'][name]['t']:.3f} / "
+          f"{res['runs'][name]['r']:.2f} deg ({res['runs'][name]['s']:.0f} s)", flush=True)
+
+
+# What a scene's section runs, as (kind, exp, seed, name, finetune changes), in the order of
+# a one-job run; every run after the NeRF-P reads it, and every fine-tuning run starts from
+# ``exp4_s<seed>``.
+def scene_runs(seeds: int) -> list[tuple]:
+    runs: list[tuple] = []
+    for seed in range(seeds):
+        runs += [("apr", 1, seed, f"exp1_s{seed}", {}), ("apr", 4, seed, f"exp4_s{seed}", {})]
+    runs += [("apr", 2, 0, "exp2_s0", {}), ("apr", 3, 0, "exp3_s0", {})]
+    runs += [("ud", 6, seed, f"exp6_s{seed}", {}) for seed in range(seeds)]
+    runs += [("ud", 5, 0, "exp5_s0", {}),
+             # Control: the L_pose anchor alone (no self-supervised term), to tell what
+             # fine-tuning's extra supervised steps give from what the unlabelled images give.
+             ("ud", 5, 0, "anchor_s0", {"finetune.w_image": 0.0}),
+             # Our extension: Exp. 6 with refined pseudo-labels of the unlabelled images (the
+             # starting model's poses refined against the NeRF-P, 30 iterations).
+             ("ud", 6, 0, "exp6p_s0", {"finetune.pseudo_iterations": 30})]
+    return runs
+
+
+def finetune_runs(cfg, res: dict, seeds: int) -> None:
+    """Exp. 6 for every seed, Exp. 5 and the anchor-only control for seed 0 (in-process)."""
+    for kind, exp, seed, name, changes in scene_runs(seeds):
+        if kind == "ud":
+            ud(cfg, res, exp, seed, name, **changes)
+
+
+# Relative length of each kind of run, for the order in which ready runs start (longest
+# first): the NeRF-P gates its scene, fox's runs are the longer (its renders march 33 samples
+# a ray against lego's 12.5).
+_PRIORITY = {"nerf": 100, 4: 10, 3: 8, 2: 7, 1: 3, "ud": 1}
+
+
+def _task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
+    """One unit of the section (the NeRF-P part when ``run`` is None, else one APR or
+    fine-tuning run); returns what it adds to the scene's results."""
+    out_p = Path(out)
+    if run is None:
+        return "nerf", nerf_part(scene, quick, out_p)
+    kind, exp, seed, name, changes = run
+    cfg = scene_config(scene, quick, out_p)
+    res: dict = {"scene": scene, "runs": {}}
+    if kind == "apr":
+        apr_run(cfg, res, exp, seed)
+    else:
+        ud(cfg, res, exp, seed, name, **changes)
+    return name, res["runs"][name]
+
+
+def _worker_init(threads: int) -> None:
+    # Before the first Rust kernel builds rayon's pool (it reads the variable once).
+    os.environ["RAYON_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+
+
+def scene_intervals(scene: str, quick: bool, out: Path, seeds: int) -> dict:
+    """The paired bootstrap intervals of a finished scene's kept Exp. 1 / 4 models."""
+    cfg = scene_config(scene, quick, out)
+    return paired_intervals(frame_errors(cfg, T.load_apr_data(cfg), seeds), seeds)
+
+
+def run_scenes(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int,
+               done: Callable[[list[dict]], None], task: Callable = _task,
+               intervals: Callable[[str, bool, Path, int], dict] = scene_intervals
+               ) -> list[dict]:
+    """Every scene's section: the NeRF-P part, then its runs. With ``jobs`` > 1 they run as
+    that many concurrent processes of ``cores // jobs`` threads each (a fresh process per
+    run, so a run computes the same whatever ran before or beside it), ready runs longest
+    first, the scenes interleaved; with 1, in this process, one after another. ``done`` gets
+    the finished scenes' results (in ``scenes`` order) whenever a scene finishes. ``task``
+    and ``intervals`` (what runs a unit, what a finished scene adds) are for tests."""
+    t_start = time.perf_counter()
+    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else torch.get_num_threads()
+    # The intervals evaluate the kept models here: with the runs' thread count, so that their
+    # predictions round as the runs' own test evaluation did (restored at the end).
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _schedule(scenes, quick, seeds, out, jobs, threads, done, task, intervals,
+                         t_start)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, threads: int,
+              done: Callable[[list[dict]], None], task: Callable,
+              intervals: Callable[[str, bool, Path, int], dict], t_start: float) -> list[dict]:
+    res: dict[str, dict] = {
+        sc: {"scene": sc, "budget": budget(quick, sc), "common": [*SCENES[sc], *COMMON],
+             "runs": {}, "jobs": jobs, "threads": threads} for sc in scenes}
+    pending = {sc: scene_runs(seeds) for sc in scenes}
+    left = {sc: len(pending[sc]) + 1 for sc in scenes}
+    finished: list[str] = []
+
+    def scene_done(sc: str) -> None:
+        res[sc]["intervals"] = intervals(sc, quick, out, seeds)
+        finished.append(sc)
+        for sc2 in finished:
+            res[sc2]["section_s"] = time.perf_counter() - t_start
+        done([res[s] for s in scenes if s in finished])
+
+    def record(sc: str, key: str, value: dict) -> None:
+        if key == "nerf":
+            res[sc].update(value)
+        else:
+            res[sc]["runs"][key] = value
+        left[sc] -= 1
+        if left[sc] == 0:
+            scene_done(sc)
+
+    def ready() -> list[tuple]:
+        """Runs whose inputs exist, longest first: (scene, run or None for the NeRF-P)."""
+        out_: list[tuple] = []
+        for sc in scenes:
+            if "nerf" not in res[sc]:
+                if ("nerf", sc) not in started:
+                    out_.append((sc, None))
+                continue
+            for run in pending[sc]:
+                if run[0] == "ud" and f"exp4_s{run[2]}" not in res[sc]["runs"]:
+                    continue
+                out_.append((sc, run))
+        key = lambda x: (-(_PRIORITY["nerf"] if x[1] is None else
+                           _PRIORITY[x[1][1] if x[1][0] == "apr" else "ud"]),
+                         x[0] != "fox")
+        return sorted(out_, key=key)
+
+    started: set = set()
+    if jobs <= 1:
+        while any(left.values()):
+            sc, run = ready()[0]
+            if run is None:
+                started.add(("nerf", sc))
+            else:
+                pending[sc].remove(run)
+            record(sc, *task(sc, quick, str(out), run))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(threads,), max_tasks_per_child=1) as pool:
+            running: dict = {}
+            while any(left.values()):
+                for sc, run in ready()[: jobs - len(running)]:
+                    if run is None:
+                        started.add(("nerf", sc))
+                    else:
+                        pending[sc].remove(run)
+                    running[pool.submit(task, sc, quick, str(out), run)] = sc
+                finished_now, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished_now:
+                    sc = running.pop(fut)
+                    record(sc, *fut.result())
+    return [res[s] for s in scenes]
 
 
 def _mean_of(res: dict, exp: int) -> dict | None:
@@ -400,6 +540,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", default="out/bench_accuracy")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--jobs", type=int, default=2,
+                    help="runs at a time, each in its own process with cores / jobs threads "
+                         "(1: one after another in this process, with all threads)")
     ap.add_argument("--finetune-only", action="store_true",
                     help="re-run only the PMNet_ud runs of an earlier run's --out and --json "
                          "(its NeRF-P and Exp. 1-4 models are kept)")
@@ -430,15 +573,20 @@ def main() -> None:
             Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
         print(markdown(results))
         return
-    results = []
+    scenes = []
     for scene in args.scenes.split(","):
         if not (DATA / scene / "transforms_train.json").exists():
             print(f"{scene}: skipped ({DATA / scene} not found)")
             continue
-        print(f"{scene}:", flush=True)
-        results.append(run_scene(scene, args.quick, 1 if args.quick else args.seeds, out))
+        scenes.append(scene)
+    print(f"{', '.join(scenes)}: {args.jobs} job(s)", flush=True)
+
+    def done(partial: list[dict]) -> None:
         if args.json:  # written after each scene, so a long run leaves partial results
-            Path(args.json).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+            Path(args.json).write_text(json.dumps(partial, indent=2) + "\n", encoding="utf-8")
+
+    results = run_scenes(scenes, args.quick, 1 if args.quick else args.seeds, out, args.jobs,
+                         done)
     print(markdown(results))
 
 

@@ -130,7 +130,7 @@ def markdown(results: list[dict]) -> str:
              "backward pass per step); `before`: `tch` with the convolution weights contiguous "
              "(the layout before they were held channels-last, 7875fb9) and the pose branch "
              "composited in one piece (`NerfModel.set_pose_composite_block(0)`, the layout "
-             "before blocks of 8192 samples), i.e. the step before all four levers; all "
+             "before blocks of samples), i.e. the step before all four levers; all "
              "alternated in the same run.", "",
              "| scene | size | Exp. 1 step s | Exp. 4 step s, before | tch | fused | fused, head | "
              "speed-up fused / head / both / all four | L_posemap render + backward s, tch / "

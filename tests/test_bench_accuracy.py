@@ -56,3 +56,74 @@ def test_paired_bootstrap_matches_every_resampling():
         assert sum(x < lo for x in r1) / len(r1) <= 0.07
         assert sum(x > hi for x in r1) / len(r1) <= 0.07
     assert res["frames"] == n and res["draws"] == 20000
+
+
+def _fake_task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
+    """Stands in for bench_accuracy._task: records when it ran, in which process, and with how
+    many threads."""
+    import os
+    import time
+
+    t0 = time.time()
+    time.sleep(0.3)
+    info = {"t0": t0, "t1": time.time(), "pid": os.getpid(), "threads": torch.get_num_threads(),
+            "rayon": os.environ.get("RAYON_NUM_THREADS")}
+    if run is None:
+        return "nerf", {"nerf": info}
+    return run[3], info
+
+
+def _fake_intervals(scene: str, quick: bool, out: Path, seeds: int) -> dict:
+    return {"scene": scene, "seeds": seeds}
+
+
+def _check_order(res: dict, seeds: int) -> list[dict]:
+    """Every run of the scene ran once, after the NeRF-P part; fine-tuning after its Exp. 4."""
+    names = [r[3] for r in B.scene_runs(seeds)]
+    assert sorted(res["runs"]) == sorted(names)
+    nerf_end = res["nerf"]["t1"]
+    for kind, _, seed, name, _ in B.scene_runs(seeds):
+        run = res["runs"][name]
+        assert run["t0"] >= nerf_end, name
+        if kind == "ud":
+            assert run["t0"] >= res["runs"][f"exp4_s{seed}"]["t1"], name
+    assert res["intervals"] == {"scene": res["scene"], "seeds": seeds}
+    return [res["nerf"], *res["runs"].values()]
+
+
+def test_section_runs_in_dependency_order_one_job(tmp_path):
+    calls: list[list[str]] = []
+    results = B.run_scenes(["lego", "fox"], True, 2, tmp_path, 1,
+                           lambda part: calls.append([r["scene"] for r in part]),
+                           task=_fake_task, intervals=_fake_intervals)
+    assert [r["scene"] for r in results] == ["lego", "fox"]
+    for r in results:
+        runs = _check_order(r, 2)
+        assert {x["pid"] for x in runs} == {__import__("os").getpid()}
+    # Both NeRF-P parts first (they gate everything), fox's before lego's (the longer).
+    order = sorted((x["t0"], sc, k) for r in results for sc in [r["scene"]]
+                   for k, x in [("nerf", r["nerf"]), *r["runs"].items()])
+    assert [(sc, k) for _, sc, k in order[:2]] == [("fox", "nerf"), ("lego", "nerf")]
+    # `done` after each scene with the finished ones, in the order the scenes were given.
+    assert calls[-1] == ["lego", "fox"] and len(calls) == 2
+
+
+def test_section_runs_two_jobs_of_one_thread_each(tmp_path):
+    import os
+
+    before = torch.get_num_threads()
+    results = B.run_scenes(["lego"], True, 1, tmp_path, 2, lambda part: None,
+                           task=_fake_task, intervals=_fake_intervals)
+    assert torch.get_num_threads() == before  # this process's threads restored
+    runs = _check_order(results[0], 1)
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    assert all(x["threads"] == threads and x["rayon"] == str(threads) for x in runs)
+    # A fresh process per run, never more than two at a time, and two at a time at least once.
+    assert len({x["pid"] for x in runs}) == len(runs)
+    events = sorted([(x["t0"], 1) for x in runs] + [(x["t1"], -1) for x in runs])
+    live = peak = 0
+    for _, d in events:
+        live += d
+        peak = max(peak, live)
+    assert peak == 2
+    assert results[0]["jobs"] == 2 and results[0]["threads"] == threads

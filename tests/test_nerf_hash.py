@@ -221,7 +221,7 @@ def test_pose_composite_blocks_give_the_same_posemaps_and_gradients():
     m = hash_model()
     m.set_trainable("color", False)
     m.set_trainable("pose", False)
-    assert m.pose_composite_block == 8192
+    assert m.pose_composite_block == 2048
     o, d, hist, s, proj = pose_grad_setup(2)
 
     def run(block):
@@ -236,8 +236,8 @@ def test_pose_composite_blocks_give_the_same_posemaps_and_gradients():
         return feats.detach(), og.grad
 
     ref = run(None)
-    outs = {b: run(b) for b in (0, 50, 8192)}
-    assert m.pose_composite_block == 8192
+    outs = {b: run(b) for b in (0, 50, 2048)}
+    assert m.pose_composite_block == 2048
     for b, (f, g) in outs.items():
         assert torch.allclose(f, ref[0], atol=1e-9, rtol=1e-7), b
         assert torch.allclose(g, ref[1], atol=1e-9, rtol=1e-6), b

@@ -38,12 +38,14 @@ pub const POSE_HIDDEN: i64 = 256;
 
 /// Samples per block in [`PoseBranch::composite`] and [`PoseBranch::composite_packed`]: the
 /// hidden layer's `[samples, 256]` float32 intermediates (and their gradients) are built a
-/// block at a time, 8 MiB each, instead of one `[M, 256]` tensor per op. glibc serves blocks
+/// block at a time, 2 MiB each, instead of one `[M, 256]` tensor per op. glibc serves blocks
 /// above its mmap threshold (adaptive up to 32 MiB) with fresh pages that every first write
 /// faults in: on the 2-core benchmark machine a 38 000-sample multiply + ReLU took 47 ms as one
-/// tensor and 6.5 ms without the faults (BENCHMARKS.md, issue 19). Same sums, block by block.
-/// CPU tensors only (on a GPU the composites run in one piece).
-pub const POSE_COMPOSITE_BLOCK: i64 = 8192;
+/// tensor and 6.5 ms without the faults (BENCHMARKS.md, issue 19). Below that, smaller blocks
+/// stay in cache between the ops: fox's PMNet step on one thread took 0.30-0.35 s at 2048
+/// samples against 0.40-0.42 at 8192 (0.33-0.37 at 1024, 0.41 at 256). Same sums, block by
+/// block. CPU tensors only (on a GPU the composites run in one piece).
+pub const POSE_COMPOSITE_BLOCK: i64 = 2048;
 
 /// Pooled grid of [`PoseDecoder`]: `(rows, cols)` cells of the PoseMap.
 pub const DECODER_GRID: (i64, i64) = (2, 3);
