@@ -530,6 +530,13 @@ def markdown(results: list[dict]) -> str:
             lines.append("Loss balancing in Exp. 4 seed 0 (means over the logged steps after "
                          "the PoseMap terms switch on): " + ", ".join(parts) + ".")
         lines.append("")
+    last = results[-1] if results else {}
+    if "section_s" in last:
+        scenes = ", ".join(r["scene"] for r in results)
+        how = (f"{last['jobs']} runs at a time, each in its own process with {last['threads']} "
+               f"thread(s) (the wall times per run above are each run's own, with another "
+               f"beside it)" if last["jobs"] > 1 else "one run at a time, in one process")
+        lines += [f"Section ({scenes}): {how}; {last['section_s'] / 60:.1f} min in all.", ""]
     return "\n".join(lines)
 
 

@@ -59,18 +59,29 @@ def test_paired_bootstrap_matches_every_resampling():
 
 
 def _fake_task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
-    """Stands in for bench_accuracy._task: records when it ran, in which process, and with how
-    many threads."""
+    """Stands in for bench_accuracy._task: records when it ran, in which process, with how
+    many threads, and whether another task was running beside it (where ``out`` holds
+    ``wait``, it waits up to 10 s for one, through marker files in ``out``, so the check does
+    not hang on how fast processes start)."""
     import os
     import time
 
+    name = "nerf" if run is None else run[3]
+    marks = Path(out)
+    (marks / f"{scene}-{name}.start").touch()
     t0 = time.time()
-    time.sleep(0.3)
+    partner = False
+    while (marks / "wait").exists() and time.time() - t0 < 10 and not partner:
+        live = {m.stem for m in marks.glob("*.start")} - {m.stem for m in marks.glob("*.end")}
+        partner = len(live) >= 2
+        time.sleep(0.05)
+    time.sleep(0.1)
     info = {"t0": t0, "t1": time.time(), "pid": os.getpid(), "threads": torch.get_num_threads(),
-            "rayon": os.environ.get("RAYON_NUM_THREADS")}
+            "rayon": os.environ.get("RAYON_NUM_THREADS"), "partner": partner}
+    (marks / f"{scene}-{name}.end").touch()
     if run is None:
         return "nerf", {"nerf": info}
-    return run[3], info
+    return name, info
 
 
 def _fake_intervals(scene: str, quick: bool, out: Path, seeds: int) -> dict:
@@ -112,6 +123,7 @@ def test_section_runs_two_jobs_of_one_thread_each(tmp_path):
     import os
 
     before = torch.get_num_threads()
+    (tmp_path / "wait").touch()
     results = B.run_scenes(["lego"], True, 1, tmp_path, 2, lambda part: None,
                            task=_fake_task, intervals=_fake_intervals)
     assert torch.get_num_threads() == before  # this process's threads restored
@@ -125,5 +137,6 @@ def test_section_runs_two_jobs_of_one_thread_each(tmp_path):
     for _, d in events:
         live += d
         peak = max(peak, live)
-    assert peak == 2
+    assert peak <= 2
+    assert sum(x["partner"] for x in runs) >= 2
     assert results[0]["jobs"] == 2 and results[0]["threads"] == threads
