@@ -326,9 +326,11 @@ def finetune_runs(cfg, res: dict, seeds: int) -> None:
 
 
 # Relative length of each kind of run, for the order in which ready runs start (longest
-# first): the NeRF-P gates its scene, fox's runs are the longer (its renders march 33 samples
-# a ray against lego's 12.5).
+# first; the NeRF-P part first, since it gates its scene's runs), and between scenes for runs
+# of one kind: fox's first, the longer (its NeRF-P took 462 s against lego's 283 side by side,
+# its renders march 33 samples a ray against lego's 12.5).
 _PRIORITY = {"nerf": 100, 4: 10, 3: 8, 2: 7, 1: 3, "ud": 1}
+_SCENE_ORDER = {"fox": 0}
 
 
 def _task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
@@ -420,9 +422,10 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
                 if run[0] == "ud" and f"exp4_s{run[2]}" not in res[sc]["runs"]:
                     continue
                 out_.append((sc, run))
-        key = lambda x: (-(_PRIORITY["nerf"] if x[1] is None else
-                           _PRIORITY[x[1][1] if x[1][0] == "apr" else "ud"]),
-                         x[0] != "fox")
+        def key(x: tuple) -> tuple:
+            sc, run = x
+            kind = "nerf" if run is None else run[1] if run[0] == "apr" else "ud"
+            return -_PRIORITY[kind], _SCENE_ORDER.get(sc, 1)
         return sorted(out_, key=key)
 
     started: set = set()
