@@ -560,8 +560,14 @@ def main() -> None:
                     help="add the paired bootstrap intervals of an earlier run's --out and "
                          "--json (its models are read, nothing is trained)")
     args = ap.parse_args()
+    if args.jobs < 1:
+        ap.error(f"--jobs: expected a count of at least 1, got {args.jobs}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.jobs > 1 and (args.intervals_only or args.finetune_only):
+        # One run after another here, with the threads of a --jobs run's processes, so that
+        # they compute as the runs of that block did.
+        _worker_init(max(1, (os.cpu_count() or 1) // args.jobs))
     if args.intervals_only:
         results = json.loads(Path(args.json).read_text())
         for res in results:
