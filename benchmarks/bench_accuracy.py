@@ -448,11 +448,16 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
                         started.add(("nerf", sc))
                     else:
                         pending[sc].remove(run)
-                    running[pool.submit(task, sc, quick, str(out), run)] = sc
+                    running[pool.submit(task, sc, quick, str(out), run)] = (sc, run)
                 finished_now, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished_now:
-                    sc = running.pop(fut)
-                    record(sc, *fut.result())
+                    sc, run = running.pop(fut)
+                    try:
+                        got = fut.result()
+                    except Exception as e:  # name the run; the pool waits for the others
+                        what = "the NeRF-P part" if run is None else run[3]
+                        raise RuntimeError(f"{sc}: {what} failed: {e}") from e
+                    record(sc, *got)
     return [res[s] for s in scenes]
 
 

@@ -7,6 +7,7 @@ import itertools
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -140,3 +141,15 @@ def test_section_runs_two_jobs_of_one_thread_each(tmp_path):
     assert peak <= 2
     assert sum(x["partner"] for x in runs) >= 2
     assert results[0]["jobs"] == 2 and results[0]["threads"] == threads
+
+
+def _failing_task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
+    if run is not None and run[3] == "exp2_s0":
+        raise ValueError("no such thing")
+    return _fake_task(scene, quick, out, run)
+
+
+def test_a_failed_run_is_named(tmp_path):
+    with pytest.raises(RuntimeError, match="lego: exp2_s0 failed: no such thing"):
+        B.run_scenes(["lego"], True, 1, tmp_path, 2, lambda part: None, task=_failing_task,
+                     intervals=_fake_intervals)
