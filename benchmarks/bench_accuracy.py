@@ -19,7 +19,7 @@ bootstrap over them: each ratio's 5-95 % interval and the share of resamplings t
 target). The budget is common to both scenes except ``SCENE_BUDGET`` (lego's APR schedule,
 fox's stage-2 length) and the ray-marching steps of ``SCENES``.
 
-    python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3]
+    python benchmarks/bench_accuracy.py [--quick] [--scenes lego,fox] [--seeds 3] [--jobs 2]
                                         [--out out/bench_accuracy] [--json FILE]
                                         [--finetune-only | --intervals-only]
 """
@@ -299,9 +299,9 @@ def apr_run(cfg, res: dict, exp: int, seed: int) -> None:
           f"{res['runs'][name]['r']:.2f} deg ({res['runs'][name]['s']:.0f} s)", flush=True)
 
 
-# What a scene's section runs, as (kind, exp, seed, name, finetune changes), in the order of
-# a one-job run; every run after the NeRF-P reads it, and every fine-tuning run starts from
-# ``exp4_s<seed>``.
+# What a scene's section runs, as (kind, exp, seed, name, finetune changes), in the order the
+# results list them (runs start longest first, see _PRIORITY); every run after the NeRF-P reads
+# it, and every fine-tuning run starts from ``exp4_s<seed>``.
 def scene_runs(seeds: int) -> list[tuple]:
     runs: list[tuple] = []
     for seed in range(seeds):
@@ -349,6 +349,12 @@ def _task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, di
     return name, res["runs"][name]
 
 
+def _cores() -> int:
+    """The cores this process may run on (its affinity, not the machine's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
 def _worker_init(threads: int) -> None:
     # Before the first Rust kernel builds rayon's pool (it reads the variable once).
     os.environ["RAYON_NUM_THREADS"] = str(threads)
@@ -372,7 +378,7 @@ def run_scenes(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int,
     the finished scenes' results (in ``scenes`` order) whenever a scene finishes. ``task``
     and ``intervals`` (what runs a unit, what a finished scene adds) are for tests."""
     t_start = time.perf_counter()
-    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else torch.get_num_threads()
+    threads = max(1, _cores() // jobs) if jobs > 1 else torch.get_num_threads()
     # The intervals evaluate the kept models here: with the runs' thread count, so that their
     # predictions round as the runs' own test evaluation did (restored at the end).
     before = torch.get_num_threads()
@@ -395,6 +401,8 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
     finished: list[str] = []
 
     def scene_done(sc: str) -> None:
+        # The runs in scene_runs' order (they finish in any order).
+        res[sc]["runs"] = {r[3]: res[sc]["runs"][r[3]] for r in scene_runs(seeds)}
         res[sc]["intervals"] = intervals(sc, quick, out, seeds)
         finished.append(sc)
         for sc2 in finished:
@@ -428,10 +436,29 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
             return -_PRIORITY[kind], _SCENE_ORDER.get(sc, 1)
         return sorted(out_, key=key)
 
+    def stuck() -> RuntimeError:
+        return RuntimeError("bench_accuracy: runs are left whose inputs no run makes: "
+                            + ", ".join(f"{sc}: {r[3]}" for sc in scenes for r in pending[sc]))
+
     started: set = set()
+    try:
+        _loop(jobs, threads, left, started, pending, ready, record, stuck, task, quick, out)
+    except BaseException:
+        # Keep what finished: the scenes' results so far, complete or not.
+        done([res[s] for s in scenes if "nerf" in res[s]])
+        raise
+    return [res[s] for s in scenes]
+
+
+def _loop(jobs: int, threads: int, left: dict, started: set, pending: dict, ready: Callable,
+          record: Callable, stuck: Callable, task: Callable, quick: bool, out: Path) -> None:
+    """Start ready runs (``jobs`` at a time) until every scene's are recorded."""
     if jobs <= 1:
         while any(left.values()):
-            sc, run = ready()[0]
+            now = ready()
+            if not now:
+                raise stuck()
+            sc, run = now[0]
             if run is None:
                 started.add(("nerf", sc))
             else:
@@ -449,6 +476,8 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
                     else:
                         pending[sc].remove(run)
                     running[pool.submit(task, sc, quick, str(out), run)] = (sc, run)
+                if not running:
+                    raise stuck()
                 finished_now, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished_now:
                     sc, run = running.pop(fut)
@@ -458,7 +487,6 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
                         what = "the NeRF-P part" if run is None else run[3]
                         raise RuntimeError(f"{sc}: {what} failed: {e}") from e
                     record(sc, *got)
-    return [res[s] for s in scenes]
 
 
 def _mean_of(res: dict, exp: int) -> dict | None:
@@ -542,7 +570,7 @@ def markdown(results: list[dict]) -> str:
     if "section_s" in last:
         scenes = ", ".join(r["scene"] for r in results)
         how = (f"{last['jobs']} runs at a time, each in its own process with {last['threads']} "
-               f"thread(s) (the wall times per run above are each run's own, with another "
+               f"thread(s) (the wall times per run above are each run's own, with the others "
                f"beside it)" if last["jobs"] > 1 else "one run at a time, in one process")
         lines += [f"Section ({scenes}): {how}; {last['section_s'] / 60:.1f} min in all.", ""]
     return "\n".join(lines)
@@ -567,12 +595,17 @@ def main() -> None:
     args = ap.parse_args()
     if args.jobs < 1:
         ap.error(f"--jobs: expected a count of at least 1, got {args.jobs}")
+    if args.seeds < 1:
+        ap.error(f"--seeds: expected a count of at least 1, got {args.seeds}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.jobs > 1 and (args.intervals_only or args.finetune_only):
         # One run after another here, with the threads of a --jobs run's processes, so that
         # they compute as the runs of that block did.
-        _worker_init(max(1, (os.cpu_count() or 1) // args.jobs))
+        # An earlier block's own thread count where its JSON records one.
+        earlier = json.loads(Path(args.json).read_text()) if args.json else []
+        _worker_init(next((r["threads"] for r in earlier if "threads" in r),
+                          max(1, _cores() // args.jobs)))
     if args.intervals_only:
         results = json.loads(Path(args.json).read_text())
         for res in results:
@@ -599,7 +632,8 @@ def main() -> None:
         if not (DATA / scene / "transforms_train.json").exists():
             print(f"{scene}: skipped ({DATA / scene} not found)")
             continue
-        scenes.append(scene)
+        if scene not in scenes:
+            scenes.append(scene)
     print(f"{', '.join(scenes)}: {args.jobs} job(s)", flush=True)
 
     def done(partial: list[dict]) -> None:

@@ -62,8 +62,8 @@ def test_paired_bootstrap_matches_every_resampling():
 def _fake_task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[str, dict]:
     """Stands in for bench_accuracy._task: records when it ran, in which process, with how
     many threads, and whether another task was running beside it (where ``out`` holds
-    ``wait``, it waits up to 10 s for one, through marker files in ``out``, so the check does
-    not hang on how fast processes start)."""
+    ``wait``, an APR run waits up to 10 s for one, through marker files in ``out``, so the
+    check does not hang on how fast processes start)."""
     import os
     import time
 
@@ -72,7 +72,8 @@ def _fake_task(scene: str, quick: bool, out: str, run: tuple | None) -> tuple[st
     (marks / f"{scene}-{name}.start").touch()
     t0 = time.time()
     partner = False
-    while (marks / "wait").exists() and time.time() - t0 < 10 and not partner:
+    waits = (marks / "wait").exists() and run is not None and run[0] == "apr"
+    while waits and time.time() - t0 < 10 and not partner:
         live = {m.stem for m in marks.glob("*.start")} - {m.stem for m in marks.glob("*.end")}
         partner = len(live) >= 2
         time.sleep(0.05)
@@ -92,7 +93,7 @@ def _fake_intervals(scene: str, quick: bool, out: Path, seeds: int) -> dict:
 def _check_order(res: dict, seeds: int) -> list[dict]:
     """Every run of the scene ran once, after the NeRF-P part; fine-tuning after its Exp. 4."""
     names = [r[3] for r in B.scene_runs(seeds)]
-    assert sorted(res["runs"]) == sorted(names)
+    assert list(res["runs"]) == names  # listed in scene_runs' order, whatever finished first
     nerf_end = res["nerf"]["t1"]
     for kind, _, seed, name, _ in B.scene_runs(seeds):
         run = res["runs"][name]
@@ -153,3 +154,12 @@ def test_a_failed_run_is_named(tmp_path):
     with pytest.raises(RuntimeError, match="lego: exp2_s0 failed: no such thing"):
         B.run_scenes(["lego"], True, 1, tmp_path, 2, lambda part: None, task=_failing_task,
                      intervals=_fake_intervals)
+
+
+def test_runs_whose_inputs_never_come_are_an_error(tmp_path):
+    # With no seed, the seed-0 fine-tuning runs have no Exp. 4 to start from: named, not a hang.
+    parts: list = []
+    with pytest.raises(RuntimeError, match="lego: exp5_s0"):
+        B.run_scenes(["lego"], True, 0, tmp_path, 1, parts.append, task=_fake_task,
+                     intervals=_fake_intervals)
+    assert parts and "nerf" in parts[-1][0]  # what finished was kept
