@@ -355,6 +355,11 @@ def _cores() -> int:
         os.cpu_count() or 1)
 
 
+def _threads_for(jobs: int) -> int:
+    """Threads of each run's process when ``jobs`` run at a time."""
+    return max(1, _cores() // jobs)
+
+
 def _worker_init(threads: int) -> None:
     # Before the first Rust kernel builds rayon's pool (it reads the variable once).
     os.environ["RAYON_NUM_THREADS"] = str(threads)
@@ -378,7 +383,7 @@ def run_scenes(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int,
     the finished scenes' results (in ``scenes`` order) whenever a scene finishes. ``task``
     and ``intervals`` (what runs a unit, what a finished scene adds) are for tests."""
     t_start = time.perf_counter()
-    threads = max(1, _cores() // jobs) if jobs > 1 else torch.get_num_threads()
+    threads = _threads_for(jobs) if jobs > 1 else torch.get_num_threads()
     # The intervals evaluate the kept models here: with the runs' thread count, so that their
     # predictions round as the runs' own test evaluation did (restored at the end).
     before = torch.get_num_threads()
@@ -396,8 +401,9 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
     res: dict[str, dict] = {
         sc: {"scene": sc, "budget": budget(quick, sc), "common": [*SCENES[sc], *COMMON],
              "runs": {}, "jobs": jobs, "threads": threads} for sc in scenes}
-    pending = {sc: scene_runs(seeds) for sc in scenes}
-    left = {sc: len(pending[sc]) + 1 for sc in scenes}
+    # Not yet started, per scene: None for the NeRF-P part, then its runs.
+    pending: dict[str, list] = {sc: [None, *scene_runs(seeds)] for sc in scenes}
+    left = {sc: len(pending[sc]) for sc in scenes}
     finished: list[str] = []
 
     def scene_done(sc: str) -> None:
@@ -422,14 +428,12 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
         """Runs whose inputs exist, longest first: (scene, run or None for the NeRF-P)."""
         out_: list[tuple] = []
         for sc in scenes:
-            if "nerf" not in res[sc]:
-                if ("nerf", sc) not in started:
-                    out_.append((sc, None))
-                continue
             for run in pending[sc]:
-                if run[0] == "ud" and f"exp4_s{run[2]}" not in res[sc]["runs"]:
-                    continue
-                out_.append((sc, run))
+                if run is None:
+                    out_.append((sc, run))
+                elif "nerf" in res[sc] and (run[0] == "apr"
+                                            or f"exp4_s{run[2]}" in res[sc]["runs"]):
+                    out_.append((sc, run))
         def key(x: tuple) -> tuple:
             sc, run = x
             kind = "nerf" if run is None else run[1] if run[0] == "apr" else "ud"
@@ -438,11 +442,11 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
 
     def stuck() -> RuntimeError:
         return RuntimeError("bench_accuracy: runs are left whose inputs no run makes: "
-                            + ", ".join(f"{sc}: {r[3]}" for sc in scenes for r in pending[sc]))
+                            + ", ".join(f"{sc}: {r[3]}" for sc in scenes for r in pending[sc]
+                                        if r is not None))
 
-    started: set = set()
     try:
-        _loop(jobs, threads, left, started, pending, ready, record, stuck, task, quick, out)
+        _loop(jobs, threads, left, pending, ready, record, stuck, task, quick, out)
     except BaseException:
         # Keep what finished: the scenes' results so far, complete or not.
         done([res[s] for s in scenes if "nerf" in res[s]])
@@ -450,7 +454,7 @@ def _schedule(scenes: list[str], quick: bool, seeds: int, out: Path, jobs: int, 
     return [res[s] for s in scenes]
 
 
-def _loop(jobs: int, threads: int, left: dict, started: set, pending: dict, ready: Callable,
+def _loop(jobs: int, threads: int, left: dict, pending: dict, ready: Callable,
           record: Callable, stuck: Callable, task: Callable, quick: bool, out: Path) -> None:
     """Start ready runs (``jobs`` at a time) until every scene's are recorded."""
     if jobs <= 1:
@@ -459,10 +463,7 @@ def _loop(jobs: int, threads: int, left: dict, started: set, pending: dict, read
             if not now:
                 raise stuck()
             sc, run = now[0]
-            if run is None:
-                started.add(("nerf", sc))
-            else:
-                pending[sc].remove(run)
+            pending[sc].remove(run)
             record(sc, *task(sc, quick, str(out), run))
     else:
         ctx = multiprocessing.get_context("spawn")
@@ -471,10 +472,7 @@ def _loop(jobs: int, threads: int, left: dict, started: set, pending: dict, read
             running: dict = {}
             while any(left.values()):
                 for sc, run in ready()[: jobs - len(running)]:
-                    if run is None:
-                        started.add(("nerf", sc))
-                    else:
-                        pending[sc].remove(run)
+                    pending[sc].remove(run)
                     running[pool.submit(task, sc, quick, str(out), run)] = (sc, run)
                 if not running:
                     raise stuck()
@@ -605,7 +603,7 @@ def main() -> None:
         # An earlier block's own thread count where its JSON records one.
         earlier = json.loads(Path(args.json).read_text()) if args.json else []
         _worker_init(next((r["threads"] for r in earlier if "threads" in r),
-                          max(1, _cores() // args.jobs)))
+                          _threads_for(args.jobs)))
     if args.intervals_only:
         results = json.loads(Path(args.json).read_text())
         for res in results:

@@ -253,7 +253,7 @@ class NerfModel:
 
     def set_pose_composite_block(self, samples: int) -> None:
         """Samples per block in which the pose branch's hidden layer is composited into
-        PoseMaps (default ``8192``; ``0``: all samples in one piece, the layout before blocks,
+        PoseMaps (default ``2048``; ``0``: all samples in one piece, the layout before blocks,
         kept for side-by-side benchmarks). Blocks keep each ``[samples, 256]`` intermediate
         small enough for the allocator to reuse (BENCHMARKS.md, issue 19); CPU renders only
         (other devices composite in one piece). Same values and
