@@ -510,6 +510,45 @@ def test_weight_average_follows_its_recursion(trained_nerf):
         cfgmod.replace(trained_nerf, **{"apr.ema_decay": 1.0})
 
 
+@pytest.mark.parametrize("decouple", [False, True])
+def test_head_rule_renders_both_posemap_terms_in_one_call(trained_nerf, monkeypatch, decouple):
+    """apr.balance_on = "head": L_posemap's and L_rvs's PoseMaps come from one render call a
+    step, and the steps equal those of one render per term (the path without the merge)."""
+    c = cfgmod.replace(trained_nerf, **{"apr.experiment": 4, "apr.balance_on": "head",
+                                        "apr.w_image": 0.0, "apr.posemap_decouple": decouple})
+    nerf_p = T.load_nerf(c, "cpu")
+    data = T.load_apr_data(c)
+    start = int(c.apr.posemap_start * c.apr.steps)
+    calls: list[int] = []
+    real = T._posemap
+
+    def counting(nerf_, cfg, data_, c2w, hist, *, grad):
+        if grad:
+            calls.append(c2w.shape[0])
+        return real(nerf_, cfg, data_, c2w, hist, grad=grad)
+
+    monkeypatch.setattr(T, "_posemap", counting)
+    runs = {}
+    for merge in (False, True):
+        torch.manual_seed(0)
+        net = T.build_apr(c, "cpu", announce=False)
+        opt = torch.optim.Adam(net.parameters(), lr=c.apr.lr)
+        cache, pool = T._Views(data.train_c2w, data.train_hist, c, data), T._RvsPool()
+        calls.clear()
+        stats = [T._apr_step(net, nerf_p, c, data, opt, start + i, "cpu", cache, pool,
+                             merge_renders=merge) for i in range(3)]
+        runs[merge] = (net.named_parameters(), stats, list(calls))
+    (p_sep, s_sep, calls_sep), (p_one, s_one, calls_one) = runs[False], runs[True]
+    batch, rvs = c.apr.batch_size, c.apr.rvs_batch
+    assert calls_sep == [batch, rvs] * 3 and calls_one == [batch + rvs] * 3
+    for k, v in p_sep.items():
+        torch.testing.assert_close(p_one[k], v, rtol=1e-5, atol=1e-7, msg=k)
+    for a, b in zip(s_sep, s_one):
+        assert set(a) == set(b) and a["share_posemap"] > 0 and a["share_rvs_posemap"] > 0
+        for k in a:
+            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-8), k
+
+
 @pytest.mark.parametrize("option", ["none", "decouple", "head", "ema"])
 def test_apr_resume_equals_uninterrupted(trained_nerf, tmp_path, option):
     over = {"apr.steps": 6, "apr.eval_every": 3, "apr.checkpoint_every": 3,

@@ -81,6 +81,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -479,7 +480,10 @@ def _decoupled(pred12: torch.Tensor, target_c2w: torch.Tensor,
 
 
 def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
-              ctx: Context | None = None):
+              ctx: Context | None = None, *, merge_renders: bool = True):
+    """One APR / PMNet step. ``merge_renders`` (with ``apr.balance_on = "head"``): the
+    PoseMaps of L_posemap and of L_rvs's PoseMap term in one render (:func:`_posemap_terms`;
+    False: one render each, the path before, kept for the test that compares the two)."""
     ctx = ctx or Context()
     a = cfg.apr
     w = _weights(cfg, step)
@@ -519,12 +523,15 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         blocks = torch.Generator().manual_seed(_apr_seed(cfg, 13, step))
         rot_rows = torch.rand(len(batch), generator=blocks) < 0.5
         rvs_rot_rows = torch.rand(a.rvs_batch, generator=blocks) < 0.5
+    # The PoseMap terms' renders (term, the pose rendered, its histograms, the term's loss
+    # and its target PoseMap), rendered below.
+    renders: list[_Render] = []
     if w["posemap"] > 0:
         pose = (_decoupled(out.pose, gt, rot_rows[ctx.share(len(batch))])
                 if a.posemap_decouple else out.pose)
-        pm_pred = _posemap(nerf, cfg, data, pose12_to_c2w(pose), data.train_hist[idx].to(
-            device), grad=True)
-        terms["posemap"] = posemap_loss(pm_pred, cache.posemaps(nerf, cfg, data, idx, device))
+        target = cache.posemaps(nerf, cfg, data, idx, device)
+        renders.append(("posemap", pose, data.train_hist[idx].to(device), posemap_loss,
+                        target))
     r_out = None
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
         p = pool.get(nerf, cfg, data, step, device, ctx)
@@ -538,27 +545,80 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
                 pose = (_decoupled(r_out.pose, p.c2w[j].to(device),
                                    rvs_rot_rows[ctx.share(len(j_all))])
                         if a.posemap_decouple else r_out.pose)
-                pm_r = _posemap(nerf, cfg, data, pose12_to_c2w(pose),
-                                p.hist[j].to(device), grad=True)
-                terms["rvs_posemap"] = posemap_l2_loss(pm_r,
-                                                       p.posemaps(nerf, cfg, data, j, device))
+                target = p.posemaps(nerf, cfg, data, j, device)
+                renders.append(("rvs_posemap", pose, p.hist[j].to(device),
+                                posemap_l2_loss, target))
     if a.balance_on == "head":
         # Every term reaches the network through a pose output (L_image, which reads the
         # features, is ruled out by the config's check).
         through = {"pose": out.pose, "posemap": out.pose}
         if r_out is not None:
             through.update(rvs=r_out.pose, rvs_posemap=r_out.pose)
+        given = _posemap_terms(nerf, cfg, data, renders, terms, w, through,
+                               merge=merge_renders)
         named = apr.named_parameters()
         stats = _optimise_on_head(opt, terms, w, through, [named[n] for n in POSE_HEAD],
                                   a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
-                                  project=a.project_conflicts)
+                                  project=a.project_conflicts, given=given)
     else:
+        _posemap_terms(nerf, cfg, data, renders, terms, w, {}, merge=False)
         stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
                           project=a.project_conflicts)
     _sync_buffers(apr, ctx)
     if w["image"] > 0 and ctx.active:  # the same keys on every rank, for the reduction
         extra = ctx.mean(extra or {k: 0.0 for k in TRIPLET_STATS}, frac["image"])
     return {**stats, **extra}
+
+
+_Render = tuple[str, torch.Tensor, torch.Tensor,
+                Callable[[torch.Tensor, torch.Tensor], torch.Tensor], torch.Tensor]
+"""One PoseMap term's render in :func:`_apr_step`: (term, the pose ``[B, 12]`` rendered, its
+histograms, the term's loss of a rendered and a target PoseMap, the target)."""
+
+
+def _posemap_terms(nerf, cfg, data, renders: list[_Render], terms: dict[str, torch.Tensor],
+                   weights: dict[str, float], through: dict[str, torch.Tensor], *,
+                   merge: bool) -> dict[str, torch.Tensor]:
+    """Render the PoseMap terms of one step, ``renders``: (term, the pose ``[B, 12]`` rendered,
+    its histograms, the term's loss of a rendered and a target PoseMap, the target); each loss
+    goes into ``terms``.
+
+    Without ``merge`` (or with fewer than two terms, or an empty batch) each term has a render
+    of its own, attached to the network's graph, and nothing is returned. With ``merge`` (the
+    head rule, which needs each term's gradient at the pose outputs ``through`` only) all poses
+    are rendered in one call from a detached copy, and one backward pass of the weighted sum of
+    the terms there gives each term's gradient at its own rows (each PoseMap depends on its own
+    pose alone), carried on to ``through[k]`` where the rendered pose is not that output itself
+    (``apr.posemap_decouple``); returned as term -> gradient of ``weights[k] * L_k`` at
+    ``through[k]``. One call instead of two saves the per-call work of a render (measured on
+    lego's Exp. 4 step: 8 + 2 images 48.5 + 19.6 ms forward and backward, together 54.5 ms);
+    the PoseMaps and gradients are those of separate renders (measured bit-identical there;
+    tested against them)."""
+    if not merge or len(renders) < 2 or any(r[1].shape[0] == 0 for r in renders):
+        for k, pose, hist, loss, target in renders:
+            terms[k] = loss(_posemap(nerf, cfg, data, pose12_to_c2w(pose), hist, grad=True),
+                            target)
+        return {}
+    leaf = torch.cat([r[1].detach() for r in renders]).requires_grad_()
+    pm = _posemap(nerf, cfg, data, pose12_to_c2w(leaf), torch.cat([r[2] for r in renders]),
+                  grad=True)
+    rows: dict[str, tuple[int, int]] = {}
+    start = 0
+    for k, pose, _, loss, target in renders:
+        rows[k] = (start, pose.shape[0])
+        terms[k] = loss(pm[start:start + pose.shape[0]], target)
+        start += pose.shape[0]
+    total = sum(weights[k] * terms[k] for k in rows)
+    if not isinstance(total, torch.Tensor) or not total.requires_grad:
+        return {}  # no ray met an occupied cell: no gradient, as with separate renders
+    (g,) = torch.autograd.grad(total, leaf)
+    given: dict[str, torch.Tensor] = {}
+    for k, pose, *_ in renders:
+        s, n = rows[k]
+        g_k = g[s:s + n]
+        given[k] = g_k if pose is through[k] else torch.autograd.grad(
+            pose, through[k], grad_outputs=g_k, retain_graph=True)[0]
+    return given
 
 
 def _ud_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
@@ -743,7 +803,8 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
                       max_ratio: float, *, ctx: Context | None = None,
                       frac: dict[str, float] | None = None,
                       balanced: tuple[str, ...] = BALANCED_TERMS,
-                      project: bool = False) -> dict[str, float]:
+                      project: bool = False,
+                      given: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
     """:func:`_optimise`'s rule (bound, projection, the same statistics) measured on the
     gradient of the pose head's parameters ``head`` instead of all parameters, with one
     backward pass through the network for the whole step (``apr.balance_on = "head"``).
@@ -756,14 +817,16 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     ``(1 - sum_k s_k c_k) o_pose + sum_k s_k o_k`` from the outputs gives it exactly. The head's
     part of that gradient is what the rule saw; the rest of the network follows the same
     coefficients. Distributed: the head gradients are reduced per term, the whole gradient once
-    after the backward pass."""
+    after the backward pass. ``given``: terms whose gradient at ``through[k]`` (of
+    ``weights[k] * L_k``) was already taken (:func:`_posemap_terms`' one render)."""
     ctx = ctx or Context()
+    given = given or {}
     active, params = _begin(opt, terms, weights, frac)
     at_output: dict[str, torch.Tensor] = {}
     per: dict[str, Any] = {}
     for k in active:
-        o = None
-        if k in terms and terms[k].requires_grad:
+        o = given.get(k)
+        if o is None and k in terms and terms[k].requires_grad:
             (o,) = torch.autograd.grad(weights[k] * terms[k], through[k], retain_graph=True,
                                        allow_unused=True)
         h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
