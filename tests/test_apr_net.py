@@ -386,6 +386,34 @@ def test_backbones_match_torch_reference_float64(backbone, size, stride):
 
 
 @pytest.mark.parametrize("backbone", ["compact", "vgg16_bn"])
+def test_split_batch_norm_matches_a_train_then_an_eval_reference(backbone):
+    """forward(train_rows=k): the first k images in train mode (their statistics alone update
+    the running ones), the rest in eval mode with the updated running statistics; against the
+    torch reference run in train mode on the first k images, then in eval mode on the rest."""
+    torch.manual_seed(2)
+    net = _core.AprNet(**SMALL, feature_stride=2, backbone=backbone, dtype="float64")
+    perturb_all(net)
+    ref = reference_of(net, backbone)
+    images = torch.rand(5, 50, 50, 3, dtype=torch.float64)
+    with torch.no_grad():
+        pose, feats = net.forward(images, features=True, train_rows=3)
+        ref.train()
+        p_train, f_train = ref(images[:3], 2)
+        ref.eval()
+        p_eval, f_eval = ref(images[3:], 2)
+    torch.testing.assert_close(pose, torch.cat([p_train, p_eval]), rtol=0, atol=1e-9)
+    torch.testing.assert_close(feats, torch.cat([f_train, f_eval]), rtol=0, atol=1e-9)
+    theirs = ref.state_dict()
+    for k in (k for k in net.variables() if "running" in k):
+        torch.testing.assert_close(net.variables()[k], theirs[k], rtol=0, atol=1e-10)
+    for bad in (-1, 6):
+        with pytest.raises(pmrs.ConfigError, match=rf"train_rows: {bad}: expected 0\.\.=5"):
+            net.forward(images, train_rows=bad)
+    with pytest.raises(pmrs.ConfigError, match="train_rows: give either"):
+        net.forward(images, train=True, train_rows=2)
+
+
+@pytest.mark.parametrize("backbone", ["compact", "vgg16_bn"])
 def test_backbone_gradients_flow(backbone):
     from pmrs.apr import AprNet
 

@@ -511,42 +511,60 @@ def test_weight_average_follows_its_recursion(trained_nerf):
 
 
 @pytest.mark.parametrize("decouple", [False, True])
-def test_head_rule_renders_both_posemap_terms_in_one_call(trained_nerf, monkeypatch, decouple):
-    """apr.balance_on = "head": L_posemap's and L_rvs's PoseMaps come from one render call a
-    step, and the steps equal those of one render per term (the path without the merge)."""
+def test_head_rule_step_in_one_pass_and_one_render(trained_nerf, monkeypatch, decouple):
+    """apr.balance_on = "head": the real batch and the RVS views go through the APR in one
+    pass (batch norm in train mode for the real rows only) and L_posemap's and L_rvs's
+    PoseMaps come from one render call; the step's gradients, statistics and running
+    statistics equal those of two passes and two renders (the path without the merge)."""
     c = cfgmod.replace(trained_nerf, **{"apr.experiment": 4, "apr.balance_on": "head",
                                         "apr.w_image": 0.0, "apr.posemap_decouple": decouple})
     nerf_p = T.load_nerf(c, "cpu")
     data = T.load_apr_data(c)
     start = int(c.apr.posemap_start * c.apr.steps)
-    calls: list[int] = []
-    real = T._posemap
+    renders: list[int] = []
+    passes: list[int] = []
+    real_posemap, real_call = T._posemap, A.AprNet.__call__
 
-    def counting(nerf_, cfg, data_, c2w, hist, *, grad):
+    def counting_posemap(nerf_, cfg, data_, c2w, hist, *, grad):
         if grad:
-            calls.append(c2w.shape[0])
-        return real(nerf_, cfg, data_, c2w, hist, grad=grad)
+            renders.append(c2w.shape[0])
+        return real_posemap(nerf_, cfg, data_, c2w, hist, grad=grad)
 
-    monkeypatch.setattr(T, "_posemap", counting)
+    def counting_call(self, images, **kw):
+        passes.append(images.shape[0])
+        return real_call(self, images, **kw)
+
+    monkeypatch.setattr(T, "_posemap", counting_posemap)
+    monkeypatch.setattr(A.AprNet, "__call__", counting_call)
     runs = {}
     for merge in (False, True):
         torch.manual_seed(0)
         net = T.build_apr(c, "cpu", announce=False)
-        opt = torch.optim.Adam(net.parameters(), lr=c.apr.lr)
+        opt = torch.optim.SGD(net.parameters(), lr=0.0)  # the gradients stay comparable
         cache, pool = T._Views(data.train_c2w, data.train_hist, c, data), T._RvsPool()
-        calls.clear()
-        stats = [T._apr_step(net, nerf_p, c, data, opt, start + i, "cpu", cache, pool,
-                             merge_renders=merge) for i in range(3)]
-        runs[merge] = (net.named_parameters(), stats, list(calls))
-    (p_sep, s_sep, calls_sep), (p_one, s_one, calls_one) = runs[False], runs[True]
+        cache.posemaps(nerf_p, c, data, list(range(data.train_c2w.shape[0])), "cpu")
+        pool.get(nerf_p, c, data, start, "cpu")
+        renders.clear()
+        passes.clear()
+        stats = T._apr_step(net, nerf_p, c, data, opt, start, "cpu", cache, pool, merge=merge)
+        runs[merge] = ({k: (v.detach().clone(), None if v.grad is None else v.grad.clone())
+                        for k, v in net.named_parameters().items()}, stats, list(renders),
+                       list(passes))
+    (p_sep, s_sep, r_sep, a_sep), (p_one, s_one, r_one, a_one) = runs[False], runs[True]
     batch, rvs = c.apr.batch_size, c.apr.rvs_batch
-    assert calls_sep == [batch, rvs] * 3 and calls_one == [batch + rvs] * 3
-    for k, v in p_sep.items():
-        torch.testing.assert_close(p_one[k], v, rtol=1e-5, atol=1e-7, msg=k)
-    for a, b in zip(s_sep, s_one):
-        assert set(a) == set(b) and a["share_posemap"] > 0 and a["share_rvs_posemap"] > 0
-        for k in a:
-            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-8), k
+    assert r_sep == [batch, rvs] and r_one == [batch + rvs]
+    assert a_sep == [batch, rvs] and a_one == [batch + rvs]
+    for k, (v, g) in p_sep.items():
+        v1, g1 = p_one[k]
+        torch.testing.assert_close(v1, v, rtol=1e-6, atol=1e-7, msg=k)  # running statistics
+        assert (g is None) == (g1 is None), k
+        if g is not None:
+            torch.testing.assert_close(g1, g, rtol=1e-4, atol=1e-6 * float(g.abs().max()),
+                                       msg=k)
+    assert set(s_sep) == set(s_one) and s_sep["share_posemap"] > 0
+    assert s_sep["share_rvs_posemap"] > 0
+    for k in s_sep:
+        assert s_one[k] == pytest.approx(s_sep[k], rel=1e-4, abs=1e-7), k
 
 
 @pytest.mark.parametrize("option", ["none", "decouple", "head", "ema"])

@@ -274,7 +274,8 @@ class AprNet:
     def set_trainable(self, trainable: bool) -> None: ...
     def load_variables(self, tensors: dict[str, Tensor]) -> None: ...
     def forward(
-        self, images: Tensor, *, train: bool = False, features: bool = False
+        self, images: Tensor, *, train: bool = False, features: bool = False,
+        train_rows: int | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """(pose [B,12] row-major 3x4 c2w, features [B,3,feature_dim,H//s,W//s] or None)."""
 

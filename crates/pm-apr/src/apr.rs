@@ -390,7 +390,25 @@ impl BatchNorm {
         })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// The first `train_rows` images of `x` with batch statistics (train mode: the running
+    /// ones updated from those images alone), the rest with the running statistics (eval).
+    fn forward(&self, x: &Tensor, train_rows: i64) -> Result<Tensor> {
+        let b = x.size().first().copied().unwrap_or(0);
+        if train_rows <= 0 {
+            self.forward_all(x, false)
+        } else if train_rows >= b {
+            self.forward_all(x, true)
+        } else {
+            // The train rows first: they update the running statistics, which the eval rows
+            // then read, as an eval pass after a train pass would (PMNet's rendered views
+            // after its real batch).
+            let train = self.forward_all(&x.f_narrow(0, 0, train_rows)?, true)?;
+            let eval = self.forward_all(&x.f_narrow(0, train_rows, b - train_rows)?, false)?;
+            Ok(Tensor::f_cat(&[train, eval], 0)?)
+        }
+    }
+
+    fn forward_all(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let s = x.size();
         // As torch.nn.functional.batch_norm: one value per channel has no variance (and would
         // make the unbiased running variance NaN).
@@ -429,10 +447,10 @@ struct ConvBn {
 }
 
 impl ConvBn {
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, train_rows: i64) -> Result<Tensor> {
         let y = self.conv.forward(x)?;
         let y = match &self.bn {
-            Some(bn) => bn.forward(&y, train)?,
+            Some(bn) => bn.forward(&y, train_rows)?,
             None => y,
         };
         Ok(y.f_relu()?)
@@ -463,9 +481,9 @@ impl Adapt {
         })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, train_rows: i64) -> Result<Tensor> {
         let h = self.conv1.relu(x)?;
-        self.bn.forward(&self.conv2.forward(&h)?, train)
+        self.bn.forward(&self.conv2.forward(&h)?, train_rows)
     }
 }
 
@@ -669,7 +687,32 @@ impl AprNet {
     /// (eval). Without `with_features` the adaptation blocks do not run, so their running
     /// statistics stay unchanged.
     pub fn forward(&self, images: &Tensor, train: bool, with_features: bool) -> Result<AprOutput> {
+        let b = images.size().first().copied().unwrap_or(0);
+        self.forward_split(images, if train { b } else { 0 }, with_features)
+    }
+
+    /// [`Self::forward`] with the batch norms in train mode for the first `train_rows` images
+    /// (batch statistics of those images alone, which alone update the running ones) and in
+    /// eval mode for the rest (the running statistics as they stand after that update): one
+    /// pass where a training step would run a batch of real images in train mode and then a
+    /// batch of rendered ones in eval mode (PMNet's RVS views), with the same values up to
+    /// float rounding, the convolutions running once on the whole batch. `train_rows` in
+    /// `0..=B` (0: eval, `B`: train).
+    pub fn forward_split(
+        &self,
+        images: &Tensor,
+        train_rows: i64,
+        with_features: bool,
+    ) -> Result<AprOutput> {
         let (h, w) = self.check_images(images)?;
+        let b = images.size()[0];
+        if !(0..=b).contains(&train_rows) {
+            return Err(config_err(
+                "train_rows",
+                format!("{train_rows}: expected 0..={b} (the images in train mode)"),
+            ));
+        }
+        let train = train_rows;
         let mut x = images
             .f_permute([0, 3, 1, 2])?
             .f_sub(&self.mean)?
@@ -1067,6 +1110,63 @@ mod tests {
         assert!(m.abs().max().double_value(&[]) < 1e-4);
         assert!(!eval.features.expect("features").equal(&f));
         assert!(eval.pose.equal(&train.pose));
+    }
+
+    #[test]
+    fn apr_split_batch_norm_equals_a_train_then_an_eval_pass() {
+        // forward_split(x, k): the first k images in train mode, the rest in eval mode, one
+        // pass; against two nets with the same variables, the first running a train pass on
+        // x[..k] and then an eval pass on x[k..]: outputs, gradients and running statistics.
+        tch::manual_seed(5);
+        for backbone in Backbone::ALL {
+            let one = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
+            let mut two = AprNet::new(small_with(backbone), Kind::Float, Device::Cpu).expect("net");
+            two.load_variables(&copies(&one.variables())).expect("load");
+            let x = images(5, 36, 40, Kind::Float);
+            let loss = |pose: &Tensor, f: &Tensor| {
+                let w = Tensor::arange(12, (Kind::Float, Device::Cpu))
+                    .f_sin()
+                    .expect("w");
+                (pose * w).sum(Kind::Float) + f.square().mean(Kind::Float)
+            };
+            let a = one.forward_split(&x, 3, true).expect("split");
+            let (fa, pa) = (a.features.expect("features"), a.pose);
+            loss(&pa, &fa).backward();
+            let t = two.forward(&x.narrow(0, 0, 3), true, true).expect("train");
+            let e = two.forward(&x.narrow(0, 3, 2), false, true).expect("eval");
+            let pb = Tensor::cat(&[t.pose, e.pose], 0);
+            let fb = Tensor::cat(&[t.features.expect("f"), e.features.expect("f")], 0);
+            loss(&pb, &fb).backward();
+            assert!(
+                pa.allclose(&pb, 1e-5, 1e-6, false),
+                "{backbone}: poses differ"
+            );
+            assert!(
+                fa.allclose(&fb, 1e-5, 1e-6, false),
+                "{backbone}: features differ"
+            );
+            for ((n, va), (_, vb)) in one.variables().iter().zip(two.variables().iter()) {
+                assert!(
+                    va.allclose(vb, 1e-5, 1e-6, false),
+                    "{backbone} {n}: values differ"
+                );
+                let (ga, gb) = (va.grad(), vb.grad());
+                assert_eq!(ga.defined(), gb.defined(), "{backbone} {n}");
+                if ga.defined() {
+                    assert!(
+                        ga.allclose(&gb, 1e-4, 1e-6, false),
+                        "{backbone} {n}: gradient"
+                    );
+                }
+            }
+            // 0 and B are the eval and train modes.
+            let ev = tch::no_grad(|| one.forward(&x, false, true)).expect("eval");
+            let sp = tch::no_grad(|| one.forward_split(&x, 0, true)).expect("split 0");
+            assert!(ev.pose.equal(&sp.pose));
+            for bad in [-1, 6] {
+                err_starts(one.forward_split(&x, bad, false), "train_rows");
+            }
+        }
     }
 
     #[test]

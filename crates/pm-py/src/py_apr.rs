@@ -124,17 +124,33 @@ impl PyAprNet {
     }
 
     /// `(pose [B, 12], features [B, 3, feature_dim, h, w] or None)` of `images`
-    /// `[B, H, W, 3]`; `train` selects the batch norms' mode.
-    #[pyo3(signature = (images, *, train = false, features = false))]
+    /// `[B, H, W, 3]`; `train` selects the batch norms' mode, or `train_rows` (not with
+    /// `train`) puts the first `train_rows` images in train mode and the rest in eval mode.
+    #[pyo3(signature = (images, *, train = false, features = false, train_rows = None))]
     fn forward(
         &self,
         py: Python<'_>,
         images: &Bound<'_, PyAny>,
         train: bool,
         features: bool,
+        train_rows: Option<i64>,
     ) -> PyResult<(PyObject, PyObject)> {
         let x = tensor_arg("images", images)?;
-        let out = run_released(py, move || Ok(self.lock()?.forward(&x, train, features)?))?;
+        if train && train_rows.is_some() {
+            return Err(crate::errors::raise(
+                py,
+                "ConfigError",
+                "train_rows: give either train=True or train_rows (the images in train mode), \
+                 not both",
+            ));
+        }
+        let out = run_released(py, move || {
+            let net = self.lock()?;
+            Ok(match train_rows {
+                Some(k) => net.forward_split(&x, k, features)?,
+                None => net.forward(&x, train, features)?,
+            })
+        })?;
         let f = match out.features {
             Some(t) => to_py(py, t)?,
             None => py.None(),

@@ -79,10 +79,15 @@ class AprNet:
         self._m.load_variables(dict(tensors))
 
     def __call__(self, images: torch.Tensor, *, train: bool = False,
-                 features: bool = False) -> AprOutput:
+                 features: bool = False, train_rows: int | None = None) -> AprOutput:
         """Poses (and DFNet features) of images ``[B, H, W, 3]`` in ``[0, 1]``. ``train``
-        selects batch-norm's training mode (batch statistics, running averages updated)."""
-        pose, feats = self._m.forward(images, train=train, features=features)
+        selects batch-norm's training mode (batch statistics, running averages updated).
+        ``train_rows`` (instead of ``train``): the first ``train_rows`` images in training mode
+        (their statistics alone update the running ones), the rest in evaluation mode with the
+        running statistics after that update, as a training pass followed by an evaluation
+        pass would give, in one pass through the convolutions."""
+        pose, feats = self._m.forward(images, train=train, features=features,
+                                      train_rows=train_rows)
         return AprOutput(pose, feats)
 
     def __repr__(self) -> str:

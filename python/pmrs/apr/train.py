@@ -106,8 +106,8 @@ from ..distributed import Context
 from ..store import Field, LazyRows, image_rows, to_u8
 from ..run import NullLog, RunLog, StopRequest, lr_schedule, mean_or_nan, step_seed, write_atomic
 from ..run import progress as run_progress
-from . import (AprNet, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss, posemap_loss,
-               triplet_loss)
+from . import (AprNet, AprOutput, feature_loss, pose12_to_c2w, pose_loss, posemap_l2_loss,
+               posemap_loss, triplet_loss)
 
 __all__ = ["AprData", "load_apr_data", "load_nerf", "build_apr", "train_apr", "finetune_apr",
            "evaluate", "predict", "mean_pose_baseline"]
@@ -480,10 +480,13 @@ def _decoupled(pred12: torch.Tensor, target_c2w: torch.Tensor,
 
 
 def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _RvsPool,
-              ctx: Context | None = None, *, merge_renders: bool = True):
-    """One APR / PMNet step. ``merge_renders`` (with ``apr.balance_on = "head"``): the
-    PoseMaps of L_posemap and of L_rvs's PoseMap term in one render (:func:`_posemap_terms`;
-    False: one render each, the path before, kept for the test that compares the two)."""
+              ctx: Context | None = None, *, merge: bool = True):
+    """One APR / PMNet step. ``merge`` (with ``apr.balance_on = "head"``, which needs each
+    term's gradient at the pose outputs only): the real batch and the RVS views through the
+    APR in one pass (batch norm in train mode for the real images, in eval mode for the
+    renders, as two passes would: ``AprNet(train_rows=)``), and the PoseMaps of L_posemap and
+    of L_rvs's PoseMap term in one render (:func:`_posemap_terms`). False: two passes and
+    two renders, the path before, kept for the test that compares the two."""
     ctx = ctx or Context()
     a = cfg.apr
     w = _weights(cfg, step)
@@ -498,7 +501,22 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
     frac = {"pose": ctx.weight(len(batch)), "posemap": ctx.weight(len(batch))}
     images = _f32(data.train_images[idx]).to(device)
     gt = data.train_c2w[idx].to(device)
-    out = apr(images, train=True, features=w["image"] > 0)
+    j: list[int] = []
+    if w["rvs"] > 0 or w["rvs_posemap"] > 0:
+        p = pool.get(nerf, cfg, data, step, device, ctx)
+        j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
+        j = j_all[ctx.share(len(j_all))]
+        frac["rvs"] = frac["rvs_posemap"] = ctx.weight(len(j_all))
+    r_out = None
+    if merge and a.balance_on == "head" and idx and j:
+        # One pass through the backbone for both batches (its convolutions on 10 images cost
+        # less than on 8 and then 2); the head rule takes every term's gradient at the pose
+        # outputs, so one backward pass serves both.
+        both = apr(torch.cat([images, p.renders(nerf, cfg, data, j, device)]),
+                   train_rows=len(idx)).pose
+        out, r_out = AprOutput(both[:len(idx)], None), AprOutput(both[len(idx):], None)
+    else:
+        out = apr(images, train=True, features=w["image"] > 0)
     terms: dict[str, torch.Tensor] = {"pose": pose_loss(out.pose, gt)}
     extra: dict[str, float] = {}
     if w["image"] > 0:
@@ -514,6 +532,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         # own that would pull every running mean towards the rendered domain and make the
         # gradient of L_rvs fight L_pose's (measured: cosine -0.7 to +0.7 from step to step).
         f_r = apr(rendered, train=False, features=True).features
+        assert out.features is not None  # asked for above, with w["image"] > 0
         terms["image"], extra = triplet_loss(out.features[:k], f_r, a.triplet_margin,
                                              return_stats=True)
     if a.posemap_decouple:
@@ -532,14 +551,10 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         target = cache.posemaps(nerf, cfg, data, idx, device)
         renders.append(("posemap", pose, data.train_hist[idx].to(device), posemap_loss,
                         target))
-    r_out = None
     if w["rvs"] > 0 or w["rvs_posemap"] > 0:
-        p = pool.get(nerf, cfg, data, step, device, ctx)
-        j_all = torch.randint(p.c2w.shape[0], (a.rvs_batch,), generator=gen).tolist()
-        j = j_all[ctx.share(len(j_all))]
-        frac["rvs"] = frac["rvs_posemap"] = ctx.weight(len(j_all))
         if j:
-            r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
+            if r_out is None:
+                r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
             terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
             if w["rvs_posemap"] > 0:
                 pose = (_decoupled(r_out.pose, p.c2w[j].to(device),
@@ -554,8 +569,7 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         through = {"pose": out.pose, "posemap": out.pose}
         if r_out is not None:
             through.update(rvs=r_out.pose, rvs_posemap=r_out.pose)
-        given = _posemap_terms(nerf, cfg, data, renders, terms, w, through,
-                               merge=merge_renders)
+        given = _posemap_terms(nerf, cfg, data, renders, terms, w, through, merge=merge)
         named = apr.named_parameters()
         stats = _optimise_on_head(opt, terms, w, through, [named[n] for n in POSE_HEAD],
                                   a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
