@@ -1,7 +1,8 @@
 """APR training step time (issue 19): one Exp. 4 (PMNet) step with the hash field's fused
 encoding Jacobian against the same step through libtorch's autograd graph of the encoding (the
 code path before it), and with the balancing rules on the pose head (``apr.balance_on =
-"head"``: one backward pass per step) against the rules on every parameter (one per term), side
+"head"``: one backward pass per step, one APR pass for the real batch and the RVS views, one
+render for both PoseMap terms) against the rules on every parameter (one per term), side
 by side in one run, with Exp. 1 (L_pose alone) for scale, and the step before all four levers
 (the convolution weights also contiguous, as before they were held channels-last, and the pose
 branch composited in one piece, as before it ran in blocks of samples).
@@ -127,7 +128,8 @@ def markdown(results: list[dict]) -> str:
              "libtorch's autograd (the path before the fused Jacobian) and the balancing rules "
              "on every parameter (one backward pass per term); `fused`: the fused Jacobian; "
              "`fused, head`: and the rules on the pose head (`apr.balance_on = \"head\"`, one "
-             "backward pass per step); `before`: `tch` with the convolution weights contiguous "
+             "backward pass per step; since 78a829d also the real batch and the RVS views "
+             "through the APR in one pass and both PoseMap terms in one render); `before`: `tch` with the convolution weights contiguous "
              "(the layout before they were held channels-last, 7875fb9) and the pose branch "
              "composited in one piece (`NerfModel.set_pose_composite_block(0)`, the layout "
              "before blocks of samples), i.e. the step before all four levers; all "

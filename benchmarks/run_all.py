@@ -22,7 +22,7 @@ command, the date and the section's wall time; the rest of the file is left alon
 Budgets: the full run took 59 minutes on 2 cores (2026-12-12 09:02, a fast stretch of the
 machine); on a slow stretch its *fields* section alone took 77 minutes (11:45 the same day).
 Since issue 14 the *accuracy* section runs the whole ablation with 3 seeds (on a Zen 3
-machine, 2026-12-24: 35 minutes for both scenes, two runs at a time) and *backbones* was
+machine, 2026-12-24: 35-41 minutes for both scenes, two runs at a time) and *backbones* was
 added: about 2.5 hours in all, not yet timed whole.
 """
 
