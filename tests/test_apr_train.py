@@ -510,6 +510,45 @@ def test_weight_average_follows_its_recursion(trained_nerf):
         cfgmod.replace(trained_nerf, **{"apr.ema_decay": 1.0})
 
 
+def test_finetuning_an_averaged_model_keeps_an_average_from_its_start(trained_nerf):
+    """finetune.ema_decay (None: apr.ema_decay): PMNet_ud of a model trained with a moving
+    average keeps one, started at the starting model and without the ramp: the average of step
+    k + 1 is d * avg_k + (1 - d) * w_{k+1}, that of step 1 from the starting weights; the kept
+    model is the last average. finetune.ema_decay = 0 fine-tunes the raw weights."""
+    decay = 0.6
+    c = cfgmod.replace(trained_nerf, **{"apr.steps": 3, "apr.eval_every": 3,
+                                        "apr.checkpoint_every": 3, "apr.ema_decay": decay,
+                                        "apr.run_name": "ema_src", "finetune.init": "ema_src",
+                                        "finetune.steps": 3, "finetune.eval_every": 3,
+                                        "finetune.checkpoint_every": 1,
+                                        "finetune.run_name": "ema_ud"})
+    T.train_apr(c, progress=False)
+    start = ckpt.read_tensors(Path(c.run_dir) / "ema_src" / "best.safetensors")
+    T.finetune_apr(c, progress=False)
+    run = Path(c.run_dir) / "ema_ud"
+    states = {k: ckpt.read_tensors(ckpt.checkpoint_path(run, k)) for k in range(1, 4)}
+    names = [k for k in states[1] if not k.startswith("ema.")]
+    assert names and all("ema." + k in states[1] for k in names)
+    floats = [k for k in names if states[1][k].is_floating_point()]
+    prev = {k: start[k] for k in floats}
+    moved = False
+    for k in range(1, 4):
+        for name in floats:
+            want = decay * prev[name] + (1 - decay) * states[k][name]
+            torch.testing.assert_close(states[k]["ema." + name], want, rtol=1e-6, atol=1e-7)
+            moved = moved or not torch.equal(states[k][name], start[name])
+        prev = {n: states[k]["ema." + n] for n in floats}
+    assert moved
+    best = ckpt.read_tensors(run / "best.safetensors")
+    assert all(torch.equal(best[k], states[3]["ema." + k]) for k in floats)
+    raw = cfgmod.replace(c, **{"finetune.ema_decay": 0.0, "finetune.run_name": "raw_ud"})
+    T.finetune_apr(raw, progress=False)
+    last = ckpt.read_tensors(ckpt.checkpoint_path(Path(c.run_dir) / "raw_ud", 3))
+    assert not any(k.startswith("ema.") for k in last)
+    with pytest.raises(pmrs.ConfigError, match="finetune.ema_decay"):
+        cfgmod.replace(c, **{"finetune.ema_decay": 1.0})
+
+
 @pytest.mark.parametrize("decouple", [False, True])
 def test_head_rule_step_in_one_pass_and_one_render(trained_nerf, monkeypatch, decouple):
     """apr.balance_on = "head": the real batch and the RVS views go through the APR in one

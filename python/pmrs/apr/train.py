@@ -930,12 +930,14 @@ class _Ema:
 
     PREFIX = "ema."
 
-    def __init__(self, tensors: dict[str, torch.Tensor], decay: float) -> None:
-        self.decay = decay
+    def __init__(self, tensors: dict[str, torch.Tensor], decay: float,
+                 ramp: bool = True) -> None:
+        self.decay, self.ramp = decay, ramp
         self.avg = {k: v.detach().clone() for k, v in tensors.items() if v.is_floating_point()}
 
     def update(self, tensors: dict[str, torch.Tensor], n: int) -> None:
-        d = min(self.decay, (1.0 + n) / (10.0 + n))
+        # Without ``ramp`` (fine-tuning: the start is a trained model to keep) d = decay.
+        d = min(self.decay, (1.0 + n) / (10.0 + n)) if self.ramp else self.decay
         with torch.no_grad():
             for k, a in self.avg.items():
                 a.lerp_(tensors[k].detach(), 1.0 - d)
@@ -1034,7 +1036,10 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
             apr.named_parameters()["pose_head.bias"].copy_(mean12)
     opt = torch.optim.Adam(apr.parameters(), lr=sect.lr)
     tensors = apr.named_parameters()
-    ema = None if is_ud or cfg.apr.ema_decay == 0 else _Ema(tensors, cfg.apr.ema_decay)
+    decay = cfg.apr.ema_decay
+    if is_ud and cfg.finetune.ema_decay is not None:
+        decay = cfg.finetune.ema_decay
+    ema = _Ema(tensors, decay, ramp=not is_ud) if decay > 0 else None
     saved = {**tensors, **(ema.named() if ema is not None else {})}
     val_ref = {"median_t_err_m": 1.0, "median_r_err_deg": 1.0}
     if data.val_images.shape[0]:

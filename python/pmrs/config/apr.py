@@ -210,6 +210,7 @@ class FinetuneConfig(Section):
         "w_pseudo": ge(0, "a number"),
         "init": NON_EMPTY,
         "select": one_of(("last", "val")),
+        "ema_decay": ((lambda v: 0 <= v < 1), "a number in [0, 1) or none"),
         "log_every": ge(1),
         "eval_every": ge(1),
         "checkpoint_every": ge(1),
@@ -259,6 +260,14 @@ class FinetuneConfig(Section):
     """Which model the run keeps as ``best.safetensors`` and reports: ``"last"`` (the model
     fine-tuning produced, as the paper reports; the unlabelled images have no poses to select
     by) or ``"val"`` (the training-split validation error, the starting model included)."""
+    ema_decay: float | None = None
+    """A moving average of the weights during fine-tuning, as ``apr.ema_decay`` (validation,
+    the kept model and the test evaluation use it) but started at the starting model and
+    without the ramp, so that it moves away from it gradually; None: ``apr.ema_decay`` (a
+    model trained with an average is fine-tuned with one), 0: off. Measured on lego (the
+    *issue 14* follow-up of 2026-12-24 05:40): fine-tuning the average of a 2000-step Exp. 4
+    run with raw weights jumped from its validation error (0.156 -> 0.269 units after 10
+    steps, seed 0), and the anchor control with it."""
     log_every: int = 25
     """Steps between logged scalars (>= 1)."""
     eval_every: int = 250
