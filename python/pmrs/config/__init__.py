@@ -161,6 +161,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     bound_pseudo = false          # bound it against the anchor like the self-supervised terms
     init = "apr"                  # the APR run to start from
     select = "last"               # last | val
+    # ema_decay = 0.99            # default (unset): apr.ema_decay; 0: off
     log_every = 25
     eval_every = 250
     checkpoint_every = 250
