@@ -106,7 +106,10 @@ COMMON = [
 # NeRF (BENCHMARKS.md, 2026-12-23): the pose decoder there is flat from 2000 of 4000 steps on
 # (0.275 / 2.30 deg at 1000, 0.128 / 1.31 at 2000, 0.170 / 1.49 at 3000, 0.119 / 1.66 at 4000).
 SCENE_BUDGET = {
-    "lego": ["apr.steps=2000", "apr.checkpoint_every=1000", "apr.ema_decay=0.99"],
+    # The fine-tuning's average is written out (it is also finetune.ema_decay's default, the
+    # APR's) so that a change of that default leaves the section's runs as they are.
+    "lego": ["apr.steps=2000", "apr.checkpoint_every=1000", "apr.ema_decay=0.99",
+             "finetune.ema_decay=0.99"],
     "fox": ["stage2.steps=2000"],
 }
 
@@ -556,8 +559,9 @@ def markdown(results: list[dict]) -> str:
         if e4 and e6:
             mv = [v["moved"] for k, v in r["runs"].items() if k.startswith("exp6_")]
             lines.append(f"Exp. 6 / Exp. 4: translation {e6['t'] / e4['t']:.2f}x, rotation "
-                         f"{e6['r'] / e4['r']:.2f}x; Exp. 6 weights differ from their start by "
-                         f"up to {min(mv):.1e}-{max(mv):.1e} (max abs).")
+                         f"{e6['r'] / e4['r']:.2f}x; Exp. 6 weights (the kept model's: the "
+                         f"average where fine-tuning keeps one) differ from their start by up "
+                         f"to {min(mv):.1e}-{max(mv):.1e} (max abs).")
         bal = r["runs"].get("exp4_s0", {}).get("balance")
         if bal:
             parts = [f"{k} {v:.3g}" for k, v in bal.items()]

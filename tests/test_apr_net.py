@@ -409,7 +409,7 @@ def test_split_batch_norm_matches_a_train_then_an_eval_reference(backbone):
     for bad in (-1, 6):
         with pytest.raises(pmrs.ConfigError, match=rf"train_rows: {bad}: expected 0\.\.=5"):
             net.forward(images, train_rows=bad)
-    with pytest.raises(pmrs.ConfigError, match="train_rows: give either"):
+    with pytest.raises(pmrs.ConfigError, match="train_rows: 2 with train=True: give either"):
         net.forward(images, train=True, train_rows=2)
 
 

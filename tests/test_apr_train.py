@@ -545,8 +545,41 @@ def test_finetuning_an_averaged_model_keeps_an_average_from_its_start(trained_ne
     T.finetune_apr(raw, progress=False)
     last = ckpt.read_tensors(ckpt.checkpoint_path(Path(c.run_dir) / "raw_ud", 3))
     assert not any(k.startswith("ema.") for k in last)
+    with pytest.raises(pmrs.ConfigError, match=r"finetune\.ema_decay: 0\.6: this run keeps a "
+                                               r"moving average.* written without one; resume "
+                                               r"with finetune\.ema_decay = 0,"):
+        T.finetune_apr(cfgmod.replace(raw, **{"finetune.ema_decay": None}), progress=False,
+                       resume=True)
     with pytest.raises(pmrs.ConfigError, match="finetune.ema_decay"):
         cfgmod.replace(c, **{"finetune.ema_decay": 1.0})
+
+
+def test_finetune_average_setting_and_resume_of_a_run_started_otherwise(trained_nerf):
+    """finetune.ema_decay > 0 averages the fine-tuning of a model trained without an average;
+    resuming a run with an averaging setting other than the one it was started with is a
+    ConfigError naming the key, and its checkpoints stay where they are."""
+    c = cfgmod.replace(trained_nerf, **{"apr.steps": 2, "apr.eval_every": 2,
+                                        "apr.checkpoint_every": 2, "apr.ema_decay": 0.0,
+                                        "apr.run_name": "raw_src", "finetune.init": "raw_src",
+                                        "finetune.steps": 2, "finetune.eval_every": 2,
+                                        "finetune.checkpoint_every": 1,
+                                        "finetune.ema_decay": 0.5, "finetune.run_name": "avg_ud"})
+    T.train_apr(c, progress=False)
+    T.finetune_apr(c, progress=False)
+    run = Path(c.run_dir) / "avg_ud"
+    assert any(k.startswith("ema.") for k in ckpt.read_tensors(ckpt.checkpoint_path(run, 2)))
+    before = sorted(p.name for p in (run / ckpt.CHECKPOINT_DIR).iterdir())
+    for decay, has in ((0.0, "with"), (None, "with")):
+        # None: apr.ema_decay, here 0 (off).
+        other = cfgmod.replace(c, **{"finetune.ema_decay": decay, "finetune.steps": 3})
+        with pytest.raises(pmrs.ConfigError,
+                           match=rf"finetune\.ema_decay: 0\.0: .* written {has} one; resume "
+                                 r"with finetune\.ema_decay = a decay in \(0, 1\)"):
+            T.finetune_apr(other, progress=False, resume=True)
+    assert sorted(p.name for p in (run / ckpt.CHECKPOINT_DIR).iterdir()) == before
+    # The same setting resumes.
+    s = T.finetune_apr(cfgmod.replace(c, **{"finetune.steps": 3}), progress=False, resume=True)
+    assert s["step"] == 3
 
 
 @pytest.mark.parametrize("decouple", [False, True])

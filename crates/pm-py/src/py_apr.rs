@@ -136,12 +136,14 @@ impl PyAprNet {
         train_rows: Option<i64>,
     ) -> PyResult<(PyObject, PyObject)> {
         let x = tensor_arg("images", images)?;
-        if train && train_rows.is_some() {
+        if let (true, Some(k)) = (train, train_rows) {
             return Err(crate::errors::raise(
                 py,
                 "ConfigError",
-                "train_rows: give either train=True or train_rows (the images in train mode), \
-                 not both",
+                format!(
+                    "train_rows: {k} with train=True: give either train=True or train_rows \
+                     (the images in train mode), not both"
+                ),
             ));
         }
         let out = run_released(py, move || {

@@ -71,7 +71,10 @@ fine-tuning produced) or the best training-split validation one. This is our rea
 paper's self-supervised objective. With ``finetune.pseudo_iterations > 0`` (our extension, off
 by default), the starting model's poses of the unlabelled images are first refined against
 the NeRF-P (:mod:`pmrs.refine`) and each step adds ``finetune.w_pseudo * L_pose`` of the
-unlabelled batch against those refined poses.
+unlabelled batch against those refined poses. A model trained with ``apr.ema_decay`` is
+fine-tuned with an average too (``finetune.ema_decay``, by default the APR's), started at the
+model itself and without the ramp: fine-tuning the raw weights of an average made lego's Exp. 6
+worse than its start (BENCHMARKS.md).
 
 Predicted 3x4 poses are projected onto SO(3) (SVD) before rendering and before metrics;
 translation errors are reported in dataset units (metres).
@@ -597,7 +600,8 @@ def _posemap_terms(nerf, cfg, data, renders: list[_Render], terms: dict[str, tor
     its histograms, the term's loss of a rendered and a target PoseMap, the target); each loss
     goes into ``terms``.
 
-    Without ``merge`` (or with fewer than two terms, or an empty batch) each term has a render
+    Without ``merge`` (or with fewer than two terms; a term is only given for a non-empty
+    batch) each term has a render
     of its own, attached to the network's graph, and nothing is returned. With ``merge`` (the
     head rule, which needs each term's gradient at the pose outputs ``through`` only) all poses
     are rendered in one call from a detached copy, and one backward pass of the weighted sum of
@@ -608,7 +612,7 @@ def _posemap_terms(nerf, cfg, data, renders: list[_Render], terms: dict[str, tor
     lego's Exp. 4 step: 8 + 2 images 48.5 + 19.6 ms forward and backward, together 54.5 ms);
     the PoseMaps and gradients are those of separate renders (measured bit-identical there;
     tested against them)."""
-    if not merge or len(renders) < 2 or any(r[1].shape[0] == 0 for r in renders):
+    if not merge or len(renders) < 2:
         for k, pose, hist, loss, target in renders:
             terms[k] = loss(_posemap(nerf, cfg, data, pose12_to_c2w(pose), hist, grad=True),
                             target)
@@ -921,11 +925,13 @@ def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
 
 
 class _Ema:
-    """``apr.ema_decay``: an exponential moving average of the APR's floating-point variables
-    (the parameters and batch norm's running statistics), updated after every optimiser step
-    ``n = 1, 2, ...`` as ``avg <- d avg + (1 - d) x`` with ``d = min(decay, (1 + n) / (10 + n))``
-    (the ramp lets the average forget the initial weights early on, as in timm's ``ModelEmaV2``
-    warm-up). Validation, the kept best model and the test evaluation use the average; the
+    """``apr.ema_decay`` / ``finetune.ema_decay``: an exponential moving average of the APR's
+    floating-point variables (the parameters and batch norm's running statistics), updated
+    after every optimiser step ``n = 1, 2, ...`` as ``avg <- d avg + (1 - d) x`` with
+    ``d = min(decay, (1 + n) / (10 + n))`` with ``ramp`` (APR training: the ramp lets the
+    average forget the initial weights early on, as in timm's ``ModelEmaV2`` warm-up), else
+    ``d = decay`` (fine-tuning: the average starts at the model being fine-tuned, which it
+    keeps). Validation, the kept best model and the test evaluation use the average; the
     optimiser keeps training the raw weights. Saved in every checkpoint as ``ema.<name>``."""
 
     PREFIX = "ema."
@@ -945,6 +951,29 @@ class _Ema:
     def named(self) -> dict[str, torch.Tensor]:
         """The averages under their checkpoint names (aliasing them: loading fills them)."""
         return {self.PREFIX + k: v for k, v in self.avg.items()}
+
+
+def _check_resumed_average(run_dir: Path, averaged: bool, key: str, decay: float) -> None:
+    """Before ``--resume``: the newest checkpoint must hold a weight average (``ema.*``) exactly
+    when this run keeps one, else :func:`ckpt.resume_checkpoint` would find its tensors
+    mismatched and set every checkpoint aside as unreadable (e.g. a fine-tuning run started
+    before ``finetune.ema_decay`` existed, resumed with its default). An unreadable newest
+    checkpoint is left to ``resume_checkpoint``."""
+    latest = ckpt.latest_checkpoint(run_dir)
+    if latest is None:
+        return
+    try:
+        names = ckpt.read_tensors(latest)
+    except (CheckpointError, OSError):
+        return
+    has = any(k.startswith(_Ema.PREFIX) for k in names)
+    if has != averaged:
+        how = "with" if has else "without"
+        fix = "a decay in (0, 1)" if has else "0"
+        what = "keeps a moving average" if averaged else "keeps no moving average"
+        raise ConfigError(
+            f"{key}: {decay}: this run {what} of the weights, but {latest} was written {how} "
+            f"one; resume with {key} = {fix}, as the run was started")
 
 
 class _Averaged:
@@ -1046,6 +1075,8 @@ def _run(cfg: TrainConfig, kind: str, *, resume: bool, progress: bool,
         val_ref = _mean_pose_errors(data, data.val_c2w)
     done, history, best = 0, [], None
     if resume:
+        _check_resumed_average(run_dir, ema is not None,
+                               "finetune.ema_decay" if is_ud else "apr.ema_decay", decay)
         # A run killed before its first complete checkpoint starts again from step 0.
         # (Rank 0 first: it removes temporaries and sets unreadable checkpoints aside.)
         path, state = ctx.main_first(lambda: ckpt.resume_checkpoint(

@@ -153,8 +153,8 @@ class AprConfig(Section):
     """Validate, keep and test an exponential moving average of the weights (and batch norm's
     running statistics) instead of the last step's: the average's decay per step, in [0, 1)
     (0: off; 0.99 averages over about the last 100 steps; a ramp ``(1 + n) / (10 + n)`` caps
-    it early on). Training itself is unchanged. APR training only; measured in BENCHMARKS.md
-    (*issue 14*)."""
+    it early on). Training itself is unchanged. PMNet_ud of such a model keeps one too unless
+    ``finetune.ema_decay`` says otherwise; measured in BENCHMARKS.md (*issue 14*)."""
     rvs_pool: int = 32
     """Rendered RVS views kept (>= 1), re-rendered every ``rvs_refresh_every`` steps."""
     rvs_refresh_every: int = 200
