@@ -69,20 +69,24 @@ def time_steps(scene: str, out: Path, rounds: int, steps: int,
     # (setup, fused encoding Jacobian): "exp4_before" is the step before all four levers (the
     # fused Jacobian, the head rule, channels-last weights, the pose branch in blocks: it runs
     # with one piece), "exp4_tch" before the first two.
-    variants = {"exp1": ("exp1", True), "exp4_before": ("exp4_before", False),
-                "exp4_tch": ("exp4_params", False),
-                "exp4_fused": ("exp4_params", True), "exp4_fused_head": ("exp4_head", True)}
+    # "exp4_head_two" is "exp4_fused_head" with two APR passes and two PoseMap renders a step
+    # (_apr_step(merge=False): the head rule's step before 78a829d), stepping the same model.
+    variants = {"exp1": ("exp1", True, True), "exp4_before": ("exp4_before", False, True),
+                "exp4_tch": ("exp4_params", False, True),
+                "exp4_fused": ("exp4_params", True, True),
+                "exp4_fused_head": ("exp4_head", True, True),
+                "exp4_head_two": ("exp4_head", True, False)}
     per: dict[str, list[float]] = {k: [] for k in variants}
     block = nerf.pose_composite_block
     step = start + 1
     for _ in range(rounds):
-        for name, (key, fused) in variants.items():
+        for name, (key, fused, merge) in variants.items():
             c, apr, opt, cache, pool = runs[key]
             nerf.set_fused_position_grad(fused)
             nerf.set_pose_composite_block(0 if name == "exp4_before" else block)
             for _ in range(steps):
                 t0 = time.perf_counter()
-                T._apr_step(apr, nerf, c, data, opt, step, "cpu", cache, pool)
+                T._apr_step(apr, nerf, c, data, opt, step, "cpu", cache, pool, merge=merge)
                 per[name].append(time.perf_counter() - t0)
                 step += 1
     nerf.set_fused_position_grad(True)
@@ -129,24 +133,29 @@ def markdown(results: list[dict]) -> str:
              "on every parameter (one backward pass per term); `fused`: the fused Jacobian; "
              "`fused, head`: and the rules on the pose head (`apr.balance_on = \"head\"`, one "
              "backward pass per step; since 78a829d also the real batch and the RVS views "
-             "through the APR in one pass and both PoseMap terms in one render); `before`: `tch` with the convolution weights contiguous "
+             "through the APR in one pass and both PoseMap terms in one render); `head, two "
+             "passes`: `fused, head` with two APR passes and two renders a step (the head "
+             "rule's step before 78a829d); `before`: `tch` with the convolution weights "
+             "contiguous "
              "(the layout before they were held channels-last, 7875fb9) and the pose branch "
              "composited in one piece (`NerfModel.set_pose_composite_block(0)`, the layout "
              "before blocks of samples), i.e. the step before all four levers; all "
              "alternated in the same run.", "",
-             "| scene | size | Exp. 1 step s | Exp. 4 step s, before | tch | fused | fused, head | "
-             "speed-up fused / head / both / all four | L_posemap render + backward s, tch / "
-             "fused | gradient rel. diff |",
-             "|---|---|---:|---:|---:|---:|---:|---|---|---:|"]
+             "| scene | size | Exp. 1 step s | Exp. 4 step s, before | tch | fused | "
+             "head, two passes | fused, head | speed-up fused / head / both / all four / one "
+             "pass | L_posemap render + backward s, tch / fused | gradient rel. diff |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---|---|---:|"]
     for r in results:
         s, g = r["step_s"], r["posemap_grad_s"]
         lines.append(f"| {r['scene']} | {r['resolution'][0]}x{r['resolution'][1]} | "
                      f"{s['exp1']:.3f} | {s['exp4_before']:.3f} | {s['exp4_tch']:.3f} | "
-                     f"{s['exp4_fused']:.3f} | {s['exp4_fused_head']:.3f} | "
+                     f"{s['exp4_fused']:.3f} | {s['exp4_head_two']:.3f} | "
+                     f"{s['exp4_fused_head']:.3f} | "
                      f"{s['exp4_tch'] / s['exp4_fused']:.2f}x / "
                      f"{s['exp4_fused'] / s['exp4_fused_head']:.2f}x / "
                      f"{s['exp4_tch'] / s['exp4_fused_head']:.2f}x / "
-                     f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x | {g['tch']:.3f} / "
+                     f"{s['exp4_before'] / s['exp4_fused_head']:.2f}x / "
+                     f"{s['exp4_head_two'] / s['exp4_fused_head']:.2f}x | {g['tch']:.3f} / "
                      f"{g['fused']:.3f} | {r['posemap_grad_rel_diff']:.1e} |")
     lines.append("")
     lines.append(f"{results[0]['rounds']} rounds of {results[0]['steps']} steps per variant.")
