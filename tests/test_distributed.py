@@ -202,16 +202,18 @@ def _logged(run: Path, split: str) -> list[dict]:
     return [r for r in rows if r.get("split") == split]
 
 
-def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs):
+@pytest.mark.parametrize("rvs_batch", [2, 1])
+def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs, rvs_batch):
     """apr.balance_on = "head": the head gradients reduced per term and the whole gradient once
-    give two processes the single process's run."""
+    give two processes the single process's run; with one RVS view a step, the rank without
+    it takes two passes where the other (and the single process) takes one."""
     base, config = scene
     nerf = nerf_runs[0]
     apr = ["apr", "train", "--config", str(config), "--run-dir", str(nerf), "--set",
-           "apr.balance_on=head"]
-    _single([*apr, "--set", "apr.run_name=head_a"], base)
-    _torchrun(2, [*apr, "--set", "apr.run_name=head_b"], base)
-    one, two = nerf / "head_a", nerf / "head_b"
+           "apr.balance_on=head", "--set", f"apr.rvs_batch={rvs_batch}"]
+    _single([*apr, "--set", f"apr.run_name=head_a{rvs_batch}"], base)
+    _torchrun(2, [*apr, "--set", f"apr.run_name=head_b{rvs_batch}"], base)
+    one, two = nerf / f"head_a{rvs_batch}", nerf / f"head_b{rvs_batch}"
     _assert_same(_params(ckpt.latest_checkpoint(one)), _params(ckpt.latest_checkpoint(two)),
                  "apr head", APR_OFF, RARE_APR)
     t1, t2 = _logged(one, "train"), _logged(two, "train")
