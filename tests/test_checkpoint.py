@@ -114,6 +114,7 @@ def test_read_tensors_cpu_and_dtype(tmp_path: Path) -> None:
     checkpoint.save_checkpoint(path, {"a": t64, "b.nc": nc, "s": torch.tensor(7, dtype=torch.int64)})
     out = checkpoint.read_tensors(path)
     assert set(out) == {"a", "b.nc", "s"}
+    assert sorted(checkpoint.read_names(path)) == sorted(out)  # the header's names alone
     assert out["a"].dtype == torch.float64 and torch.equal(out["a"], t64)
     assert out["b.nc"].dtype == torch.int32 and torch.equal(out["b.nc"], nc)
     assert out["s"].shape == () and out["s"].item() == 7

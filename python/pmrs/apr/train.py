@@ -554,18 +554,17 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         target = cache.posemaps(nerf, cfg, data, idx, device)
         renders.append(("posemap", pose, data.train_hist[idx].to(device), posemap_loss,
                         target))
-    if w["rvs"] > 0 or w["rvs_posemap"] > 0:
-        if j:
-            if r_out is None:
-                r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
-            terms["rvs"] = pose_loss(r_out.pose, p.c2w[j].to(device))
-            if w["rvs_posemap"] > 0:
-                pose = (_decoupled(r_out.pose, p.c2w[j].to(device),
-                                   rvs_rot_rows[ctx.share(len(j_all))])
-                        if a.posemap_decouple else r_out.pose)
-                target = p.posemaps(nerf, cfg, data, j, device)
-                renders.append(("rvs_posemap", pose, p.hist[j].to(device),
-                                posemap_l2_loss, target))
+    if j:  # RVS views this step (and on this rank)
+        if r_out is None:
+            r_out = apr(p.renders(nerf, cfg, data, j, device), train=False)
+        rvs_c2w = p.c2w[j].to(device)
+        terms["rvs"] = pose_loss(r_out.pose, rvs_c2w)
+        if w["rvs_posemap"] > 0:
+            pose = (_decoupled(r_out.pose, rvs_c2w, rvs_rot_rows[ctx.share(len(j_all))])
+                    if a.posemap_decouple else r_out.pose)
+            target = p.posemaps(nerf, cfg, data, j, device)
+            renders.append(("rvs_posemap", pose, p.hist[j].to(device), posemap_l2_loss,
+                            target))
     if a.balance_on == "head":
         # Every term reaches the network through a pose output (L_image, which reads the
         # features, is ruled out by the config's check).
@@ -963,7 +962,7 @@ def _check_resumed_average(run_dir: Path, averaged: bool, key: str, decay: float
     if latest is None:
         return
     try:
-        names = ckpt.read_tensors(latest)
+        names = ckpt.read_names(latest)
     except (CheckpointError, OSError):
         return
     has = any(k.startswith(_Ema.PREFIX) for k in names)

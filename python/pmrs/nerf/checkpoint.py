@@ -72,6 +72,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "read_tensors",
+    "read_names",
     "read_state",
     "checkpoint_path",
     "latest_checkpoint",
@@ -447,6 +448,18 @@ def read_tensors(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     """
     with _Reader(path) as reader:
         return {name: reader.tensor(_MODEL + name) for name in reader.model_names()}
+
+
+def read_names(path: str | os.PathLike[str]) -> list[str]:
+    """The names of a checkpoint's model tensors (without the ``model/`` prefix), read from
+    the file's header only, as :func:`read_tensors` would key them.
+
+    Raises:
+        pmrs.PmFileNotFoundError: ``path`` does not exist.
+        pmrs.CheckpointError: the file is not a pmrs checkpoint.
+    """
+    with _Reader(path) as reader:
+        return reader.model_names()
 
 
 def read_state(path: str | os.PathLike[str]) -> dict[str, Any]:
