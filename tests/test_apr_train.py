@@ -676,3 +676,99 @@ def test_cli_errors(tmp_path):
                         str(tmp_path / "none"), "--no-progress"], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and "no NeRF checkpoint" in r.stderr
+
+
+@pytest.mark.parametrize("project", [False, True])
+def test_loss_balancing_per_pose_block(project):
+    """_optimise_on_head(blocks=True) (apr.balance_blocks): the rule applied to the rotation
+    entries and to the translation entries of the poses separately, each against L_pose's
+    gradient in its block; checked against the rule written out on autograd's head gradients
+    of the terms taken through one block at a time (the other block's entries detached), and
+    the step's gradient of every parameter against autograd on the sum of those terms with
+    each block's coefficients."""
+    torch.manual_seed(11)
+    v = torch.randn(5, 3, requires_grad=True)
+    w = torch.randn(12, 5, requires_grad=True)
+    b = torch.randn(12, requires_grad=True)
+    x, xr = torch.randn(4, 3), torch.randn(2, 3)
+    target, t3 = torch.randn(4, 12), torch.randn(2, 12)
+    rot = torch.zeros(12, dtype=torch.bool)
+    rot[list(T.POSE12_ROTATION)] = True
+    # L_pose mostly rotation, the PoseMap term mostly translation, and opposing L_pose in the
+    # rotation block (a conflict to project there), as measured on lego's head gradients.
+    scale = torch.where(rot, 1.0, 0.05)
+    pm_scale = torch.where(rot, -0.5, 40.0) * torch.rand(12)  # per entry: not parallel
+
+    def outputs():
+        return (torch.tanh(x @ v.T) @ w.T + b, torch.tanh(xr @ v.T) @ w.T + b)
+
+    def terms(pose, r_pose):
+        return {"pose": (((pose - target) * scale) ** 2).mean(),
+                "posemap": (((pose - target) ** 2) * pm_scale).mean(),
+                "rvs_posemap": 5.0 * ((r_pose - t3) ** 2).mean()}
+
+    def through_block(p, m):
+        return torch.where(m, p, p.detach())
+
+    weights = {"pose": 1.0, "posemap": 2.0, "rvs_posemap": 0.5}
+    head, ratio = [w, b], 0.5
+    mult: dict[str, dict[str, float]] = {}
+    hg_all: dict[str, dict[str, torch.Tensor]] = {}
+    for name, m in (("rot", rot), ("trans", ~rot)):
+        pose, r_pose = outputs()
+        tb = terms(through_block(pose, m), through_block(r_pose, m))
+        hg = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
+            weights[k] * t, head, retain_graph=True)]) for k, t in tb.items()}
+        hg_all[name] = hg
+        gp = hg["pose"]
+        mu = {"pose": 1.0}
+        for k in ("posemap", "rvs_posemap"):
+            g, c = hg[k], 0.0
+            dot = float(g @ gp)
+            if project and dot < 0:
+                c = dot / float(gp @ gp)
+                g = g - c * gp
+            mu[k] = min(1.0, ratio * float(gp.norm()) / float(g.norm()))
+            mu["pose"] -= mu[k] * c
+        mult[name] = mu
+    assert float(hg_all["rot"]["posemap"] @ hg_all["rot"]["pose"]) < 0
+    # The blocks' bounds differ: one bound on the whole pose would not give these.
+    assert mult["rot"]["posemap"] != pytest.approx(mult["trans"]["posemap"])
+    pose, r_pose = outputs()
+    tot = sum(mult[name][k] * weights[k] * t
+              for name, m in (("rot", rot), ("trans", ~rot))
+              for k, t in terms(through_block(pose, m), through_block(r_pose, m)).items())
+    want = torch.autograd.grad(tot, [v, w, b])
+    opt = torch.optim.SGD([v, w, b], lr=0.0)
+    pose, r_pose = outputs()
+    stats = T._optimise_on_head(opt, terms(pose, r_pose), weights,
+                                {"pose": pose, "posemap": pose, "rvs_posemap": r_pose}, head,
+                                0.0, ratio, project=project, blocks=True)
+    for p, g in zip([v, w, b], want):
+        torch.testing.assert_close(p.grad, g)
+    for k in weights:
+        norms = [stats[f"gnorm_{k}_{name}"] for name in T.BLOCK_NAMES]
+        assert stats[f"gnorm_{k}"] == pytest.approx(sum(n * n for n in norms) ** 0.5, rel=1e-6)
+        if k != "pose":
+            for name in T.BLOCK_NAMES:
+                assert stats[f"share_{k}_{name}"] <= ratio * (1 + 1e-9)
+                assert stats[f"scale_{k}_{name}"] == pytest.approx(mult[name][k], rel=1e-6)
+            assert ("projected_" + k in stats) == project
+    # The blocks' head gradients sum to the whole head gradient (disjoint rows), and the
+    # totals' cosine is that of the whole gradients.
+    pose, r_pose = outputs()
+    whole = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
+        weights[k] * t, head, retain_graph=True)]) for k, t in terms(pose, r_pose).items()}
+    torch.testing.assert_close(hg_all["rot"]["posemap"] + hg_all["trans"]["posemap"],
+                               whole["posemap"])
+    assert stats["cos_posemap"] == pytest.approx(float(
+        whole["posemap"] @ whole["pose"] / (whole["posemap"].norm() * whole["pose"].norm())),
+        rel=1e-5)
+
+
+def test_balance_blocks_needs_the_head_rule():
+    with pytest.raises(pmrs.ConfigError, match=r"apr\.balance_blocks.*apr\.balance_on"):
+        cfgmod.load_config(overrides=["apr.balance_blocks=true"])
+    c = cfgmod.load_config(overrides=["apr.balance_blocks=true", "apr.balance_on=head",
+                                      "apr.w_image=0"])
+    assert c.apr.balance_blocks

@@ -575,7 +575,8 @@ def _apr_step(apr, nerf, cfg, data, opt, step, device, cache: _Views, pool: _Rvs
         named = apr.named_parameters()
         stats = _optimise_on_head(opt, terms, w, through, [named[n] for n in POSE_HEAD],
                                   a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
-                                  project=a.project_conflicts, given=given)
+                                  project=a.project_conflicts, given=given,
+                                  blocks=a.balance_blocks)
     else:
         _posemap_terms(nerf, cfg, data, renders, terms, w, {}, merge=False)
         stats = _optimise(opt, terms, w, a.grad_clip, a.max_grad_ratio, ctx=ctx, frac=frac,
@@ -751,6 +752,8 @@ class _Rule:
         # Cosine of each term's gradient to L_pose's (before any projection): > 0 helps
         # L_pose, < 0 fights it.
         self.cos: dict[str, float] = {}
+        self.dot: dict[str, float] = {}
+        self.raw = dict(norms)  # before any projection
         self.projected: dict[str, float] = {}
         self.coef: dict[str, float] = {}
         if ref is not None and float(ref) > 0:
@@ -760,6 +763,7 @@ class _Rule:
                     continue
                 dot = sum(float((a.detach() * b.detach()).sum()) for a, b in zip(per[k], gp)
                           if a is not None and b is not None)
+                self.dot[k] = dot
                 self.cos[k] = dot / (float(norms[k]) * float(ref))
                 if project and k in balanced:
                     self.projected[k] = 1.0 if dot < 0 else 0.0
@@ -789,7 +793,7 @@ def _begin(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
 
 
 def _step(opt, params: list[torch.Tensor], terms: dict[str, torch.Tensor],
-          weights: dict[str, float], active: list[str], rule: _Rule, clip: float,
+          weights: dict[str, float], active: list[str], rule: _Rule | _Blocks, clip: float,
           ctx: Context, frac: dict[str, float] | None) -> dict[str, float]:
     """Clip the gradients in ``p.grad``, step, and the statistics of :func:`_optimise`."""
     with_grad = [p for p in params if p.grad is not None]
@@ -815,13 +819,56 @@ def _step(opt, params: list[torch.Tensor], terms: dict[str, torch.Tensor],
     return stats
 
 
+def _block_masks(like: torch.Tensor) -> list[torch.Tensor]:
+    """``apr.balance_blocks``: 0/1 masks ``[12]`` (dtype and device of ``like``) of the
+    rotation entries and of the translation entries of a pose's 12 numbers."""
+    rot = torch.zeros(12, dtype=like.dtype, device=like.device)
+    rot[list(POSE12_ROTATION)] = 1.0
+    return [rot, 1.0 - rot]
+
+
+BLOCK_NAMES = ("rot", "trans")
+"""Suffixes of the per-block statistics of ``apr.balance_blocks`` (:func:`_optimise_on_head`)."""
+
+
+class _Blocks:
+    """The statistics of :func:`_step` for the rules of several blocks (``apr.balance_blocks``):
+    each term's gradient is the sum of its blocks' (orthogonal: disjoint rows of the pose head),
+    so its norm is the root of the blocks' squared norms, its cosine to L_pose's the blocks'
+    summed dot products over the two norms, and its effective scale the norm of its scaled
+    blocks over its norm."""
+
+    def __init__(self, rules: list[_Rule], active: list[str]) -> None:
+        def total(norms: list[float]) -> float:
+            return sum(n * n for n in norms) ** 0.5
+
+        self.norms = {k: torch.tensor(total([float(r.norms[k]) for r in rules]))
+                      for k in active}
+        refs = [float(r.ref) for r in rules if r.ref is not None]
+        self.ref = torch.tensor(total(refs)) if len(refs) == len(rules) else None
+        self.scale: dict[str, float] = {}
+        for k in active:
+            n = float(self.norms[k])
+            self.scale[k] = (total([r.scale[k] * float(r.norms[k]) for r in rules]) / n
+                             if n > 0 else 1.0)
+        self.cos: dict[str, float] = {}
+        if self.ref is not None and float(self.ref) > 0:
+            for k in active:
+                raw = total([float(r.raw[k]) for r in rules])
+                if k != "pose" and any(k in r.dot for r in rules) and raw > 0:
+                    self.cos[k] = sum(r.dot.get(k, 0.0) for r in rules) / (raw * float(self.ref))
+        self.projected = {k: max(r.projected.get(k, 0.0) for r in rules)
+                          for k in active if any(k in r.projected for r in rules)}
+
+
 def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],
                       through: dict[str, torch.Tensor], head: list[torch.Tensor], clip: float,
                       max_ratio: float, *, ctx: Context | None = None,
                       frac: dict[str, float] | None = None,
                       balanced: tuple[str, ...] = BALANCED_TERMS,
                       project: bool = False,
-                      given: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
+                      given: dict[str, torch.Tensor] | None = None,
+                      blocks: bool = False) -> dict[str, float]:
     """:func:`_optimise`'s rule (bound, projection, the same statistics) measured on the
     gradient of the pose head's parameters ``head`` instead of all parameters, with one
     backward pass through the network for the whole step (``apr.balance_on = "head"``).
@@ -835,38 +882,69 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     part of that gradient is what the rule saw; the rest of the network follows the same
     coefficients. Distributed: the head gradients are reduced per term, the whole gradient once
     after the backward pass. ``given``: terms whose gradient at ``through[k]`` (of
-    ``weights[k] * L_k``) was already taken (:func:`_posemap_terms`' one render)."""
+    ``weights[k] * L_k``) was already taken (:func:`_posemap_terms`' one render).
+
+    ``blocks`` (``apr.balance_blocks``): the rule is applied to the rotation entries and to the
+    translation entries of the poses separately (the head's rows of each block: ``o_k`` masked
+    to the block), each block with its own bound against L_pose's gradient in that block, its
+    own projection and coefficients; the backward pass takes ``o_k`` times each block's
+    coefficient on its entries. Besides the totals (:class:`_Blocks`), the statistics then
+    hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>`` and ``cos_k_<b>`` (``b``
+    in :data:`BLOCK_NAMES`)."""
     ctx = ctx or Context()
     given = given or {}
     active, params = _begin(opt, terms, weights, frac)
     at_output: dict[str, torch.Tensor] = {}
-    per: dict[str, Any] = {}
+    masks: list[torch.Tensor | None] = list(_block_masks(head[0])) if blocks else [None]
+    per: list[dict[str, Any]] = [{} for _ in masks]
     for k in active:
         o = given.get(k)
         if o is None and k in terms and terms[k].requires_grad:
             (o,) = torch.autograd.grad(weights[k] * terms[k], through[k], retain_graph=True,
                                        allow_unused=True)
-        h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
         if o is not None:
             at_output[k] = o
-            h = torch.autograd.grad(through[k], head, grad_outputs=o, retain_graph=True,
-                                    allow_unused=True)
-        per[k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
-    rule = _Rule(per, active, balanced, max_ratio, project)
-    mult = {k: rule.scale[k] for k in active}
-    if "pose" in mult:
-        mult["pose"] = 1.0 - sum(rule.scale[k] * c for k, c in rule.coef.items())
+        for b, m in enumerate(masks):
+            h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
+            if o is not None:
+                h = torch.autograd.grad(through[k], head,
+                                        grad_outputs=o if m is None else o * m,
+                                        retain_graph=True, allow_unused=True)
+            per[b][k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
+    rules = [_Rule(p, active, balanced, max_ratio, project) for p in per]
+    mults = []
+    for rule in rules:
+        mult = {k: rule.scale[k] for k in active}
+        if "pose" in mult:
+            mult["pose"] = 1.0 - sum(rule.scale[k] * c for k, c in rule.coef.items())
+        mults.append(mult)
     outs: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     for k, o in at_output.items():
-        w = mult[k] * (frac[k] if ctx.active and frac else 1.0)
+        f = frac[k] if ctx.active and frac else 1.0
+        if len(masks) == 1:
+            g = o * (mults[0][k] * f)
+        else:
+            g = o * sum(m * (mult[k] * f) for m, mult in zip(masks, mults) if m is not None)
         t = through[k]
         prev = outs.get(id(t))
-        outs[id(t)] = (t, o * w if prev is None else prev[1] + o * w)
+        outs[id(t)] = (t, g if prev is None else prev[1] + g)
     if outs:
         torch.autograd.backward([t for t, _ in outs.values()], [g for _, g in outs.values()])
     if ctx.active:
         ctx.reduce_param_grads(params, 1.0)
-    return _step(opt, params, terms, weights, active, rule, clip, ctx, frac)
+    if not blocks:
+        return _step(opt, params, terms, weights, active, rules[0], clip, ctx, frac)
+    stats = _step(opt, params, terms, weights, active, _Blocks(rules, active), clip, ctx, frac)
+    for name, rule in zip(BLOCK_NAMES, rules):
+        ref = rule.ref
+        for k in active:
+            stats[f"gnorm_{k}_{name}"] = float(rule.norms[k])
+            stats[f"scale_{k}_{name}"] = rule.scale[k]
+            if ref is not None and float(ref) > 0:
+                stats[f"share_{k}_{name}"] = rule.scale[k] * float(rule.norms[k]) / float(ref)
+            if k in rule.cos:
+                stats[f"cos_{k}_{name}"] = rule.cos[k]
+    return stats
 
 
 def _optimise(opt, terms: dict[str, torch.Tensor], weights: dict[str, float],

@@ -122,6 +122,15 @@ class AprConfig(Section):
     head's gradients gave; needs ``w_image = 0``, whose gradient reads the features instead).
     The logged ``gnorm_k`` / ``cos_k`` are then the head's. APR training only; PMNet_ud keeps
     ``"parameters"``. Measured in BENCHMARKS.md (*issue 14*)."""
+    balance_blocks: bool = False
+    """Loss balancing per block (with ``balance_on = "head"``): the rules (``max_grad_ratio``,
+    ``project_conflicts``) are applied to the rotation entries and to the translation entries
+    of the pose separately, each bounded against L_pose's gradient in the same block (the pose
+    head's rows of that block), instead of once to the whole pose. Measured on lego: L_pose's
+    head gradient is mostly rotation (about 0.09 against 0.015) and L_posemap's mostly
+    translation (about 8 against 30), so one bound on the whole lets the PoseMap term
+    outweigh L_pose about 3x in translation and reach about a seventh of it in rotation
+    (BENCHMARKS.md, *issue 14*). Logged per block as ``share_<term>_rot`` / ``_trans``."""
     posemap_decouple: bool = False
     """The PoseMap terms per block: each image's PoseMap is rendered at the predicted rotation
     with the target's translation or at the predicted translation with the target's rotation
@@ -184,6 +193,11 @@ class AprConfig(Section):
     """Sub-folder of ``run_dir`` for this APR run."""
 
     def _cross_check(self) -> None:
+        if self.balance_blocks and self.balance_on != "head":
+            raise ConfigError(
+                f"apr.balance_blocks: the per-block rule splits the pose head's gradient, so it "
+                f"needs apr.balance_on = \"head\", got apr.balance_on = "
+                f"\"{self.balance_on}\"")
         if self.balance_on == "head" and self.w_image > 0:
             raise ConfigError(
                 f"apr.balance_on: \"head\" measures each term on the pose head, which "
