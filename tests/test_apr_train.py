@@ -678,14 +678,15 @@ def test_cli_errors(tmp_path):
     assert r.returncode == 2 and "no NeRF checkpoint" in r.stderr
 
 
-@pytest.mark.parametrize("project", [False, True])
-def test_loss_balancing_per_pose_block(project):
-    """_optimise_on_head(blocks=True) (apr.balance_blocks): the rule applied to the rotation
-    entries and to the translation entries of the poses separately, each against L_pose's
-    gradient in its block; checked against the rule written out on autograd's head gradients
-    of the terms taken through one block at a time (the other block's entries detached), and
-    the step's gradient of every parameter against autograd on the sum of those terms with
-    each block's coefficients."""
+@pytest.mark.parametrize("mode,project", [("all", False), ("all", True),
+                                          ("projection", True)])
+def test_loss_balancing_per_pose_block(mode, project):
+    """_optimise_on_head(blocks=...) (apr.balance_blocks): the projection per block (a block
+    of a term opposing L_pose's same block), and the bound per block (``"all"``, each against
+    L_pose's gradient in its block) or on the whole (``"projection"``); checked against the
+    rule written out on autograd's head gradients of the terms taken through one block at a
+    time (the other block's entries detached), and the step's gradient of every parameter
+    against autograd on the sum of those terms with each block's coefficients."""
     torch.manual_seed(11)
     v = torch.randn(5, 3, requires_grad=True)
     w = torch.randn(12, 5, requires_grad=True)
@@ -695,8 +696,9 @@ def test_loss_balancing_per_pose_block(project):
     rot = torch.zeros(12, dtype=torch.bool)
     rot[list(T.POSE12_ROTATION)] = True
     # L_pose mostly rotation, the PoseMap term mostly translation, and opposing L_pose in the
-    # rotation block (a conflict to project there), as measured on lego's head gradients.
-    scale = torch.where(rot, 1.0, 0.05)
+    # rotation block (a conflict to project there) while agreeing on the whole, as measured
+    # on fox's head gradients.
+    scale = torch.where(rot, 1.0, 0.3)
     pm_scale = torch.where(rot, -0.5, 40.0) * torch.rand(12)  # per entry: not parallel
 
     def outputs():
@@ -712,55 +714,73 @@ def test_loss_balancing_per_pose_block(project):
 
     weights = {"pose": 1.0, "posemap": 2.0, "rvs_posemap": 0.5}
     head, ratio = [w, b], 0.5
-    mult: dict[str, dict[str, float]] = {}
-    hg_all: dict[str, dict[str, torch.Tensor]] = {}
-    for name, m in (("rot", rot), ("trans", ~rot)):
+    blocks = {"rot": rot, "trans": ~rot}
+    hg: dict[str, dict[str, torch.Tensor]] = {}
+    for name, m in blocks.items():
         pose, r_pose = outputs()
         tb = terms(through_block(pose, m), through_block(r_pose, m))
-        hg = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
+        hg[name] = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
             weights[k] * t, head, retain_graph=True)]) for k, t in tb.items()}
-        hg_all[name] = hg
-        gp = hg["pose"]
-        mu = {"pose": 1.0}
+    pose, r_pose = outputs()
+    whole = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
+        weights[k] * t, head, retain_graph=True)]) for k, t in terms(pose, r_pose).items()}
+    # The blocks' head gradients sum to the whole (disjoint rows); the conflict is the
+    # rotation block's alone.
+    torch.testing.assert_close(hg["rot"]["posemap"] + hg["trans"]["posemap"], whole["posemap"])
+    assert float(hg["rot"]["posemap"] @ hg["rot"]["pose"]) < 0
+    assert float(whole["posemap"] @ whole["pose"]) > 0
+    # The rule written out: projection per block, then the bound.
+    proj: dict[str, dict[str, torch.Tensor]] = {n: {} for n in blocks}
+    coef: dict[str, dict[str, float]] = {n: {} for n in blocks}
+    for name in blocks:
+        gp = hg[name]["pose"]
         for k in ("posemap", "rvs_posemap"):
-            g, c = hg[k], 0.0
+            g, c = hg[name][k], 0.0
             dot = float(g @ gp)
             if project and dot < 0:
                 c = dot / float(gp @ gp)
                 g = g - c * gp
-            mu[k] = min(1.0, ratio * float(gp.norm()) / float(g.norm()))
-            mu["pose"] -= mu[k] * c
+            proj[name][k], coef[name][k] = g, c
+    mult: dict[str, dict[str, float]] = {}
+    for name in blocks:
+        mu = {}
+        for k in ("posemap", "rvs_posemap"):
+            if mode == "all":
+                mu[k] = min(1.0, ratio * float(hg[name]["pose"].norm())
+                            / float(proj[name][k].norm()))
+            else:
+                n = sum(float(proj[o][k].norm()) ** 2 for o in blocks) ** 0.5
+                mu[k] = min(1.0, ratio * float(whole["pose"].norm()) / n)
+        mu["pose"] = 1.0 - sum(mu[k] * coef[name][k] for k in ("posemap", "rvs_posemap"))
         mult[name] = mu
-    assert float(hg_all["rot"]["posemap"] @ hg_all["rot"]["pose"]) < 0
-    # The blocks' bounds differ: one bound on the whole pose would not give these.
-    assert mult["rot"]["posemap"] != pytest.approx(mult["trans"]["posemap"])
+    if mode == "all":  # the blocks' bounds differ: one bound on the whole would not give them
+        assert mult["rot"]["posemap"] != pytest.approx(mult["trans"]["posemap"])
     pose, r_pose = outputs()
-    tot = sum(mult[name][k] * weights[k] * t
-              for name, m in (("rot", rot), ("trans", ~rot))
+    tot = sum(mult[name][k] * weights[k] * t for name, m in blocks.items()
               for k, t in terms(through_block(pose, m), through_block(r_pose, m)).items())
     want = torch.autograd.grad(tot, [v, w, b])
     opt = torch.optim.SGD([v, w, b], lr=0.0)
     pose, r_pose = outputs()
     stats = T._optimise_on_head(opt, terms(pose, r_pose), weights,
                                 {"pose": pose, "posemap": pose, "rvs_posemap": r_pose}, head,
-                                0.0, ratio, project=project, blocks=True)
+                                0.0, ratio, project=project, blocks=mode)
     for p, g in zip([v, w, b], want):
         torch.testing.assert_close(p.grad, g)
+    assert tuple(blocks) == T.BLOCK_NAMES
     for k in weights:
-        norms = [stats[f"gnorm_{k}_{name}"] for name in T.BLOCK_NAMES]
+        norms = [stats[f"gnorm_{k}_{name}"] for name in blocks]
         assert stats[f"gnorm_{k}"] == pytest.approx(sum(n * n for n in norms) ** 0.5, rel=1e-6)
-        if k != "pose":
-            for name in T.BLOCK_NAMES:
+        if k == "pose":
+            continue
+        assert stats[f"share_{k}"] <= ratio * (1 + 1e-9)
+        for name in blocks:
+            assert stats[f"scale_{k}_{name}"] == pytest.approx(mult[name][k], rel=1e-6)
+            if mode == "all":
                 assert stats[f"share_{k}_{name}"] <= ratio * (1 + 1e-9)
-                assert stats[f"scale_{k}_{name}"] == pytest.approx(mult[name][k], rel=1e-6)
-            assert ("projected_" + k in stats) == project
-    # The blocks' head gradients sum to the whole head gradient (disjoint rows), and the
-    # totals' cosine is that of the whole gradients.
-    pose, r_pose = outputs()
-    whole = {k: torch.cat([g.reshape(-1) for g in torch.autograd.grad(
-        weights[k] * t, head, retain_graph=True)]) for k, t in terms(pose, r_pose).items()}
-    torch.testing.assert_close(hg_all["rot"]["posemap"] + hg_all["trans"]["posemap"],
-                               whole["posemap"])
+        assert ("projected_" + k in stats) == project
+    if project:
+        assert stats["projected_posemap"] == 1.0 and stats["cos_posemap_rot"] < 0
+    # The totals' cosine is that of the whole (unprojected) gradients.
     assert stats["cos_posemap"] == pytest.approx(float(
         whole["posemap"] @ whole["pose"] / (whole["posemap"].norm() * whole["pose"].norm())),
         rel=1e-5)
@@ -768,7 +788,10 @@ def test_loss_balancing_per_pose_block(project):
 
 def test_balance_blocks_needs_the_head_rule():
     with pytest.raises(pmrs.ConfigError, match=r"apr\.balance_blocks.*apr\.balance_on"):
-        cfgmod.load_config(overrides=["apr.balance_blocks=true"])
-    c = cfgmod.load_config(overrides=["apr.balance_blocks=true", "apr.balance_on=head",
+        cfgmod.load_config(overrides=["apr.balance_blocks=all"])
+    with pytest.raises(pmrs.ConfigError, match="apr.balance_blocks"):
+        cfgmod.load_config(overrides=["apr.balance_blocks=rotation", "apr.balance_on=head",
                                       "apr.w_image=0"])
-    assert c.apr.balance_blocks
+    c = cfgmod.load_config(overrides=["apr.balance_blocks=projection", "apr.balance_on=head",
+                                      "apr.w_image=0"])
+    assert c.apr.balance_blocks == "projection"

@@ -868,7 +868,7 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
                       balanced: tuple[str, ...] = BALANCED_TERMS,
                       project: bool = False,
                       given: dict[str, torch.Tensor] | None = None,
-                      blocks: bool = False) -> dict[str, float]:
+                      blocks: str = "none") -> dict[str, float]:
     """:func:`_optimise`'s rule (bound, projection, the same statistics) measured on the
     gradient of the pose head's parameters ``head`` instead of all parameters, with one
     backward pass through the network for the whole step (``apr.balance_on = "head"``).
@@ -884,18 +884,22 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     after the backward pass. ``given``: terms whose gradient at ``through[k]`` (of
     ``weights[k] * L_k``) was already taken (:func:`_posemap_terms`' one render).
 
-    ``blocks`` (``apr.balance_blocks``): the rule is applied to the rotation entries and to the
-    translation entries of the poses separately (the head's rows of each block: ``o_k`` masked
-    to the block), each block with its own bound against L_pose's gradient in that block, its
-    own projection and coefficients; the backward pass takes ``o_k`` times each block's
-    coefficient on its entries. Besides the totals (:class:`_Blocks`), the statistics then
-    hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>`` and ``cos_k_<b>`` (``b``
-    in :data:`BLOCK_NAMES`)."""
+    ``blocks`` (``apr.balance_blocks``): ``"none"``, the rule on the whole pose; ``"all"``, the
+    rule applied to the rotation entries and to the translation entries of the poses separately
+    (the head's rows of each block: ``o_k`` masked to the block), each block with its own bound
+    against L_pose's gradient in that block, its own projection and coefficients;
+    ``"projection"``, the projection per block (a block of a term that opposes L_pose's same
+    block loses its component along it) and one bound per term on the whole, from the norm of
+    its projected blocks against L_pose's whole gradient. The backward pass takes ``o_k`` times
+    each block's coefficient on its entries. Besides the totals (:class:`_Blocks`), the
+    statistics then hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>`` and
+    ``cos_k_<b>`` (``b`` in :data:`BLOCK_NAMES`)."""
     ctx = ctx or Context()
     given = given or {}
     active, params = _begin(opt, terms, weights, frac)
     at_output: dict[str, torch.Tensor] = {}
-    masks: list[torch.Tensor | None] = list(_block_masks(head[0])) if blocks else [None]
+    split = blocks != "none"
+    masks: list[torch.Tensor | None] = list(_block_masks(head[0])) if split else [None]
     per: list[dict[str, Any]] = [{} for _ in masks]
     for k in active:
         o = given.get(k)
@@ -911,7 +915,18 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
                                         grad_outputs=o if m is None else o * m,
                                         retain_graph=True, allow_unused=True)
             per[b][k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
-    rules = [_Rule(p, active, balanced, max_ratio, project) for p in per]
+    rules = [_Rule(p, active, balanced, max_ratio if blocks != "projection" else 0.0,
+                   project) for p in per]
+    refs = [float(r.ref) for r in rules if r.ref is not None]
+    if blocks == "projection" and max_ratio > 0 and len(refs) == len(rules):
+        # Projected per block, bounded on the whole pose: one scale per term from the norms
+        # of its projected blocks against L_pose's whole gradient.
+        ref = sum(x * x for x in refs) ** 0.5
+        for k in active:
+            n = sum(float(r.norms[k]) ** 2 for r in rules) ** 0.5
+            if k in balanced and n > 0:
+                for r in rules:
+                    r.scale[k] = min(1.0, max_ratio * ref / n)
     mults = []
     for rule in rules:
         mult = {k: rule.scale[k] for k in active}
@@ -932,7 +947,7 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
         torch.autograd.backward([t for t, _ in outs.values()], [g for _, g in outs.values()])
     if ctx.active:
         ctx.reduce_param_grads(params, 1.0)
-    if not blocks:
+    if not split:
         return _step(opt, params, terms, weights, active, rules[0], clip, ctx, frac)
     stats = _step(opt, params, terms, weights, active, _Blocks(rules, active), clip, ctx, frac)
     for name, rule in zip(BLOCK_NAMES, rules):

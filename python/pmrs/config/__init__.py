@@ -127,7 +127,7 @@ A complete file (these are the defaults, i.e. DFNet's numbers; every key is writ
     max_grad_ratio = 0.5          # each auxiliary term's gradient <= this x L_pose's; 0: off
     project_conflicts = false     # remove a bounded term's component opposing L_pose's
     balance_on = "parameters"     # where the rules measure gradients: "parameters" | "head"
-    balance_blocks = false        # the rules per pose block (rotation, translation); head only
+    balance_blocks = "none"       # rules per pose block: "none" | "projection" | "all"; head only
     posemap_decouple = false      # PoseMap terms per block: predicted R with true t, or vice versa
     downsample = 1                # the APR reads the images at 1/k of the NeRF-P's
     render_downsample = 1         # renders for L_image / RVS at 1/k resolution

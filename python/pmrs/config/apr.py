@@ -40,6 +40,7 @@ class AprConfig(Section):
         "backbone": one_of(("compact", "vgg16_bn", "vgg16")),
         "max_grad_ratio": ge(0, "a number"),
         "balance_on": one_of(("parameters", "head")),
+        "balance_blocks": one_of(("none", "projection", "all")),
         "render_downsample": ge(1),
         "downsample": ge(1),
         "image_pairs": ((lambda v: v == 0 or v >= 2), "0 (the whole batch) or an integer >= 2"),
@@ -122,15 +123,17 @@ class AprConfig(Section):
     head's gradients gave; needs ``w_image = 0``, whose gradient reads the features instead).
     The logged ``gnorm_k`` / ``cos_k`` are then the head's. APR training only; PMNet_ud keeps
     ``"parameters"``. Measured in BENCHMARKS.md (*issue 14*)."""
-    balance_blocks: bool = False
-    """Loss balancing per block (with ``balance_on = "head"``): the rules (``max_grad_ratio``,
-    ``project_conflicts``) are applied to the rotation entries and to the translation entries
-    of the pose separately, each bounded against L_pose's gradient in the same block (the pose
-    head's rows of that block), instead of once to the whole pose. Measured on lego: L_pose's
-    head gradient is mostly rotation (about 0.09 against 0.015) and L_posemap's mostly
-    translation (about 8 against 30), so one bound on the whole lets the PoseMap term
-    outweigh L_pose about 3x in translation and reach about a seventh of it in rotation
-    (BENCHMARKS.md, *issue 14*). Logged per block as ``share_<term>_rot`` / ``_trans``."""
+    balance_blocks: str = "none"
+    """Loss balancing per pose block (with ``balance_on = "head"``): ``"none"``, the rules
+    (``max_grad_ratio``, ``project_conflicts``) on the whole pose; ``"projection"``, the
+    projection per block (a term's rotation or translation block that opposes L_pose's same
+    block loses its component along it; the bound stays on the whole pose); ``"all"``, both
+    rules per block, each block bounded against L_pose's gradient in that block. Measured on
+    the pose head's gradients (BENCHMARKS.md, *issue 14*): L_pose's is mostly rotation on lego
+    (about 0.09 against 0.015), L_posemap's mostly translation on both scenes (about 3x its
+    rotation block), and on fox L_posemap's rotation block opposes L_pose's (cosine -0.4 to
+    -0.9) while the whole agrees, which a projection on the whole leaves in. Logged per
+    block as ``share_<term>_rot`` / ``_trans`` and ``cos_<term>_rot`` / ``_trans``."""
     posemap_decouple: bool = False
     """The PoseMap terms per block: each image's PoseMap is rendered at the predicted rotation
     with the target's translation or at the predicted translation with the target's rotation
@@ -193,10 +196,10 @@ class AprConfig(Section):
     """Sub-folder of ``run_dir`` for this APR run."""
 
     def _cross_check(self) -> None:
-        if self.balance_blocks and self.balance_on != "head":
+        if self.balance_blocks != "none" and self.balance_on != "head":
             raise ConfigError(
-                f"apr.balance_blocks: the per-block rule splits the pose head's gradient, so it "
-                f"needs apr.balance_on = \"head\", got apr.balance_on = "
+                f"apr.balance_blocks: \"{self.balance_blocks}\" splits the pose head's "
+                f"gradient, so it needs apr.balance_on = \"head\", got apr.balance_on = "
                 f"\"{self.balance_on}\"")
         if self.balance_on == "head" and self.w_image > 0:
             raise ConfigError(
