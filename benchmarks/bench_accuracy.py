@@ -91,13 +91,9 @@ COMMON = [
     # BENCHMARKS.md) 0.307 / 4.07 deg against 0.321 / 3.96 with the rules on every parameter,
     # whose ratios and signs the head's follow (median ratio 0.997-1.003, same sign every step).
     "apr.balance_on=head",
-    # The projection per pose block: a term's rotation or translation block that opposes
-    # L_pose's same block loses its component along it (the bound stays on the whole pose).
-    # Measured on the pose head's gradients: L_posemap's rotation block opposed L_pose's in
-    # 41 % of lego's steps and on fox at cosine -0.4 to -0.9 while the whole agreed. Chosen on
-    # the training-split validation frames (3 seeds, BENCHMARKS.md, issue 14, 2026-12-24):
-    # lego Exp. 4 0.174 / 2.52 deg -> 0.157 / 2.36, fox 0.184 / 2.39 -> 0.198 / 2.14 (5 frames).
-    "apr.balance_blocks=projection",
+    # apr.balance_blocks stays "none": "projection" (the projection per pose block) was better
+    # on lego's validation frames over seeds 0-2 (Exp. 4 0.174 / 2.52 -> 0.157 / 2.36) and worse
+    # over seeds 0-5 (0.182 / 2.70 -> 0.200 / 2.82; BENCHMARKS.md, issue 14, 2026-12-24).
     "finetune.select=last", "finetune.lr=1e-4",
 ]
 

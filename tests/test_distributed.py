@@ -202,15 +202,17 @@ def _logged(run: Path, split: str) -> list[dict]:
     return [r for r in rows if r.get("split") == split]
 
 
-@pytest.mark.parametrize("rvs_batch", [2, 1])
-def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs, rvs_batch):
+@pytest.mark.parametrize("rvs_batch,blocks", [(2, "none"), (1, "projection")])
+def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs, rvs_batch, blocks):
     """apr.balance_on = "head": the head gradients reduced per term and the whole gradient once
     give two processes the single process's run; with one RVS view a step, the rank without
-    it takes two passes where the other (and the single process) takes one."""
+    it takes two passes where the other (and the single process) takes one; that run also
+    takes the rule per pose block (apr.balance_blocks: each block's head gradients reduced)."""
     base, config = scene
     nerf = nerf_runs[0]
     apr = ["apr", "train", "--config", str(config), "--run-dir", str(nerf), "--set",
-           "apr.balance_on=head", "--set", f"apr.rvs_batch={rvs_batch}"]
+           "apr.balance_on=head", "--set", f"apr.rvs_batch={rvs_batch}",
+           "--set", f"apr.balance_blocks={blocks}"]
     _single([*apr, "--set", f"apr.run_name=head_a{rvs_batch}"], base)
     _torchrun(2, [*apr, "--set", f"apr.run_name=head_b{rvs_batch}"], base)
     one, two = nerf / f"head_a{rvs_batch}", nerf / f"head_b{rvs_batch}"
@@ -218,8 +220,10 @@ def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs, rvs_batch):
                  "apr head", APR_OFF, RARE_APR)
     t1, t2 = _logged(one, "train"), _logged(two, "train")
     assert len(t1) == len(t2) == 4
-    for k in ("L_pose", "L_posemap", "L_rvs_posemap", "gnorm_pose", "gnorm_posemap",
-              "grad_norm"):
+    keys = ["L_pose", "L_posemap", "L_rvs_posemap", "gnorm_pose", "gnorm_posemap", "grad_norm"]
+    if blocks != "none":
+        keys += ["gnorm_posemap_rot", "gnorm_posemap_trans", "cos_posemap_rot"]
+    for k in keys:
         assert t1[0][k] == pytest.approx(t2[0][k], rel=1e-5, abs=1e-9), k
 
 
