@@ -11,7 +11,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from pmrs.errors import CheckpointError, PmFileNotFoundError
+from pmrs.errors import CheckpointError, CheckpointMismatchError, ConfigError, PmFileNotFoundError
 from pmrs.nerf import checkpoint
 
 
@@ -237,23 +237,23 @@ def test_missing_unexpected_and_mismatched_tensors(tmp_path: Path) -> None:
         return {k: v for k, v in (base | overrides).items() if v is not None}
 
     missing = targets(new=torch.zeros(3))
-    with pytest.raises(CheckpointError, match="missing tensors 'new'") as info:
+    with pytest.raises(CheckpointMismatchError, match="missing tensors 'new'") as info:
         checkpoint.load_checkpoint(path, missing)
     assert str(path) in str(info.value)
 
     unexpected = targets()
     del unexpected["old"]
-    with pytest.raises(CheckpointError, match="unexpected tensors 'old'"):
+    with pytest.raises(CheckpointMismatchError, match="unexpected tensors 'old'"):
         checkpoint.load_checkpoint(path, unexpected)
 
     wrong_shape = targets(a=torch.zeros(3, 2))
-    with pytest.raises(CheckpointError, match=r"shape mismatch for 'a' \(expected \[3, 2\], found \[2, 3\]\)"):
+    with pytest.raises(CheckpointMismatchError, match=r"shape mismatch for 'a' \(expected \[3, 2\], found \[2, 3\]\)"):
         checkpoint.load_checkpoint(path, wrong_shape)
     # Nothing was modified by the failed load.
     assert all(not t.any() for t in wrong_shape.values())
 
     wrong_dtype = targets(b=torch.zeros(4, dtype=torch.float64))
-    with pytest.raises(CheckpointError, match=r"dtype mismatch for 'b' \(expected torch.float64, found torch.float32\)"):
+    with pytest.raises(CheckpointMismatchError, match=r"dtype mismatch for 'b' \(expected torch.float64, found torch.float32\)"):
         checkpoint.load_checkpoint(path, wrong_dtype)
 
 
@@ -287,12 +287,12 @@ def test_optimizer_errors(tmp_path: Path) -> None:
     checkpoint.save_checkpoint(path, {"w": w}, {"adam": opt})
 
     other = torch.optim.Adam([torch.nn.Parameter(torch.ones(3))])
-    with pytest.raises(CheckpointError, match="no optimizer 'pose'") as info:
+    with pytest.raises(CheckpointMismatchError, match="no optimizer 'pose'") as info:
         checkpoint.load_checkpoint(path, {"w": w}, {"pose": other})
     assert "'adam'" in str(info.value) and str(path) in str(info.value)
 
     two = torch.optim.Adam([torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2))])
-    with pytest.raises(CheckpointError, match=r"group sizes \[2\], found \[1\]"):
+    with pytest.raises(CheckpointMismatchError, match=r"group sizes \[2\], found \[1\]"):
         checkpoint.load_checkpoint(path, {"w": w}, {"adam": two})
 
 
@@ -348,6 +348,39 @@ def test_latest_and_prune(tmp_path: Path) -> None:
     assert checkpoint.latest_checkpoint(run) == last
     last.unlink()
     assert checkpoint.latest_checkpoint(run) is None
+
+
+def test_resume_sets_aside_unreadable_but_not_mismatched_checkpoints(tmp_path: Path) -> None:
+    """resume_checkpoint: a corrupt newest checkpoint is renamed ``.corrupt`` and the one
+    before it loads; a readable one written for another model is a ConfigError naming the
+    file and the tensors, and no file is renamed or removed."""
+    run = tmp_path / "run"
+    for step in (1, 2):
+        checkpoint.save_checkpoint(checkpoint.checkpoint_path(run, step),
+                                   {"w": torch.full((2,), float(step))},
+                                   state={"global_step": step})
+    newest = checkpoint.checkpoint_path(run, 2)
+    data = newest.read_bytes()
+    # Another model (a tensor it lacks, a shape it has not): nothing is set aside.
+    for tensors, what in (({"w": torch.zeros(2), "v": torch.zeros(1)}, "missing tensors 'v'"),
+                          ({"w": torch.zeros(3)}, "shape mismatch for 'w'")):
+        before = sorted(p.name for p in (run / "checkpoints").iterdir())
+        with pytest.raises(ConfigError, match=what) as info:
+            checkpoint.resume_checkpoint(run, tensors)
+        assert str(newest) in str(info.value) and "fresh run directory" in str(info.value)
+        assert isinstance(info.value.__cause__, CheckpointMismatchError)
+        assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
+        assert newest.read_bytes() == data
+    # The model it was written for loads the newest.
+    w = {"w": torch.zeros(2)}
+    path, state = checkpoint.resume_checkpoint(run, w)
+    assert path == newest and state["global_step"] == 2 and torch.equal(w["w"], torch.full((2,), 2.0))
+    # Cut short: set aside with a warning, and the one before it loads.
+    newest.write_bytes(data[: len(data) // 3])
+    with pytest.warns(RuntimeWarning, match="cannot be read"):
+        path, state = checkpoint.resume_checkpoint(run, w)
+    assert path == checkpoint.checkpoint_path(run, 1) and state["global_step"] == 1
+    assert (run / "checkpoints" / (newest.name + ".corrupt")).is_file() and not newest.exists()
 
 
 def test_last_without_step_ranks_lowest(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from ._core import positional_encoding as _positional_encoding
 from .errors import (
     ArgumentTypeError,
     CheckpointError,
+    CheckpointMismatchError,
     ConfigError,
     DatasetError,
     DeviceError,
@@ -60,6 +61,7 @@ __all__ = [
     "InvalidValueError",
     "ConfigError",
     "CheckpointError",
+    "CheckpointMismatchError",
     "DatasetError",
     "PmFileNotFoundError",
     "TorchError",

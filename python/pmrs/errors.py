@@ -18,6 +18,7 @@ __all__ = [
     "InvalidValueError",
     "ConfigError",
     "CheckpointError",
+    "CheckpointMismatchError",
     "DatasetError",
     "PmFileNotFoundError",
     "TorchError",
@@ -56,6 +57,12 @@ class ConfigError(PmError, ValueError):
 
 class CheckpointError(PmError):
     """A checkpoint cannot be read or written, or does not match the model."""
+
+
+class CheckpointMismatchError(CheckpointError):
+    """A readable checkpoint that does not match what it is loaded into: missing, unexpected,
+    mis-shaped or mis-typed tensors, or optimizers whose parameter groups differ. The file
+    itself is intact (``--resume`` leaves it in place, unlike an unreadable one)."""
 
 
 class DatasetError(PmError):

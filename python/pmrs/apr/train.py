@@ -1047,10 +1047,10 @@ class _Ema:
 
 def _check_resumed_average(run_dir: Path, averaged: bool, key: str, decay: float) -> None:
     """Before ``--resume``: the newest checkpoint must hold a weight average (``ema.*``) exactly
-    when this run keeps one, else :func:`ckpt.resume_checkpoint` would find its tensors
-    mismatched and set every checkpoint aside as unreadable (e.g. a fine-tuning run started
-    before ``finetune.ema_decay`` existed, resumed with its default). An unreadable newest
-    checkpoint is left to ``resume_checkpoint``."""
+    when this run keeps one (e.g. a fine-tuning run started before ``finetune.ema_decay``
+    existed, resumed with its default): the error names the key and the value that fixes it,
+    where :func:`ckpt.resume_checkpoint` would only name the mismatched tensors. An unreadable
+    newest checkpoint is left to ``resume_checkpoint``."""
     latest = ckpt.latest_checkpoint(run_dir)
     if latest is None:
         return

@@ -61,7 +61,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save as _st_save
 
-from ..errors import (ArgumentTypeError, CheckpointError, ConfigError, InvalidValueError,
+from ..errors import (ArgumentTypeError, CheckpointError, CheckpointMismatchError, ConfigError,
+                      InvalidValueError,
                       PmFileNotFoundError)
 from ..run import write_atomic
 
@@ -261,7 +262,7 @@ def _optimizer_state_dict(
     text = reader.metadata.get(f"{_OPTIM}{name}")
     if text is None:
         have = reader.optimizer_names()
-        raise CheckpointError(
+        raise CheckpointMismatchError(
             f"checkpoint {path} has no optimizer {name!r} "
             f"(it has: {_names(have) if have else 'none'})"
         )
@@ -276,7 +277,7 @@ def _optimizer_state_dict(
     saved_sizes = [len(g.get("params", [])) for g in groups]
     current_sizes = [len(g["params"]) for g in current]
     if saved_sizes != current_sizes:
-        raise CheckpointError(
+        raise CheckpointMismatchError(
             f"checkpoint {path}: optimizer {name!r} param groups do not match: "
             f"expected group sizes {current_sizes}, found {saved_sizes}"
         )
@@ -417,7 +418,7 @@ def load_checkpoint(
                     more = f" and {len(items) - _LIST_MAX} more" if len(items) > _LIST_MAX else ""
                     problems.append(f"{kind} for {', '.join(items[:_LIST_MAX])}{more}")
             if problems:
-                raise CheckpointError(
+                raise CheckpointMismatchError(
                     f"checkpoint {reader.path} does not match the model: " + "; ".join(problems)
                 )
 
@@ -433,7 +434,7 @@ def load_checkpoint(
             try:
                 optimizer.load_state_dict(sd)
             except (ValueError, KeyError, TypeError, RuntimeError) as err:
-                raise CheckpointError(
+                raise CheckpointMismatchError(
                     f"checkpoint {reader.path}: cannot restore optimizer {name!r}: {err}"
                 ) from err
         return state
@@ -568,6 +569,9 @@ def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any
     """Load the newest *readable* checkpoint of a run, for ``--resume``: the temporaries of
     interrupted saves are removed first; a checkpoint that cannot be read (truncated or
     corrupt) is renamed to ``<name>.corrupt`` with a warning and the one before it is tried.
+    A readable checkpoint that does not match ``tensors`` / ``optimizers`` (another model or
+    configuration wrote it) is an error, and every file is left as it is: the older
+    checkpoints of the same run would not match either.
 
     Returns:
         ``(path, state)`` of the checkpoint loaded into ``tensors`` / ``optimizers``;
@@ -575,7 +579,9 @@ def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any
         its first checkpoint was complete), after a ``RuntimeWarning``.
 
     Raises:
-        pmrs.ConfigError: the run has no readable checkpoint (and not ``missing_ok``).
+        pmrs.ConfigError: the run has no readable checkpoint (and not ``missing_ok``), or its
+            newest readable one does not match the model (the message names the file and the
+            tensors).
     """
     import warnings
 
@@ -587,6 +593,11 @@ def resume_checkpoint(run_dir: str | os.PathLike[str], tensors: Mapping[str, Any
     for path in order:
         try:
             return path, load_checkpoint(path, tensors, optimizers)
+        except CheckpointMismatchError as e:
+            raise ConfigError(
+                f"resume: {e}; the run directory's checkpoints were written by another model "
+                f"or configuration (left as they are): resume with the configuration that "
+                f"wrote them, or start a fresh run directory") from e
         except CheckpointError as e:
             bad = path.with_name(path.name + ".corrupt")
             with contextlib.suppress(OSError):
