@@ -806,16 +806,25 @@ def _step(opt, params: list[torch.Tensor], terms: dict[str, torch.Tensor],
     loss = sum(rule.scale[k] * weights[k] * values[k] for k in active)
     stats = {"loss": float(loss), "grad_norm": float(norm)}
     stats.update({f"L_{k}": v for k, v in values.items()})
+    stats.update(_rule_stats(rule, active))
+    return stats
+
+
+def _rule_stats(rule: _Rule | _Blocks, active: list[str], suffix: str = "") -> dict[str, float]:
+    """A rule's statistics per active term ``k``: ``gnorm_k``, ``scale_k``, ``share_k``
+    (against L_pose), ``cos_k`` and ``projected_k`` where the rule has them, each name ending
+    in ``suffix`` (a block's, ``apr.balance_blocks``)."""
+    stats: dict[str, float] = {}
     ref = rule.ref
     for k in active:
-        stats[f"gnorm_{k}"] = float(rule.norms[k])
-        stats[f"scale_{k}"] = rule.scale[k]
+        stats[f"gnorm_{k}{suffix}"] = float(rule.norms[k])
+        stats[f"scale_{k}{suffix}"] = rule.scale[k]
         if ref is not None and float(ref) > 0:
-            stats[f"share_{k}"] = rule.scale[k] * float(rule.norms[k]) / float(ref)
+            stats[f"share_{k}{suffix}"] = rule.scale[k] * float(rule.norms[k]) / float(ref)
         if k in rule.cos:
-            stats[f"cos_{k}"] = rule.cos[k]
+            stats[f"cos_{k}{suffix}"] = rule.cos[k]
         if k in rule.projected:
-            stats[f"projected_{k}"] = rule.projected[k]
+            stats[f"projected_{k}{suffix}"] = rule.projected[k]
     return stats
 
 
@@ -892,8 +901,8 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     block loses its component along it) and one bound per term on the whole, from the norm of
     its projected blocks against L_pose's whole gradient. The backward pass takes ``o_k`` times
     each block's coefficient on its entries. Besides the totals (:class:`_Blocks`), the
-    statistics then hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>`` and
-    ``cos_k_<b>`` (``b`` in :data:`BLOCK_NAMES`)."""
+    statistics then hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>``,
+    ``cos_k_<b>`` and ``projected_k_<b>`` (``b`` in :data:`BLOCK_NAMES`)."""
     ctx = ctx or Context()
     given = given or {}
     active, params = _begin(opt, terms, weights, frac)
@@ -951,14 +960,7 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
         return _step(opt, params, terms, weights, active, rules[0], clip, ctx, frac)
     stats = _step(opt, params, terms, weights, active, _Blocks(rules, active), clip, ctx, frac)
     for name, rule in zip(BLOCK_NAMES, rules):
-        ref = rule.ref
-        for k in active:
-            stats[f"gnorm_{k}_{name}"] = float(rule.norms[k])
-            stats[f"scale_{k}_{name}"] = rule.scale[k]
-            if ref is not None and float(ref) > 0:
-                stats[f"share_{k}_{name}"] = rule.scale[k] * float(rule.norms[k]) / float(ref)
-            if k in rule.cos:
-                stats[f"cos_{k}_{name}"] = rule.cos[k]
+        stats.update(_rule_stats(rule, active, f"_{name}"))
     return stats
 
 
