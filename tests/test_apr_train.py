@@ -631,12 +631,17 @@ def test_head_rule_step_in_one_pass_and_one_render(trained_nerf, monkeypatch, de
         torch.testing.assert_close(v1, v, rtol=1e-6, atol=1e-7, msg=k)  # running statistics
         assert (g is None) == (g1 is None), k
         if g is not None:
-            torch.testing.assert_close(g1, g, rtol=1e-4, atol=1e-6 * float(g.abs().max()),
+            # One pass sums the convolutions' weight gradients in another order: measured up
+            # to 3.4e-6 of the largest entry on one thread (1e-6 held on two).
+            torch.testing.assert_close(g1, g, rtol=1e-4, atol=1e-5 * float(g.abs().max()),
                                        msg=k)
     assert set(s_sep) == set(s_one) and s_sep["share_posemap"] > 0
     assert s_sep["share_rvs_posemap"] > 0
     for k in s_sep:
-        assert s_one[k] == pytest.approx(s_sep[k], rel=1e-4, abs=1e-7), k
+        # A cosine near 0 (nearly orthogonal gradients) moves by the rounding of its dot
+        # product: measured 1.4e-6 on one thread.
+        tol = 1e-5 if k.startswith("cos_") else 1e-7
+        assert s_one[k] == pytest.approx(s_sep[k], rel=1e-4, abs=tol), k
 
 
 @pytest.mark.parametrize("option", ["none", "decouple", "head", "ema"])
@@ -792,6 +797,11 @@ def test_balance_blocks_needs_the_head_rule():
     with pytest.raises(pmrs.ConfigError, match="apr.balance_blocks"):
         cfgmod.load_config(overrides=["apr.balance_blocks=rotation", "apr.balance_on=head",
                                       "apr.w_image=0"])
-    c = cfgmod.load_config(overrides=["apr.balance_blocks=projection", "apr.balance_on=head",
+    with pytest.raises(pmrs.ConfigError, match=r"apr\.balance_blocks.*apr\.project_conflicts"):
+        cfgmod.load_config(overrides=["apr.balance_blocks=projection", "apr.balance_on=head",
                                       "apr.w_image=0"])
+    c = cfgmod.load_config(overrides=["apr.balance_blocks=projection", "apr.balance_on=head",
+                                      "apr.w_image=0", "apr.project_conflicts=true"])
     assert c.apr.balance_blocks == "projection"
+    assert cfgmod.load_config(overrides=["apr.balance_blocks=all", "apr.balance_on=head",
+                                         "apr.w_image=0"]).apr.balance_blocks == "all"

@@ -221,7 +221,7 @@ def test_garbage_file(tmp_path: Path) -> None:
 def test_safetensors_without_pmrs_format(tmp_path: Path) -> None:
     path = tmp_path / "plain.safetensors"
     save_file({"w": torch.ones(2)}, str(path), metadata={"foo": "bar"})
-    with pytest.raises(CheckpointError, match="pmrs_format") as info:
+    with pytest.raises(CheckpointMismatchError, match="pmrs_format") as info:
         checkpoint.load_checkpoint(path)
     assert str(path) in str(info.value)
 
@@ -371,6 +371,13 @@ def test_resume_sets_aside_unreadable_but_not_mismatched_checkpoints(tmp_path: P
         assert isinstance(info.value.__cause__, CheckpointMismatchError)
         assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
         assert newest.read_bytes() == data
+    # A valid file of another format (a later version's): an error too, nothing set aside.
+    other = checkpoint.checkpoint_path(run, 3)
+    save_file({"w": torch.ones(2)}, str(other), metadata={"pmrs_format": "pmrs-checkpoint-v999"})
+    with pytest.raises(ConfigError, match="unsupported format"):
+        checkpoint.resume_checkpoint(run, {"w": torch.zeros(2)})
+    assert other.is_file()
+    other.unlink()
     # The model it was written for loads the newest.
     w = {"w": torch.zeros(2)}
     path, state = checkpoint.resume_checkpoint(run, w)

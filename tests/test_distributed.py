@@ -213,6 +213,8 @@ def test_apr_head_rule_two_processes_equal_one(scene, nerf_runs, rvs_batch, bloc
     apr = ["apr", "train", "--config", str(config), "--run-dir", str(nerf), "--set",
            "apr.balance_on=head", "--set", f"apr.rvs_batch={rvs_batch}",
            "--set", f"apr.balance_blocks={blocks}"]
+    if blocks == "projection":
+        apr += ["--set", "apr.project_conflicts=true"]
     _single([*apr, "--set", f"apr.run_name=head_a{rvs_batch}"], base)
     _torchrun(2, [*apr, "--set", f"apr.run_name=head_b{rvs_batch}"], base)
     one, two = nerf / f"head_a{rvs_batch}", nerf / f"head_b{rvs_batch}"

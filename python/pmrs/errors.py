@@ -61,8 +61,9 @@ class CheckpointError(PmError):
 
 class CheckpointMismatchError(CheckpointError):
     """A readable checkpoint that does not match what it is loaded into: missing, unexpected,
-    mis-shaped or mis-typed tensors, or optimizers whose parameter groups differ. The file
-    itself is intact (``--resume`` leaves it in place, unlike an unreadable one)."""
+    mis-shaped or mis-typed tensors, optimizers whose parameter groups differ, or a valid
+    safetensors file that is not a pmrs checkpoint of this format. The file itself is intact
+    (``--resume`` leaves it in place, unlike an unreadable one)."""
 
 
 class DatasetError(PmError):

@@ -851,10 +851,11 @@ class _Blocks:
         def total(norms: list[float]) -> float:
             return sum(n * n for n in norms) ** 0.5
 
-        self.norms = {k: torch.tensor(total([float(r.norms[k]) for r in rules]))
+        f64 = torch.float64  # the totals as computed (float32 would round a share past its bound)
+        self.norms = {k: torch.tensor(total([float(r.norms[k]) for r in rules]), dtype=f64)
                       for k in active}
         refs = [float(r.ref) for r in rules if r.ref is not None]
-        self.ref = torch.tensor(total(refs)) if len(refs) == len(rules) else None
+        self.ref = torch.tensor(total(refs), dtype=f64) if len(refs) == len(rules) else None
         self.scale: dict[str, float] = {}
         for k in active:
             n = float(self.norms[k])
@@ -903,6 +904,9 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     each block's coefficient on its entries. Besides the totals (:class:`_Blocks`), the
     statistics then hold each block's ``gnorm_k_<b>``, ``scale_k_<b>``, ``share_k_<b>``,
     ``cos_k_<b>`` and ``projected_k_<b>`` (``b`` in :data:`BLOCK_NAMES`)."""
+    if blocks not in ("none", "projection", "all"):
+        raise ConfigError(f"apr.balance_blocks: expected \"none\", \"projection\" or \"all\", "
+                          f"got {blocks!r}")
     ctx = ctx or Context()
     given = given or {}
     active, params = _begin(opt, terms, weights, frac)

@@ -127,7 +127,8 @@ class AprConfig(Section):
     """Loss balancing per pose block (with ``balance_on = "head"``): ``"none"``, the rules
     (``max_grad_ratio``, ``project_conflicts``) on the whole pose; ``"projection"``, the
     projection per block (a term's rotation or translation block that opposes L_pose's same
-    block loses its component along it; the bound stays on the whole pose); ``"all"``, both
+    block loses its component along it; the bound stays on the whole pose; needs
+    ``project_conflicts``); ``"all"``, both
     rules per block, each block bounded against L_pose's gradient in that block. Measured on
     the pose head's gradients (BENCHMARKS.md, *issue 14*): L_pose's is mostly rotation on lego
     (about 0.09 against 0.015), L_posemap's mostly translation on both scenes (about 3x its
@@ -196,6 +197,11 @@ class AprConfig(Section):
     """Sub-folder of ``run_dir`` for this APR run."""
 
     def _cross_check(self) -> None:
+        if self.balance_blocks == "projection" and not self.project_conflicts:
+            raise ConfigError(
+                "apr.balance_blocks: \"projection\" projects per block the conflicts that "
+                "apr.project_conflicts removes, so it needs apr.project_conflicts = true, got "
+                "false (without it the rule is \"none\")")
         if self.balance_blocks != "none" and self.balance_on != "head":
             raise ConfigError(
                 f"apr.balance_blocks: \"{self.balance_blocks}\" splits the pose head's "

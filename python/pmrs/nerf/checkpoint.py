@@ -214,7 +214,8 @@ class _Reader:
             problem = f"checkpoint {self.path} has an unsupported format {fmt!r} (expected {FORMAT!r})"
         if problem is not None:
             self.close()
-            raise CheckpointError(problem)
+            # A valid safetensors file, only not one this version reads: intact, not corrupt.
+            raise CheckpointMismatchError(problem)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -383,8 +384,10 @@ def load_checkpoint(
 
     Raises:
         pmrs.PmFileNotFoundError: ``path`` does not exist.
-        pmrs.CheckpointError: the file is not a pmrs checkpoint or does not match the
-            model / optimizers (the message names the file and the offending tensors).
+        pmrs.CheckpointError: the file cannot be read; its subclass
+            pmrs.CheckpointMismatchError: it reads but is not a pmrs checkpoint of this format
+            or does not match the model / optimizers (the message names the file and the
+            offending tensors).
     """
     with _Reader(path) as reader:
         state = reader.state()
