@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import errno
 import os
 from pathlib import Path
@@ -294,6 +295,32 @@ def test_optimizer_errors(tmp_path: Path) -> None:
     two = torch.optim.Adam([torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2))])
     with pytest.raises(CheckpointMismatchError, match=r"group sizes \[2\], found \[1\]"):
         checkpoint.load_checkpoint(path, {"w": w}, {"adam": two})
+
+
+def test_optimizer_that_fails_to_load_modifies_nothing(tmp_path: Path) -> None:
+    """Another optimizer type's state is only rejected by torch while it loads (Adam's
+    ``step``): the model tensors and every optimizer are then left as they were."""
+    w = torch.nn.Parameter(torch.ones(3))
+    sgd = torch.optim.SGD([w], lr=0.1, momentum=0.9)
+    w.grad = torch.ones(3)
+    sgd.step()
+    path = tmp_path / "ck.safetensors"
+    checkpoint.save_checkpoint(path, {"w": w}, {"a": torch.optim.SGD([w], lr=0.1), "b": sgd})
+    v = torch.nn.Parameter(torch.zeros(3))
+    first = torch.optim.SGD([v], lr=0.5)  # loads, then is put back when "b" fails
+    adam = torch.optim.Adam([v])
+    v.grad = torch.ones(3)
+    adam.step()
+    before = (copy.deepcopy(first.state_dict()), copy.deepcopy(adam.state_dict()), v.detach().clone())
+    with pytest.raises(CheckpointMismatchError, match="cannot restore optimizer 'b'"):
+        checkpoint.load_checkpoint(path, {"w": v}, {"a": first, "b": adam})
+    assert torch.equal(v.detach(), before[2])
+    assert first.state_dict()["param_groups"][0]["lr"] == 0.5
+    after = adam.state_dict()
+    assert after["param_groups"] == before[1]["param_groups"]
+    assert all(torch.equal(after["state"][0][k], before[1]["state"][0][k])
+               for k in before[1]["state"][0])
+    adam.step()  # still usable
 
 
 # ----------------------------------------------------------------------------- run layout

@@ -49,6 +49,7 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import json
 import os
@@ -430,16 +431,26 @@ def load_checkpoint(
             for name, optimizer in (optimizers or {}).items()
         ]
 
+        # The optimizers first, each with its state kept to put back should a later one fail
+        # (torch validates a state dict only as it loads it, e.g. another optimizer type's):
+        # nothing is modified unless everything loads.
+        kept: list[tuple[torch.optim.Optimizer, dict[str, Any]]] = []
+        try:
+            for name, optimizer, sd in optim_dicts:
+                kept.append((optimizer, copy.deepcopy(optimizer.state_dict())))
+                try:
+                    optimizer.load_state_dict(sd)
+                except (ValueError, KeyError, TypeError, RuntimeError) as err:
+                    raise CheckpointMismatchError(
+                        f"checkpoint {reader.path}: cannot restore optimizer {name!r}: {err}"
+                    ) from err
+        except CheckpointMismatchError:
+            for optimizer, before in reversed(kept):
+                optimizer.load_state_dict(before)
+            raise
         with torch.no_grad():
             for target, source in copies:
                 target.copy_(source)
-        for name, optimizer, sd in optim_dicts:
-            try:
-                optimizer.load_state_dict(sd)
-            except (ValueError, KeyError, TypeError, RuntimeError) as err:
-                raise CheckpointMismatchError(
-                    f"checkpoint {reader.path}: cannot restore optimizer {name!r}: {err}"
-                ) from err
         return state
 
 
