@@ -836,6 +836,11 @@ def _block_masks(like: torch.Tensor) -> list[torch.Tensor]:
     return [rot, 1.0 - rot]
 
 
+def _root_sum_squares(values: list[float]) -> float:
+    """The norm of a gradient from the norms of its orthogonal blocks."""
+    return sum(v * v for v in values) ** 0.5
+
+
 BLOCK_NAMES = ("rot", "trans")
 """Suffixes of the per-block statistics of ``apr.balance_blocks`` (:func:`_optimise_on_head`)."""
 
@@ -848,9 +853,7 @@ class _Blocks:
     blocks over its norm."""
 
     def __init__(self, rules: list[_Rule], active: list[str]) -> None:
-        def total(norms: list[float]) -> float:
-            return sum(n * n for n in norms) ** 0.5
-
+        total = _root_sum_squares
         f64 = torch.float64  # the totals as computed (float32 would round a share past its bound)
         self.norms = {k: torch.tensor(total([float(r.norms[k]) for r in rules]), dtype=f64)
                       for k in active}
@@ -911,32 +914,34 @@ def _optimise_on_head(opt, terms: dict[str, torch.Tensor], weights: dict[str, fl
     given = given or {}
     active, params = _begin(opt, terms, weights, frac)
     at_output: dict[str, torch.Tensor] = {}
-    split = blocks != "none"
-    masks: list[torch.Tensor | None] = list(_block_masks(head[0])) if split else [None]
-    per: list[dict[str, Any]] = [{} for _ in masks]
+    per: dict[str, Any] = {}
     for k in active:
         o = given.get(k)
         if o is None and k in terms and terms[k].requires_grad:
             (o,) = torch.autograd.grad(weights[k] * terms[k], through[k], retain_graph=True,
                                        allow_unused=True)
+        h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
         if o is not None:
             at_output[k] = o
-        for b, m in enumerate(masks):
-            h: tuple[torch.Tensor | None, ...] = (None,) * len(head)
-            if o is not None:
-                h = torch.autograd.grad(through[k], head,
-                                        grad_outputs=o if m is None else o * m,
-                                        retain_graph=True, allow_unused=True)
-            per[b][k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
+            h = torch.autograd.grad(through[k], head, grad_outputs=o, retain_graph=True,
+                                    allow_unused=True)
+        per[k] = ctx.reduce_grads(h, frac[k], head) if ctx.active and frac else h
+    split = blocks != "none"
+    masks: list[torch.Tensor | None] = list(_block_masks(head[0])) if split else [None]
+    # A block's head gradient is the head gradient's rows of the block's outputs (the head's
+    # parameters have the 12 pose outputs as their first dimension), as if ``o_k`` were masked.
+    pers = [per] if not split else [
+        {k: tuple(None if g is None else g * m.view(-1, *([1] * (g.dim() - 1))) for g in h)
+         for k, h in per.items()} for m in masks if m is not None]
     rules = [_Rule(p, active, balanced, max_ratio if blocks != "projection" else 0.0,
-                   project) for p in per]
+                   project) for p in pers]
     refs = [float(r.ref) for r in rules if r.ref is not None]
     if blocks == "projection" and max_ratio > 0 and len(refs) == len(rules):
         # Projected per block, bounded on the whole pose: one scale per term from the norms
         # of its projected blocks against L_pose's whole gradient.
-        ref = sum(x * x for x in refs) ** 0.5
+        ref = _root_sum_squares(refs)
         for k in active:
-            n = sum(float(r.norms[k]) ** 2 for r in rules) ** 0.5
+            n = _root_sum_squares([float(r.norms[k]) for r in rules])
             if k in balanced and n > 0:
                 for r in rules:
                     r.scale[k] = min(1.0, max_ratio * ref / n)

@@ -435,19 +435,16 @@ def load_checkpoint(
         # (torch validates a state dict only as it loads it, e.g. another optimizer type's):
         # nothing is modified unless everything loads.
         kept: list[tuple[torch.optim.Optimizer, dict[str, Any]]] = []
-        try:
-            for name, optimizer, sd in optim_dicts:
-                kept.append((optimizer, copy.deepcopy(optimizer.state_dict())))
-                try:
-                    optimizer.load_state_dict(sd)
-                except (ValueError, KeyError, TypeError, RuntimeError) as err:
-                    raise CheckpointMismatchError(
-                        f"checkpoint {reader.path}: cannot restore optimizer {name!r}: {err}"
-                    ) from err
-        except CheckpointMismatchError:
-            for optimizer, before in reversed(kept):
-                optimizer.load_state_dict(before)
-            raise
+        for name, optimizer, sd in optim_dicts:
+            kept.append((optimizer, copy.deepcopy(optimizer.state_dict())))
+            try:
+                optimizer.load_state_dict(sd)
+            except (ValueError, KeyError, TypeError, RuntimeError) as err:
+                for loaded, before in reversed(kept):
+                    loaded.load_state_dict(before)
+                raise CheckpointMismatchError(
+                    f"checkpoint {reader.path}: cannot restore optimizer {name!r}: {err}"
+                ) from err
         with torch.no_grad():
             for target, source in copies:
                 target.copy_(source)
